@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "experiments.calibrate_command",
     "experiments.density_command",
     "experiments.shear_command",
+    "experiments.block_command",
     "experiments.rsm_command",
     "experiments.lab",
     "experiments.bench_command",

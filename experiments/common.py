@@ -98,6 +98,27 @@ class SettleMonitor:
         return sim.time_s - self.since_s >= self.hold_s
 
 
+class BondTracker:
+    """Bond counts along a run and, for each bond (in ``Simulation.bonds()`` order), the
+    monitored value (strain, displacement) at which it broke: NaN while intact and for the
+    bonds already broken when tracking began (``broken_before``)."""
+
+    def __init__(self, sim):
+        state = sim.bonds()["state"]
+        self.broken_before = state != 0
+        self.broken_at = np.full(len(state), np.nan)
+        self.last = sim.bond_counts()
+
+    def update(self, sim, value: float) -> dict:
+        counts = sim.bond_counts()
+        if counts != self.last:
+            state = sim.bonds()["state"]
+            fresh = (state != 0) & np.isnan(self.broken_at) & ~self.broken_before
+            self.broken_at[fresh] = value
+            self.last = counts
+        return counts
+
+
 class Progress:
     """One status line on stderr: simulated time, particles moving, ETA."""
 

@@ -65,10 +65,11 @@ import numpy as np
 
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet, effective_youngs_modulus
-from soil_dem.settings import SimulationSettings
+from soil_dem.settings import BondSettings, SimulationSettings
 from soil_dem.walls import Cylinder, Disk, Servo
 
-from .common import Progress, SettleMonitor, check_materials, experiment_config, parse_sections
+from .common import (BondTracker, Progress, SettleMonitor, check_materials, experiment_config,
+                     parse_sections)
 from .density import InsertionSpec, ParticleSpec, fill_cylinder, fit_time_step, random_velocities
 from .funnel import RunSpec, _Recording
 
@@ -217,6 +218,26 @@ class LabSpec:
             raise ValueError("lab.table_csv must be a path (text)")
 
 
+BOND_STAGES = ("seated", "consolidated")
+
+
+@dataclass(frozen=True)
+class ShearBondSpec(BondSettings):
+    """A bonded specimen (the compacted layer): bonds form once the poured specimen is seated
+    (``form_at = "seated"``: one bonded specimen for every stress, as a cut sample) or after
+    consolidation at each stress (``"consolidated"``)."""
+
+    enabled: bool = False
+    form_at: str = "seated"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"bonds.enabled = {self.enabled!r} must be true or false")
+        if self.form_at not in BOND_STAGES:
+            raise ValueError(f"bonds.form_at = {self.form_at!r}: allowed {', '.join(BOND_STAGES)}")
+
+
 def _default_shear_pour() -> RunSpec:
     return RunSpec(max_time_s=1.5, check_interval_s=0.01, settle_speed_m_s=0.05,
                    settle_hold_s=0.05, frame_interval_s=0.005)
@@ -235,6 +256,7 @@ class ShearTest:
     shear: ShearSpec = field(default_factory=ShearSpec)
     checks: ChecksSpec = field(default_factory=ChecksSpec)
     lab: LabSpec = field(default_factory=LabSpec)
+    bonds: ShearBondSpec = field(default_factory=ShearBondSpec)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
 
 
@@ -507,6 +529,8 @@ def fill(test: ShearTest, mats: MaterialSet, seed: int, progress: bool = True, r
                 recorder.frame(s, None)
 
         seat, _ = consolidate(sim, test, seat_kpa, info["servo"], approach=True, on_check=on_check)
+        if test.bonds.enabled and test.bonds.form_at == "seated":
+            info["bonds_formed"] = form_specimen_bonds(sim, test)
     except BaseException:
         if recorder:
             recorder.rec.close(success=False)
@@ -722,11 +746,16 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
 
     def on_sample(s, disp):
         bar.show(s.time_s - t_start, f"shear {disp * 1e3:6.3f} mm")
+        if tracker is not None:
+            tracker.update(s, disp)
         if rec:
             rec.frame(s)
 
     try:
         cons, control = consolidate(sim, test, sigma_kpa, servo, on_check, approach=False)
+        if test.bonds.enabled and test.bonds.form_at == "consolidated":
+            form_specimen_bonds(sim, test)
+        tracker = BondTracker(sim) if test.bonds.enabled else None
         alternation = step_alternation(sim, sigma_kpa * 1e3 * test.box.area_m2)
         act = sim.active()
         x, r = sim.positions()[act], sim.radii()[act]
@@ -772,6 +801,7 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         "simulated_s": sim.time_s - t_start,
         "wall_s": time.perf_counter() - wall_start,
         "curve": curve["curve"],
+        "bonds": bond_summary(sim, tracker, test) if tracker is not None else None,
         "recording": record,
     }
     if out_dir is not None:
@@ -780,6 +810,35 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         _plot_curve(result, stem.with_suffix(".png"))
         result["csv"], result["png"] = str(stem.with_suffix(".csv")), str(stem.with_suffix(".png"))
     return result
+
+
+def form_specimen_bonds(sim, test: ShearTest) -> int:
+    """Bond the specimen's touching grains (``[bonds]``); returns the number of bonds."""
+    return sim.form_bonds(**test.bonds.form_kwargs(sim.radii()), materials=(test.particles.material,))
+
+
+def bond_summary(sim, tracker: BondTracker, test: ShearTest) -> dict:
+    """Bonds broken before / during shearing and how closely the breaks gather at the shear
+    plane: ``localisation`` = (share of the bonds broken in shearing that lie within one
+    largest grain diameter of the plane) / (share of all bonds there); 1 = no localisation."""
+    b = sim.bonds()
+    x = sim.positions()
+    dist = np.abs(0.5 * (x[b["i"], 2] + x[b["j"], 2]) - test.box.height_m / 2)
+    band = 2.0 * max(test.particles.radii_m)
+    during = ~np.isnan(tracker.broken_at)
+    near_all = float(np.mean(dist <= band)) if len(dist) else 0.0
+    near_broken = float(np.mean(dist[during] <= band)) if during.any() else None
+    return {
+        "formed": int(len(b["state"])),
+        "broken_before_shearing": int(tracker.broken_before.sum()),
+        "broken_in_shearing": int(during.sum()),
+        "broken_tension": int(np.sum(b["state"] == 1)),
+        "broken_shear": int(np.sum(b["state"] == 2)),
+        "median_distance_to_plane_broken_mm": float(np.median(dist[during]) * 1e3) if during.any() else None,
+        "median_distance_to_plane_all_mm": float(np.median(dist) * 1e3) if len(dist) else None,
+        "band_half_width_mm": band * 1e3,
+        "localisation": near_broken / near_all if near_broken is not None and near_all > 0 else None,
+    }
 
 
 # ----------------------------------------------------------------------------- the series
@@ -909,6 +968,8 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
         "box": {"diameter_m": test.box.diameter_m, "height_m": test.box.height_m,
                 "ring_gap_m": test.box.ring_gap_m, "area_m2": test.box.area_m2},
         "particles": info["particles"],
+        "bonded": test.bonds.enabled,
+        "bonds_formed_seated": info.get("bonds_formed"),
         "particle_shear_modulus_pa": mats_soil.shear_modulus,
         "particle_density_kg_m3": mats_soil.density_kg_m3,
         "time_step_s": sim.settings.time_step_s,
@@ -1028,7 +1089,8 @@ def _plot_mohr(result: dict, path: Path) -> None:
 
 
 class _ShearRecording:
-    """Rerun recording of one stress: the walls (moving ones every frame) and the particles."""
+    """Rerun recording of one stress: the walls (moving ones every frame) and the particles
+    (by size; on a bonded specimen by their broken bonds, with the broken bonds drawn)."""
 
     def __init__(self, path, sim, frame_interval_s: float):
         from soil_dem.recording import RerunRecorder, size_colors
@@ -1047,7 +1109,14 @@ class _ShearRecording:
             return
         self.next_t = sim.time_s + self.interval
         act = sim.active()
-        self.rec.log_particles(sim.time_s, sim.positions()[act], sim.radii()[act], self.colors[act])
+        x = sim.positions()
+        bonds = sim.bonds()
+        colors = self.colors
+        if len(bonds["state"]):  # a bonded specimen: colour the grains by their broken bonds
+            from soil_dem.recording import broken_bond_colors
+            colors = broken_bond_colors(sim.n, bonds)
+            self.rec.log_bonds(sim.time_s, x, bonds)
+        self.rec.log_particles(sim.time_s, x[act], sim.radii()[act], colors[act])
         meshes = sim.wall_meshes()
         for k in (*LOWER_BOX, PLATEN):
             verts, tris = meshes[k]

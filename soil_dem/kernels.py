@@ -32,7 +32,7 @@ from .walls import (MESH, W_RHO0, MODE_DISABLED, MODE_SERVO, W_CENTRE, W_DISP, W
 RADIUS, MASS, INERTIA = 0, 1, 2
 # particle integer properties pint[i, :]
 MAT, STATE = 0, 1
-INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, does not move
+INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, moves at its prescribed velocity
 
 # global floats gf[:]
 G_DT, G_GRAV, G_SKIN, G_CELL, G_LO, G_HI, G_TIME, G_VMAX, G_ROLL_DAMP = 0, 1, 4, 5, 6, 9, 12, 13, 14
@@ -136,7 +136,11 @@ def kick_drift(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.templ
     dt = gf[G_DT]
     half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
     for i in range(gi[I_N]):
-        if pint[i, STATE] == ACTIVE:
+        if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
+            x[i] += dt * v[i]
+            if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
+                gi[I_NEED_REBUILD] = 1
+        elif pint[i, STATE] == ACTIVE:
             v[i] += 0.5 * dt * f[i] / prop[i, MASS]
             w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
                                                  prop[i, INERTIA], 0.5 * dt)

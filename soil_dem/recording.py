@@ -99,6 +99,26 @@ def size_colors(radii_m, classes=None, rel_tol: float = 1e-6) -> np.ndarray:
     return table[idx]
 
 
+#: bond colours: intact-grain, broken in tension/bending, in shear/torsion, in both
+BOND_COLORS = {"intact": (170, 130, 90), "normal": (220, 40, 40), "shear": (40, 90, 230),
+               "both": (190, 40, 200)}
+
+
+def broken_bond_colors(n: int, bonds: dict) -> np.ndarray:
+    """RGB colours (n, 3) of the particles by their broken bonds (``Simulation.bonds()``):
+    none broken (soil brown), broken in tension/bending (red), shear/torsion (blue), both."""
+    state = np.asarray(bonds["state"])
+    ends = np.concatenate([np.asarray(bonds["i"]), np.asarray(bonds["j"])])
+    twice = np.concatenate([state, state])
+    normal = np.bincount(ends[twice == 1], minlength=n)[:n] > 0
+    shear = np.bincount(ends[twice == 2], minlength=n)[:n] > 0
+    out = np.tile(np.array(BOND_COLORS["intact"], np.uint8), (n, 1))
+    out[normal] = BOND_COLORS["normal"]
+    out[shear] = BOND_COLORS["shear"]
+    out[normal & shear] = BOND_COLORS["both"]
+    return out
+
+
 def _norm_entity(entity: str) -> str:
     return "/" + str(entity).strip("/")
 
@@ -290,6 +310,21 @@ class RerunRecorder:
         else:
             self._set_time(t_s)
             self._rec.log(_norm_entity(entity), rr.LineStrips3D(s, **kw))
+
+    def log_bonds(self, t_s: float, positions_m, bonds: dict, entity: str = "world/bonds",
+                  intact: bool = False) -> None:
+        """Log the broken bonds (``Simulation.bonds()``) as segments between the current
+        particle centres, red (tension/bending) and blue (shear/torsion), so a crack shows
+        as it opens; ``intact=True`` draws the intact bonds too (thin, grey)."""
+        x = np.asarray(positions_m, float)
+        i, j, state = (np.asarray(bonds[k]) for k in ("i", "j", "state"))
+        groups = [("broken_normal", state == 1, BOND_COLORS["normal"], None),
+                  ("broken_shear", state == 2, BOND_COLORS["shear"], None)]
+        if intact:
+            groups.append(("intact", state == 0, (150, 150, 150), 1e-4))
+        for name, mask, color, radius in groups:
+            segs = np.stack([x[i[mask]], x[j[mask]]], axis=1) if mask.any() else np.zeros((0, 2, 3))
+            self.log_lines(f"{entity}/{name}", list(segs), t_s=t_s, color=color, radius=radius)
 
     # -- finishing --------------------------------------------------------
     def close(self, success: bool = True) -> str:

@@ -46,3 +46,48 @@ class SimulationSettings:
             raise ValueError("simulation.arch must be cpu, gpu, cuda, vulkan or metal")
         if self.precision not in ("f64", "f32"):
             raise ValueError("simulation.precision must be f64 or f32")
+
+
+@dataclass(frozen=True)
+class BondSettings:
+    """Parallel-bond parameters (a ``[bonds]`` table), for :meth:`Simulation.form_bonds`.
+
+    Defaults: the paper's compacted saline layer (eq. 13-14): bonded-disk radius 2 mm on
+    1 mm grains, stiffness per unit area 3.5e7 / 2.4e7 N/m^3, critical stresses 3.1e7 /
+    2.1e7 Pa.  Note that with these a bond breaks only after critical stress / stiffness =
+    0.89 m of stretch (0.875 m of shear): effectively never.  Pairs closer than
+    ``contact_radius_factor`` x (r_i + r_j) are bonded (EDEM's "contact radius")."""
+
+    bond_radius_m: float = 2.0e-3
+    normal_stiffness_n_m3: float = 3.5e7
+    shear_stiffness_n_m3: float = 2.4e7
+    critical_normal_stress_pa: float = 3.1e7
+    critical_shear_stress_pa: float = 2.1e7
+    contact_radius_factor: float = 1.05
+
+    def __post_init__(self) -> None:
+        for key in ("bond_radius_m", "normal_stiffness_n_m3", "shear_stiffness_n_m3",
+                    "critical_normal_stress_pa", "critical_shear_stress_pa"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                    and math.isfinite(value) and value > 0):
+                raise ValueError(f"bonds.{key} = {value!r} must be > 0")
+        if not (isinstance(self.contact_radius_factor, (int, float))
+                and 1.0 <= self.contact_radius_factor <= 3.0):
+            raise ValueError(f"bonds.contact_radius_factor = {self.contact_radius_factor!r} "
+                             "must be in [1, 3]")
+
+    @property
+    def breaking_stretch_m(self) -> float:
+        """Axial stretch at which a bond in pure tension breaks (critical stress / kn)."""
+        return self.critical_normal_stress_pa / self.normal_stiffness_n_m3
+
+    def form_kwargs(self, radii_m) -> dict:
+        """Keyword arguments of :meth:`Simulation.form_bonds` for particles of ``radii_m``."""
+        import numpy as np
+        return {"bond_radius_m": float(self.bond_radius_m),
+                "normal_stiffness_n_m3": float(self.normal_stiffness_n_m3),
+                "shear_stiffness_n_m3": float(self.shear_stiffness_n_m3),
+                "critical_normal_stress_pa": float(self.critical_normal_stress_pa),
+                "critical_shear_stress_pa": float(self.critical_shear_stress_pa),
+                "contact_radius_m": self.contact_radius_factor * np.asarray(radii_m, float)}

@@ -340,8 +340,10 @@ class Simulation:
                     raise ValueError(f"{name}: non-finite values")
                 self.a[name].from_numpy(np.ascontiguousarray(arr.astype(fdt)))
 
-    def set_fixed(self, indices, fixed: bool = True) -> None:
-        """Hold particles in place (they exert and feel forces but do not move): a clamp."""
+    def set_fixed(self, indices, fixed: bool = True, velocity_m_s=(0.0, 0.0, 0.0)) -> None:
+        """Clamp particles: they exert and feel forces but move only at the prescribed
+        ``velocity_m_s`` (default: held in place), e.g. the grips of a tension test.  Their
+        spin is zero.  ``fixed=False`` releases them (they keep the prescribed velocity)."""
         pint = self.a["pint"].to_numpy()
         idx = np.atleast_1d(np.asarray(indices, int))
         state = pint[idx, 1]
@@ -349,10 +351,12 @@ class Simulation:
             raise ValueError("cannot fix a particle that left the domain")
         pint[idx, 1] = self._k.FIXED if fixed else self._k.ACTIVE
         if fixed:
-            zero = np.zeros((len(idx), 3))
-            for name in ("v", "w"):
+            vel = np.broadcast_to(np.asarray(velocity_m_s, float), (len(idx), 3))
+            if not np.all(np.isfinite(vel)):
+                raise ValueError(f"velocity_m_s = {velocity_m_s!r} must be finite")
+            for name, value in (("v", vel), ("w", np.zeros((len(idx), 3)))):
                 arr = self.a[name].to_numpy()
-                arr[idx] = zero
+                arr[idx] = value
                 self.a[name].from_numpy(arr)
         self.a["pint"].from_numpy(pint)
 
@@ -482,6 +486,28 @@ class Simulation:
         self.a["wf"].from_numpy(wf)
         self.a["wi"].from_numpy(wi)
 
+    def translate_wall(self, index: int, offset_m) -> None:
+        """Shift a wall by ``offset_m`` at once (not a motion: no velocity, no contact
+        history kept), e.g. to bring a platen onto a specimen before loading it."""
+        from .walls import W_CENTRE, W_ORIGIN
+        if not 0 <= index < len(self.walls):
+            raise ValueError(f"wall index {index} out of range 0..{len(self.walls) - 1}")
+        offset = np.asarray(offset_m, float).reshape(3)
+        if not np.all(np.isfinite(offset)):
+            raise ValueError(f"offset_m = {offset_m!r} must be finite")
+        wf = self.a["wf"].to_numpy()
+        for col in (W_ORIGIN, W_CENTRE):
+            wf[index, col:col + 3] += offset
+        self.a["wf"].from_numpy(wf)
+        if self.walls[index].kind == MESH:
+            gi = self.a["gi"].to_numpy()
+            tinfo = self.a["tinfo"].to_numpy()[: int(gi[self._k.I_NTRI])]
+            tv = self.a["tv"].to_numpy()
+            tv[: len(tinfo)][tinfo[:, 0] == index] += offset
+            self.a["tv"].from_numpy(tv)
+            gi[self._k.I_NEED_REBUILD] = 1
+            self.a["gi"].from_numpy(gi)
+
     def set_wall_enabled(self, index: int, enabled: bool) -> None:
         """Disable a wall (e.g. pull the funnel's shutter) or enable it again."""
         wi = self.a["wi"].to_numpy()
@@ -560,17 +586,23 @@ class Simulation:
         return self.a["pint"].to_numpy()[:, 0].copy()
 
     def active(self) -> np.ndarray:
-        """True for particles still simulated (False: left the domain)."""
-        return self.a["pint"].to_numpy()[:, 1] == self._k.ACTIVE
+        """True for particles still simulated, free or clamped (False: left the domain)."""
+        state = self.a["pint"].to_numpy()[:, 1]
+        return (state == self._k.ACTIVE) | (state == self._k.FIXED)
+
+    def fixed(self) -> np.ndarray:
+        """True for clamped particles (:meth:`set_fixed`)."""
+        return self.a["pint"].to_numpy()[:, 1] == self._k.FIXED
 
     @property
     def lost_count(self) -> int:
         return int(self.a["gi"][self._k.I_LOST])
 
     def kinetic_energy(self) -> float:
-        """Translational + rotational kinetic energy of the active particles (J)."""
+        """Translational + rotational kinetic energy of the free particles (J; clamped ones,
+        moving at a prescribed velocity, are left out)."""
         prop = self._get("prop")
-        act = self.active()
+        act = self.active() & ~self.fixed()
         v, w = self.velocities()[act], self.angular_velocities()[act]
         return float(0.5 * np.sum(prop[act, 1] * np.sum(v * v, axis=1))
                      + 0.5 * np.sum(prop[act, 2] * np.sum(w * w, axis=1)))

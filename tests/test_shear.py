@@ -124,6 +124,29 @@ def _command(argv):
     return args.func(args)
 
 
+def test_bonded_specimen_is_stronger_and_breaks_at_the_shear_plane(series, tmp_path):
+    """The same box and grains as the mu = 0.5 series, bonded once seated (bonds 5e-4 x the
+    paper's critical stresses, so that they break within 1.2 mm of shear): the peak at 20 kPa
+    rises well above the unbonded one, and the bonds broken in shearing gather at the plane."""
+    _, _, high = series
+    config = default_config("quick", overrides=SMALL + [
+        "soil-soil.static_friction=0.5", "consolidation.stresses_kpa=[20]", "bonds.enabled=true",
+        "bonds.critical_normal_stress_pa=6e3", "bonds.critical_shear_stress_pa=4e3"])
+    bonded = run_shear(config, record=tmp_path / "bonded.rrd", progress=False)
+    run = bonded["stresses"][0]
+    unbonded = high["stresses"][0]["peak_shear_kpa"]
+    assert bonded["bonded"] and bonded["bonds_formed_seated"] > 2 * bonded["particles"]
+    assert run["peak_shear_kpa"] > 1.5 * unbonded
+    b = run["bonds"]
+    assert b["formed"] == bonded["bonds_formed_seated"]
+    assert b["broken_in_shearing"] > 0.1 * b["formed"]
+    assert b["broken_before_shearing"] < 0.05 * b["formed"]
+    assert b["broken_tension"] > 0 and b["broken_shear"] > 0
+    assert b["localisation"] > 1.4
+    assert b["median_distance_to_plane_broken_mm"] < 0.75 * b["median_distance_to_plane_all_mm"]
+    assert "world/bonds/broken_shear" in read_recording(tmp_path / "bonded_20kpa.rrd")
+
+
 @pytest.mark.parametrize("extra, pattern", [
     (["--set", "box.diameter_m=0"], r"box\.diameter_m = 0 must be > 0"),
     (["--set", "box.lid=yes"], r"--set box\.lid: no such configuration key"),
@@ -134,6 +157,7 @@ def _command(argv):
     (["--set", "shear.target_inertial_number=0.01"], r"shear\.target_inertial_number = 0\.01 is above"),
     (["--set", "shear.sample_interval_steps=10"], r"shear\.sample_interval_steps = 10 must be an odd"),
     (["--set", "box.material=wood"], r"box\.material = 'wood': material not defined"),
+    (["--set", "bonds.form_at=sheared"], r"bonds\.form_at = 'sheared': allowed seated, consolidated"),
     (["--workers", "0"], r"--workers 0"),
     (["--set", "lab.table_csv=/nonexistent/table1.csv"], r"lab\.table_csv = '/nonexistent/table1\.csv'"),
 ])
