@@ -57,21 +57,14 @@ from soil_dem.io_utils import atomic_write_bytes, atomic_write_json, atomic_writ
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import BondSettings, SimulationSettings
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, experiment_config,
-                     parse_sections)
+from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
+                     experiment_config, parse_sections)
 from .density import ParticleSpec, PourSpec, fill_cylinder, fit_time_step, random_velocities
 from .funnel import RunSpec
 
 MODES = ("compression", "tension")
 ENDS = ("auto", "platens", "glued")
 BASE, PLATEN = 0, 1  # wall order in the loading simulation
-
-
-def _positive(value, key: str, high: float = math.inf, low_open: bool = True) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (value <= 0 if low_open else value < 0) or value > high:
-        bound = "> 0" if low_open else ">= 0"
-        raise ValueError(f"{key} = {value!r} must be {bound}" + (f" and <= {high:g}" if high < math.inf else ""))
 
 
 @dataclass(frozen=True)
@@ -82,8 +75,8 @@ class SpecimenSpec:
     pack_with_cohesion: bool = False  # pack with the soil-soil surface energy on (loose)
 
     def __post_init__(self):
-        _positive(self.diameter_m, "specimen.diameter_m")
-        _positive(self.height_m, "specimen.height_m")
+        check_number(self.diameter_m, "specimen.diameter_m")
+        check_number(self.height_m, "specimen.height_m")
         if not isinstance(self.pack_with_cohesion, bool):
             raise ValueError(f"specimen.pack_with_cohesion = {self.pack_with_cohesion!r} must be true or false")
 
@@ -124,18 +117,18 @@ class LoadingSpec:
             raise ValueError(f"loading.ends = {self.ends!r}: allowed {', '.join(ENDS)}")
         if self.mode == "tension" and self.ends == "platens":
             raise ValueError("loading.ends = 'platens' cannot pull: tension needs glued ends")
-        _positive(self.strain_rate_per_s, "loading.strain_rate_per_s", high=100.0)
-        _positive(self.max_strain, "loading.max_strain", high=0.5)
-        _positive(self.grip_thickness_m, "loading.grip_thickness_m", low_open=False)
-        _positive(self.relax_speed_m_s, "loading.relax_speed_m_s")
-        _positive(self.relax_max_s, "loading.relax_max_s", low_open=False)
-        _positive(self.failure_drop, "loading.failure_drop", high=1.0)
-        _positive(self.stop_drop, "loading.stop_drop", high=1.0)
+        check_number(self.strain_rate_per_s, "loading.strain_rate_per_s", high=100.0)
+        check_number(self.max_strain, "loading.max_strain", high=0.5)
+        check_number(self.grip_thickness_m, "loading.grip_thickness_m", low_open=False)
+        check_number(self.relax_speed_m_s, "loading.relax_speed_m_s")
+        check_number(self.relax_max_s, "loading.relax_max_s", low_open=False)
+        check_number(self.failure_drop, "loading.failure_drop", high=1.0)
+        check_number(self.stop_drop, "loading.stop_drop", high=1.0)
         if self.stop_drop < self.failure_drop:
             raise ValueError(f"loading.stop_drop = {self.stop_drop} must be >= loading.failure_drop "
                              f"= {self.failure_drop} (the run would stop before failure shows)")
-        _positive(self.bin_strain, "loading.bin_strain", low_open=False, high=self.max_strain / 10)
-        _positive(self.frame_interval_s, "loading.frame_interval_s")
+        check_number(self.bin_strain, "loading.bin_strain", low_open=False, high=self.max_strain / 10)
+        check_number(self.frame_interval_s, "loading.frame_interval_s")
         v = self.sample_interval_steps
         if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1 and v % 2):
             raise ValueError(f"loading.sample_interval_steps = {v!r} must be an odd integer >= 1")
@@ -270,7 +263,7 @@ def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
     return x, r, info
 
 
-def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m, seed: int = 1):
+def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m):
     """The loading simulation: the packed grains at rest on the base, the top platen parked
     above them (disabled with glued ends), bonds formed; returns (sim, info)."""
     from soil_dem.simulation import Simulation
@@ -490,7 +483,7 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
     wall_start = time.perf_counter()
     x, r, pack_info = pack(test, mats, seed, progress)
     pack_wall = time.perf_counter() - wall_start
-    sim, bond_info = bonded_simulation(test, mats, x, r, seed)
+    sim, bond_info = bonded_simulation(test, mats, x, r)
     relaxed = relax(sim, test, progress)
     recorder = _BlockRecording(record, sim, test.loading.frame_interval_s) if record else None
     try:

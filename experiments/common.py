@@ -68,6 +68,18 @@ def check_materials(mats: MaterialSet, **uses: str) -> None:
                              f"(known: {', '.join(sorted(mats.materials))})")
 
 
+def check_number(value, key: str, *, low: float = 0.0, low_open: bool = True, high: float = math.inf):
+    """A finite number above ``low`` (or at it, ``low_open=False``) and at most ``high``, as
+    a float; else an error naming ``key`` and the allowed range."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (value <= low if low_open else value < low) or value > high:
+        bound = f"> {low}" if low_open else f">= {low}"
+        if high < math.inf:
+            bound += f" and <= {high}"
+        raise ValueError(f"{key} = {value!r} must be {bound}")
+    return float(value)
+
+
 @dataclass
 class SettleMonitor:
     """Observer of the kinetic-energy criterion: the packing has settled when the RMS speed

@@ -68,8 +68,8 @@ from soil_dem.materials import MaterialSet, effective_youngs_modulus
 from soil_dem.settings import BondSettings, SimulationSettings
 from soil_dem.walls import Cylinder, Disk, Servo
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, experiment_config,
-                     parse_sections)
+from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
+                     experiment_config, parse_sections)
 from .density import InsertionSpec, ParticleSpec, fill_cylinder, fit_time_step, random_velocities
 from .funnel import RunSpec, _Recording
 
@@ -90,16 +90,6 @@ APPROACH_CHECK_STEPS = 3
 FIXED_PARTS = (UPPER_RING, UPPER_FLANGE, PLATEN)
 
 
-def _number(value, key: str, *, low: float = 0.0, low_open: bool = True, high: float = math.inf):
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (value <= low if low_open else value < low) or value > high:
-        bound = f"> {low}" if low_open else f">= {low}"
-        if high < math.inf:
-            bound += f" and <= {high}"
-        raise ValueError(f"{key} = {value!r} must be {bound}")
-    return float(value)
-
-
 def _odd_steps(value, key: str) -> None:
     if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1 and value % 2):
         raise ValueError(f"{key} = {value!r} must be an odd integer >= 1 (wall forces can "
@@ -116,8 +106,8 @@ class BoxSpec:
 
     def __post_init__(self):
         for key in ("diameter_m", "height_m", "flange_width_m"):
-            _number(getattr(self, key), f"box.{key}")
-        _number(self.ring_gap_m, "box.ring_gap_m", low_open=False)
+            check_number(getattr(self, key), f"box.{key}")
+        check_number(self.ring_gap_m, "box.ring_gap_m", low_open=False)
         if self.ring_gap_m >= self.height_m / 2:
             raise ValueError(f"box.ring_gap_m = {self.ring_gap_m} must be below half the box height")
 
@@ -135,7 +125,7 @@ class SpecimenSpec:
     packing_fraction: float = 0.6  # expected after consolidation, sets the automatic count
 
     def __post_init__(self):
-        _number(self.packing_fraction, "specimen.packing_fraction", low=0.2, high=0.9)
+        check_number(self.packing_fraction, "specimen.packing_fraction", low=0.2, high=0.9)
 
 
 @dataclass(frozen=True)
@@ -153,17 +143,17 @@ class ConsolidationSpec:
         if not isinstance(self.stresses_kpa, (tuple, list)) or len(self.stresses_kpa) == 0:
             raise ValueError("consolidation.stresses_kpa must be a non-empty list of stresses")
         for k, s in enumerate(self.stresses_kpa):
-            _number(s, f"consolidation.stresses_kpa[{k}]", high=1e5)
-        _number(self.servo_time_constant_s, "consolidation.servo_time_constant_s", low_open=False)
-        _number(self.approach_speed_m_s, "consolidation.approach_speed_m_s", high=10.0)
-        _number(self.servo_integral_factor, "consolidation.servo_integral_factor", low_open=False,
+            check_number(s, f"consolidation.stresses_kpa[{k}]", high=1e5)
+        check_number(self.servo_time_constant_s, "consolidation.servo_time_constant_s", low_open=False)
+        check_number(self.approach_speed_m_s, "consolidation.approach_speed_m_s", high=10.0)
+        check_number(self.servo_integral_factor, "consolidation.servo_integral_factor", low_open=False,
                 high=1e4)
-        _number(self.seating_fraction, "consolidation.seating_fraction", high=0.5)
+        check_number(self.seating_fraction, "consolidation.seating_fraction", high=0.5)
         if 0 < self.servo_integral_factor < 5:
             raise ValueError("consolidation.servo_integral_factor must be 0 (off) or >= 5 "
                              "(a faster integral makes the platen oscillate)")
-        _number(self.tolerance, "consolidation.tolerance", high=0.5)
-        _number(self.max_time_s, "consolidation.max_time_s")
+        check_number(self.tolerance, "consolidation.tolerance", high=0.5)
+        check_number(self.max_time_s, "consolidation.max_time_s")
         _odd_steps(self.check_interval_steps, "consolidation.check_interval_steps")
 
 
@@ -179,18 +169,18 @@ class ShearSpec:
     frame_interval_s: float = 0.002  # recording
 
     def __post_init__(self):
-        _number(self.velocity_m_s, "shear.velocity_m_s", low_open=False, high=10.0)
-        _number(self.target_inertial_number, "shear.target_inertial_number", high=1.0)
-        _number(self.max_inertial_number, "shear.max_inertial_number", high=1.0)
+        check_number(self.velocity_m_s, "shear.velocity_m_s", low_open=False, high=10.0)
+        check_number(self.target_inertial_number, "shear.target_inertial_number", high=1.0)
+        check_number(self.max_inertial_number, "shear.max_inertial_number", high=1.0)
         if not isinstance(self.allow_dynamic, bool):
             raise ValueError(f"shear.allow_dynamic = {self.allow_dynamic!r} must be true or false")
         if self.target_inertial_number > self.max_inertial_number and not self.allow_dynamic:
             raise ValueError(f"shear.target_inertial_number = {self.target_inertial_number} is above "
                              f"shear.max_inertial_number = {self.max_inertial_number} (not "
                              "quasi-static); lower it or set shear.allow_dynamic = true")
-        _number(self.max_displacement_m, "shear.max_displacement_m", high=0.1)
-        _number(self.bin_width_m, "shear.bin_width_m")
-        _number(self.frame_interval_s, "shear.frame_interval_s")
+        check_number(self.max_displacement_m, "shear.max_displacement_m", high=0.1)
+        check_number(self.bin_width_m, "shear.bin_width_m")
+        check_number(self.frame_interval_s, "shear.frame_interval_s")
         _odd_steps(self.sample_interval_steps, "shear.sample_interval_steps")
         if self.bin_width_m > self.max_displacement_m / 4:
             raise ValueError("shear.bin_width_m must be at most a quarter of shear.max_displacement_m")
@@ -206,7 +196,7 @@ class ChecksSpec:
     def __post_init__(self):
         for key in ("min_diameter_ratio", "min_height_ratio", "max_mean_overlap_ratio",
                     "max_overlap_ratio"):
-            _number(getattr(self, key), f"checks.{key}")
+            check_number(getattr(self, key), f"checks.{key}")
 
 
 @dataclass(frozen=True)
@@ -339,7 +329,7 @@ def shear_band_m(test: ShearTest) -> float:
     return min(test.box.height_m, 10.0 * mean_diameter_m(test))
 
 
-def inertial_number(velocity_m_s: float, sigma_pa: float, test: ShearTest, density: float) -> float:
+def inertialcheck_number(velocity_m_s: float, sigma_pa: float, test: ShearTest, density: float) -> float:
     """I = gamma_dot d sqrt(rho_p / sigma) with gamma_dot = v / h (see module)."""
     if sigma_pa <= 0:
         return math.inf
@@ -354,7 +344,7 @@ def shear_plan(test: ShearTest, mats: MaterialSet, sigma_kpa: float) -> dict:
     if v <= 0:
         v = (test.shear.target_inertial_number * shear_band_m(test) / mean_diameter_m(test)
              * math.sqrt(sigma / density))
-    return {"velocity_m_s": v, "inertial_number": inertial_number(v, sigma, test, density),
+    return {"velocity_m_s": v, "inertial_number": inertialcheck_number(v, sigma, test, density),
             "shear_band_m": shear_band_m(test), "velocity_source":
                 "shear.velocity_m_s" if test.shear.velocity_m_s > 0 else "shear.target_inertial_number"}
 
@@ -790,7 +780,7 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         "dilation_at_peak_mm": curve["dilation_at_peak_mm"],
         "velocity_m_s": plan["velocity_m_s"],
         "velocity_source": plan["velocity_source"],
-        "inertial_number": inertial_number(plan["velocity_m_s"], curve["normal_stress_kpa"] * 1e3,
+        "inertial_number": inertialcheck_number(plan["velocity_m_s"], curve["normal_stress_kpa"] * 1e3,
                                            test, density),
         "consolidation": cons,
         "specimen_height_mm": height * 1e3,

@@ -166,6 +166,47 @@ def test_prescribed_wall_motion_moves_the_wall():
     assert sim.wall_state()[0, 2] == pytest.approx(0.1 * 1000 * 1e-5, rel=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["disk", "stl"])
+def test_translated_wall_carries_the_resting_sphere_down(kind, tmp_path):
+    """A wall shifted 1 mm down at once: the sphere falls onto it and rests 1 mm lower (the
+    mesh's vertices move with it and its neighbour lists are rebuilt)."""
+    if kind == "disk":
+        wall = sd.Disk("w", radius_m=0.02)
+    else:
+        h = 0.02
+        verts = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], float)
+        write_stl(tmp_path / "plate.stl", verts, np.array([[0, 1, 2], [0, 2, 3]]))
+        wall = sd.TriangleMesh.from_stl(tmp_path / "plate.stl", material="w")
+    sim, _, weight = _resting_wall_force([wall], (0.003, 0.002, 2.001e-3), duration=0.1)
+    z_rest = sim.positions()[0, 2]
+    before = sim.wall_meshes()[0][0]
+    sim.translate_wall(0, (0.0, 0.0, -1e-3))
+    np.testing.assert_allclose(sim.wall_meshes()[0][0], before + [0.0, 0.0, -1e-3], atol=1e-12)
+    sim.run(duration_s=0.15)
+    assert sim.positions()[0, 2] == pytest.approx(z_rest - 1e-3, abs=2e-6)
+    assert sim.wall_forces()[0, 2] == pytest.approx(-weight, rel=1e-3)
+    with pytest.raises(ValueError, match="offset_m"):
+        sim.translate_wall(0, (0.0, math.nan, 0.0))
+
+
+def test_clamped_particle_moves_at_its_prescribed_velocity():
+    """A clamped particle ignores gravity and contacts and moves at the prescribed velocity;
+    released, it falls freely again."""
+    mats = materials()
+    sim = sd.Simulation(mats, positions_m=[[0, 0, 0.01], [0, 0, 0.0121]], radii_m=[1e-3, 1e-3],
+                        material="p", settings=sd.SimulationSettings(time_step_s=1e-5))
+    sim.set_fixed([0], velocity_m_s=(0.0, 0.0, 0.2))  # drives into particle 1 above it
+    sim.run(steps=1000)
+    assert sim.positions()[0] == pytest.approx([0.0, 0.0, 0.01 + 0.2 * 1000 * 1e-5], abs=1e-12)
+    assert sim.velocities()[0] == pytest.approx([0.0, 0.0, 0.2], abs=1e-15)
+    assert sim.velocities()[1, 2] > 0.2  # pushed ahead of it, against gravity
+    assert sim.fixed().tolist() == [True, False] and sim.active().all()
+    sim.set_fixed([0], False)
+    v0 = sim.velocities()[0, 2]
+    sim.run(steps=100)
+    assert sim.velocities()[0, 2] == pytest.approx(v0 - 9.8 * 100 * 1e-5, rel=1e-6)
+
+
 def test_blow_up_is_diagnosed():
     """A time step forced far above the Rayleigh limit with overlapping insertion explodes
     and is stopped with a message naming step, particle and cause."""
