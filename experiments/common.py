@@ -1,5 +1,6 @@
 """Pieces every virtual test shares: resolving a configuration from a preset, fidelity and
-``--set`` overrides; a settling observer; terminal progress."""
+``--set`` overrides; the command-line options of the test commands; a settling observer; a
+bond tracker; terminal progress."""
 from __future__ import annotations
 
 import copy
@@ -43,6 +44,38 @@ def experiment_config(test, fidelities: dict, fidelity: str, preset_name: str, o
     if config_file is not None:
         config = apply_overrides(config, flatten(load_toml(config_file)))
     return apply_overrides(config, overrides or [])
+
+
+def add_test_arguments(p, *, fidelity_help: str, set_example: str, record_help: str) -> None:
+    """The options every virtual-test command shares (``--preset``, ``--fidelity``,
+    ``--config``, ``--set``, ``--seed``, ``--out``, ``--record``, ``--quiet``,
+    ``--print-config``)."""
+    p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
+    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick", help=fidelity_help)
+    p.add_argument("--config", dest="config_file", metavar="FILE.toml",
+                   help="a TOML file of configuration values, same keys as --print-config "
+                        "(applied before --set)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"override any configuration value, e.g. {set_example} (repeatable)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--record", help=record_help)
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def command_config(args, module, extra: list[str] | None = None) -> dict | None:
+    """Resolve and validate ``module``'s configuration from the shared options (plus
+    ``extra`` overrides), refusing bad input before anything runs; with ``--print-config``
+    print it and return None."""
+    import json
+    overrides = list(args.overrides) + list(extra or [])
+    config = module.default_config(args.fidelity, args.preset, overrides, args.seed, args.config_file)
+    module.parse(config)
+    if args.print_config:
+        print(json.dumps(config, indent=2))
+        return None
+    return config
 
 
 def parse_sections(test_cls, config: dict):

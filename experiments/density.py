@@ -232,9 +232,12 @@ def fill_cylinder(radius_m: float, bottom_z_m: float, count: int, dist: SizeDist
 # ----------------------------------------------------------------------------- the test
 
 def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
-                   overrides: list[str] | dict | None = None, seed: int = 1) -> dict:
-    """The resolved configuration: test defaults, fidelity, preset materials, overrides."""
-    return experiment_config(DensityTest(), FIDELITIES, fidelity, preset_name, overrides, seed)
+                   overrides: list[str] | dict | None = None, seed: int = 1,
+                   config_file: str | Path | None = None) -> dict:
+    """The resolved configuration: test defaults, fidelity, preset materials, a TOML
+    ``config_file`` (same keys as the resolved config), then ``overrides``."""
+    return experiment_config(DensityTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+                             config_file)
 
 
 def parse(config: dict) -> tuple[DensityTest, MaterialSet]:

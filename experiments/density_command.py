@@ -1,8 +1,9 @@
 """``soil-dem density``: run the virtual ring-cutter density test (and its inverse)."""
 from __future__ import annotations
 
-import json
 import sys
+
+from .common import add_test_arguments, command_config
 
 
 def add_command(subparsers) -> None:
@@ -13,38 +14,28 @@ def add_command(subparsers) -> None:
                     "--target-bulk-density-kg-m3, find the particle density that gives that bulk "
                     "density (EDEM users often enter the measured bulk density, e.g. 1622.5 kg/m3 "
                     "for the saline soil, as the particle density).")
-    p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
-    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick",
-                   help="quick: a 50 cm^3 ring; paper: the standard 100 cm^3 ring cutter")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any configuration value, e.g. ring.diameter_m=0.0618 or "
-                        "soil-soil.surface_energy_j_m2=0 (repeatable)")
+    add_test_arguments(p, fidelity_help="quick: a 50 cm^3 ring; paper: the standard 100 cm^3 ring cutter",
+                       set_example="ring.diameter_m=0.0618 or soil-soil.surface_energy_j_m2=0",
+                       record_help="write a rerun .rrd recording (of the last pour) to this file")
     p.add_argument("--target-bulk-density-kg-m3", type=float, default=None, metavar="RHO",
                    help="find the particle density giving this bulk density "
                         "(= --set inverse.target_bulk_density_kg_m3=RHO)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--record", help="write a rerun .rrd recording (of the last pour) to this file")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.set_defaults(func=run)
 
 
-def overrides(args) -> list[str]:
-    extra = list(args.overrides)
+def extra_overrides(args) -> list[str]:
+    extra = []
     if args.target_bulk_density_kg_m3 is not None:
         extra.append(f"inverse.target_bulk_density_kg_m3={args.target_bulk_density_kg_m3!r}")
     return extra
 
 
 def run(args) -> int:
-    from .density import default_config, parse, run_density
-    config = default_config(args.fidelity, args.preset, overrides(args), args.seed)
-    parse(config)  # refuse bad input before anything runs
-    if args.print_config:
-        print(json.dumps(config, indent=2))
+    from . import density
+    config = command_config(args, density, extra_overrides(args))
+    if config is None:
         return 0
-    result = run_density(config, out_dir=args.out, record=args.record, progress=not args.quiet)
+    result = density.run_density(config, out_dir=args.out, record=args.record, progress=not args.quiet)
     for warning in result["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
     line = (f"bulk density {result['bulk_density_kg_m3']:.1f} kg/m3  packing fraction "

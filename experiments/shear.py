@@ -282,9 +282,12 @@ class _Annulus(Disk):
 # ----------------------------------------------------------------------------- configuration
 
 def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
-                   overrides: list[str] | dict | None = None, seed: int = 1) -> dict:
-    """The resolved configuration: test defaults, fidelity, preset materials, overrides."""
-    return experiment_config(ShearTest(), FIDELITIES, fidelity, preset_name, overrides, seed)
+                   overrides: list[str] | dict | None = None, seed: int = 1,
+                   config_file: str | Path | None = None) -> dict:
+    """The resolved configuration: test defaults, fidelity, preset materials, a TOML
+    ``config_file`` (same keys as the resolved config), then ``overrides``."""
+    return experiment_config(ShearTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+                             config_file)
 
 
 def parse(config: dict) -> tuple[ShearTest, MaterialSet]:

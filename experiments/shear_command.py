@@ -1,8 +1,9 @@
 """``soil-dem shear``: run the virtual direct-shear test and fit Mohr-Coulomb."""
 from __future__ import annotations
 
-import json
 import sys
+
+from .common import add_test_arguments, command_config
 
 
 def add_command(subparsers) -> None:
@@ -12,22 +13,15 @@ def add_command(subparsers) -> None:
                     "platen to each vertical stress, shear it quasi-statically and fit "
                     "Mohr-Coulomb c and phi to the peak strengths; compared with the lab points "
                     "(the paper's Table 1).")
-    p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
-    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick",
-                   help="quick: a 40 mm x 16 mm box, 4 mm of shear; paper: the ZJ 61.8 mm x 20 mm "
-                        "box, 6 mm")
+    add_test_arguments(p, fidelity_help="quick: a 40 mm x 16 mm box, 4 mm of shear; paper: the ZJ "
+                                        "61.8 mm x 20 mm box, 6 mm",
+                       set_example="soil.shear_modulus_pa=3.76e7, shear.max_displacement_m=0.004 "
+                                   "or bonds.enabled=true (a bonded specimen)",
+                       record_help="rerun recordings, one per stress: FILE_<stress>kpa.rrd")
     p.add_argument("--stresses", metavar="KPA,KPA,...",
                    help="vertical stresses in kPa (default 100,200,300,400)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any configuration value, e.g. soil.shear_modulus_pa=3.76e7 or "
-                        "shear.max_displacement_m=0.004 (repeatable)")
     p.add_argument("--workers", type=int, default=1,
                    help="run the stresses in this many parallel processes (default 1)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--record", help="rerun recordings, one per stress: FILE_<stress>kpa.rrd")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.set_defaults(func=run)
 
 
@@ -41,23 +35,21 @@ def parse_stresses(text: str) -> list[float]:
     return values
 
 
-def overrides(args) -> list[str]:
-    extra = list(args.overrides)
+def extra_overrides(args) -> list[str]:
+    extra = []
     if args.stresses:
         extra.append(f"consolidation.stresses_kpa={parse_stresses(args.stresses)!r}")
     return extra
 
 
 def run(args) -> int:
-    from .shear import default_config, parse, run_shear
+    from . import shear
     if args.workers < 1:
         raise ValueError(f"--workers {args.workers}: must be >= 1")
-    config = default_config(args.fidelity, args.preset, overrides(args), args.seed)
-    parse(config)  # refuse bad input before anything runs
-    if args.print_config:
-        print(json.dumps(config, indent=2))
+    config = command_config(args, shear, extra_overrides(args))
+    if config is None:
         return 0
-    result = run_shear(config, out_dir=args.out, record=args.record, progress=not args.quiet,
+    result = shear.run_shear(config, out_dir=args.out, record=args.record, progress=not args.quiet,
                        workers=args.workers)
     for warning in result["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)

@@ -94,3 +94,26 @@ def test_size_distribution_and_placement():
         sd.SizeDistribution(radii_m=(0.0, 1e-3), mass_fractions=(0.5, 0.5))
     with pytest.raises(ValueError, match="sum to 1"):
         sd.SizeDistribution(radii_m=(1e-3,), mass_fractions=(0.5,))
+
+
+@pytest.mark.parametrize("command, key, value", [
+    ("funnel", ("funnel", "outlet_diameter_m"), 0.025),
+    ("density", ("ring", "diameter_m"), 0.06),
+    ("shear", ("box", "height_m"), 0.018),
+    ("block", ("specimen", "height_m"), 0.05),
+])
+def test_every_test_command_takes_a_config_file_then_set(command, key, value, tmp_path, capsys):
+    """--config FILE.toml (same keys as --print-config) is applied, then --set on top."""
+    import json
+
+    from experiments.cli import main
+    path = tmp_path / "values.toml"
+    path.write_text(f"[{key[0]}]\n{key[1]} = {value}\n[interactions.soil-soil]\nrestitution = 0.4\n")
+    args = [command, "--out", str(tmp_path), "--config", str(path), "--print-config"]
+    assert main(args + ["--set", "soil-soil.restitution=0.5"]) == 0
+    config = json.loads(capsys.readouterr().out)
+    assert config[key[0]][key[1]] == value
+    assert config["interactions"]["soil-soil"]["restitution"] == 0.5
+    path.write_text(f"[{key[0]}]\nno_such_key = 1\n")
+    assert main(args) == 2
+    assert f"{key[0]}.no_such_key" in capsys.readouterr().err
