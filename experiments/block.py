@@ -59,8 +59,7 @@ from soil_dem.settings import BondSettings, SimulationSettings
 
 from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
                      experiment_config, parse_sections)
-from .density import ParticleSpec, PourSpec, fill_cylinder, fit_time_step, random_velocities
-from .funnel import RunSpec
+from .specimen import ParticleSpec, PourSpec, SettleSpec, fill_cylinder, fit_time_step, random_velocities
 
 MODES = ("compression", "tension")
 ENDS = ("auto", "platens", "glued")
@@ -89,8 +88,8 @@ def _bonded_grains() -> ParticleSpec:
     return ParticleSpec(radii_m=(1.0e-3,), mass_fractions=(1.0,))  # the paper's bonded grains
 
 
-def _pack_settle() -> RunSpec:
-    return RunSpec(max_time_s=1.0, check_interval_s=0.01, settle_speed_m_s=0.02,
+def _pack_settle() -> SettleSpec:
+    return SettleSpec(max_time_s=1.0, check_interval_s=0.01, settle_speed_m_s=0.02,
                    settle_hold_s=0.05, frame_interval_s=0.01)
 
 
@@ -149,7 +148,7 @@ class BlockTest:
     specimen: SpecimenSpec = field(default_factory=SpecimenSpec)
     particles: ParticleSpec = field(default_factory=_bonded_grains)
     pour: PourSpec = field(default_factory=lambda: PourSpec(surplus_fraction=0.15))
-    fill: RunSpec = field(default_factory=_pack_settle)
+    fill: SettleSpec = field(default_factory=_pack_settle)
     bonds: BondSettings = field(default_factory=BondSettings)
     loading: LoadingSpec = field(default_factory=LoadingSpec)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)

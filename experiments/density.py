@@ -37,12 +37,12 @@ import numpy as np
 
 from soil_dem.config import material_set
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
-from soil_dem.materials import MaterialSet, rayleigh_time_step
-from soil_dem.particles import CylinderRegion, SizeDistribution, fill_region
+from soil_dem.materials import MaterialSet
 from soil_dem.settings import SimulationSettings
 
 from .common import Progress, SettleMonitor, check_materials, experiment_config, parse_sections
-from .funnel import RunSpec, _Recording
+from .specimen import (ParticleSpec, PourRecording, PourSpec, SettleSpec,
+                       fill_cylinder, fit_time_step, random_velocities)
 
 #: inner diameter and height of the standard 100 cm^3 ring cutter [m]
 STANDARD_RING_DIAMETER_M = 0.05046
@@ -68,61 +68,6 @@ class RingSpec:
 
 
 @dataclass(frozen=True)
-class ParticleSpec:
-    """Particles of one material; ``count`` 0 chooses the count from the container volume."""
-
-    count: int = 0
-    radii_m: tuple = (1.0e-3, 1.5e-3, 2.0e-3)
-    mass_fractions: tuple = (0.27, 0.484, 0.246)
-    material: str = "soil"
-
-    def __post_init__(self):
-        if not (isinstance(self.count, int) and not isinstance(self.count, bool) and self.count >= 0):
-            raise ValueError(f"particles.count = {self.count!r} must be an integer >= 0 "
-                             "(0: from the container volume)")
-        self.distribution  # validates radii_m / mass_fractions
-
-    @property
-    def distribution(self) -> SizeDistribution:
-        return SizeDistribution(tuple(self.radii_m), tuple(self.mass_fractions))
-
-    def count_for_volume(self, volume_m3: float, packing_fraction: float) -> int:
-        """Particles whose solid volume fills ``volume_m3`` at ``packing_fraction``."""
-        if self.count:
-            return self.count
-        mean_volume = self.distribution.mean_particle_mass(1.0)
-        return max(1, int(math.ceil(volume_m3 * packing_fraction / mean_volume)))
-
-
-@dataclass(frozen=True)
-class InsertionSpec:
-    """How particles are put in: a jittered lattice, seeded random initial velocities."""
-
-    spacing_factor: float = 1.05  # insertion lattice spacing / largest diameter
-    initial_speed_m_s: float = 0.3  # random initial velocities (seeded) break the lattice order
-
-    def __post_init__(self):
-        if not 1.0 <= self.spacing_factor <= 3.0:
-            raise ValueError(f"pour.spacing_factor = {self.spacing_factor} must be in [1, 3]")
-        if not 0 <= self.initial_speed_m_s <= 10:
-            raise ValueError(f"pour.initial_speed_m_s = {self.initial_speed_m_s} must be in [0, 10]")
-
-
-@dataclass(frozen=True)
-class PourSpec(InsertionSpec):
-    assumed_packing_fraction: float = 0.6  # only for the automatic particle count
-    surplus_fraction: float = 0.2  # poured volume above the rim, as a fraction of the ring's
-
-    def __post_init__(self):
-        super().__post_init__()
-        if not 0.05 <= self.assumed_packing_fraction <= 0.74:
-            raise ValueError(f"pour.assumed_packing_fraction = {self.assumed_packing_fraction} "
-                             "must be in [0.05, 0.74]")
-        if not 0 <= self.surplus_fraction <= 5:
-            raise ValueError(f"pour.surplus_fraction = {self.surplus_fraction} must be in [0, 5]")
-
-
-@dataclass(frozen=True)
 class InverseSpec:
     target_bulk_density_kg_m3: float = 0.0  # > 0: find the particle density that gives it
     max_iterations: int = 3  # runs after the first one
@@ -139,8 +84,8 @@ class InverseSpec:
             raise ValueError(f"inverse.tolerance = {self.tolerance} must be in (0, 0.5)")
 
 
-def _default_density_run() -> RunSpec:
-    return RunSpec(max_time_s=3.0, check_interval_s=0.02, settle_speed_m_s=0.02,
+def _default_density_run() -> SettleSpec:
+    return SettleSpec(max_time_s=3.0, check_interval_s=0.02, settle_speed_m_s=0.02,
                    settle_hold_s=0.1, frame_interval_s=0.02)
 
 
@@ -152,7 +97,7 @@ class DensityTest:
     particles: ParticleSpec = field(default_factory=ParticleSpec)
     pour: PourSpec = field(default_factory=PourSpec)
     inverse: InverseSpec = field(default_factory=InverseSpec)
-    run: RunSpec = field(default_factory=_default_density_run)
+    run: SettleSpec = field(default_factory=_default_density_run)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
 
 
@@ -173,60 +118,12 @@ FIDELITY_NOTE = {
 
 # ----------------------------------------------------------------------------- configuration
 
-def fit_time_step(settings: SimulationSettings, mats: MaterialSet, material: str,
-                  min_radius_m: float, fraction: float | None = None
-                  ) -> tuple[SimulationSettings, str | None]:
-    """Keep ``settings.time_step_s`` where the engine allows it (<= max_rayleigh_fraction x
-    Rayleigh of the smallest particle), else reduce it to ``fraction`` x Rayleigh (default
-    0.9 x the allowed fraction); returns the settings to use and a note when changed."""
-    rayleigh = rayleigh_time_step(min_radius_m, mats.materials[material])
-    limit = settings.max_rayleigh_fraction * rayleigh
-    if settings.time_step_s <= limit or settings.force_time_step:
-        return settings, None
-    use = min(fraction, settings.max_rayleigh_fraction) if fraction else 0.9 * settings.max_rayleigh_fraction
-    dt = float(f"{use * rayleigh:.3g}")
-    note = (f"simulation.time_step_s = {settings.time_step_s:.3g} s exceeds "
-            f"{settings.max_rayleigh_fraction} x the Rayleigh step {rayleigh:.3g} s of the "
-            f"smallest particle; using {dt:.3g} s ({use:.2g} x Rayleigh)")
-    return dataclasses.replace(settings, time_step_s=dt), note
-
-
 def with_density(mats: MaterialSet, material: str, density_kg_m3: float) -> MaterialSet:
     """A copy of ``mats`` with ``material``'s particle density replaced."""
     out = MaterialSet(dict(mats.materials), dict(mats.interactions))
     out.materials[material] = dataclasses.replace(mats.materials[material],
                                                   density_kg_m3=float(density_kg_m3))
     return out
-
-
-def random_velocities(count: int, speed_m_s: float, seed: int) -> np.ndarray:
-    """Seeded velocities of uniformly random direction and magnitude up to ``speed_m_s``
-    (a monodisperse lattice would otherwise fall as stacked columns)."""
-    rng = np.random.default_rng([seed, 7])
-    v = rng.normal(size=(count, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    return v * speed_m_s * rng.uniform(0.0, 1.0, size=(count, 1)) ** (1 / 3)
-
-
-def fill_cylinder(radius_m: float, bottom_z_m: float, count: int, dist: SizeDistribution,
-                  seed: int, spacing_factor: float = 1.05):
-    """Seeded lattice insertion of ``count`` particles into a vertical cylinder as tall as they
-    need; returns the packing and the column's top height."""
-    r_max = max(dist.radii_m)
-    spacing = 2.0 * r_max * spacing_factor
-    inner = radius_m - r_max
-    if inner < 0.5 * spacing:
-        raise ValueError(f"a container of radius {radius_m:.4g} m cannot take particles of "
-                         f"radius {r_max:.4g} m")
-    height = count * spacing**3 / (math.pi * (inner - 0.3 * spacing) ** 2) + 2 * spacing
-    for _ in range(40):
-        try:
-            packing = fill_region(CylinderRegion((0.0, 0.0), bottom_z_m, height, radius_m), dist,
-                                  seed, count=count, spacing_factor=spacing_factor)
-            return packing, bottom_z_m + height
-        except ValueError:
-            height *= 1.15
-    raise ValueError(f"could not place {count} particles in a cylinder of radius {radius_m} m")
 
 
 # ----------------------------------------------------------------------------- the test
@@ -475,7 +372,7 @@ def run_density(config: dict, out_dir: str | Path | None = None, record: str | P
     return result
 
 
-class _DensityRecording(_Recording):
+class _DensityRecording(PourRecording):
     """The funnel's recording (walls, particles every frame, KE / moving series); at the end
     the struck-off particles apart and the rim."""
 

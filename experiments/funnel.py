@@ -35,6 +35,7 @@ from soil_dem.settings import SimulationSettings
 
 from .common import Progress, SettleMonitor, check_materials, experiment_config, parse_sections
 from .heap_angle import measure_heap, plot_heap, write_profile_csv
+from .specimen import PourRecording, SettleSpec
 
 
 @dataclass(frozen=True)
@@ -77,21 +78,6 @@ class ParticleSpec:
 
 
 @dataclass(frozen=True)
-class RunSpec:
-    max_time_s: float = 5.0
-    check_interval_s: float = 0.05
-    settle_speed_m_s: float = 0.02
-    settle_hold_s: float = 0.2
-    frame_interval_s: float = 0.05  # recording
-
-    def __post_init__(self):
-        for key in ("max_time_s", "check_interval_s", "settle_speed_m_s", "settle_hold_s",
-                    "frame_interval_s"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"run.{key} = {getattr(self, key)} must be > 0")
-
-
-@dataclass(frozen=True)
 class MeasurementSpec:
     n_sectors: int = 8
     lower_fraction: float = 0.2
@@ -109,7 +95,7 @@ class FunnelTest:
     funnel: FunnelGeometry = field(default_factory=FunnelGeometry)
     plate: PlateSpec = field(default_factory=PlateSpec)
     particles: ParticleSpec = field(default_factory=ParticleSpec)
-    run: RunSpec = field(default_factory=RunSpec)
+    run: SettleSpec = field(default_factory=SettleSpec)
     measurement: MeasurementSpec = field(default_factory=MeasurementSpec)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
 
@@ -194,7 +180,7 @@ def run_funnel(config: dict, out_dir: str | Path | None = None, record: str | Pa
     every = max(1, int(round(run.check_interval_s / dt)))
     settle = SettleMonitor(run.settle_speed_m_s, run.settle_hold_s)
     bar = Progress(run.max_time_s, f"funnel ({config.get('fidelity', '?')}, seed {seed})", progress)
-    recorder = _Recording(record, sim, run.frame_interval_s) if record else None
+    recorder = _FunnelRecording(record, sim, run.frame_interval_s) if record else None
     outlet_z = test.funnel.outlet_height_m
     state = {"ended_by": "max_time"}
 
@@ -268,30 +254,8 @@ def _title(result: dict) -> str:
     return f"funnel test ({result['fidelity']}, seed {result['seed']}): {text}, {result['ended_by']}"
 
 
-class _Recording:
-    """Rerun recording of a funnel run: walls, particles every frame, KE / moving series."""
-
-    def __init__(self, path, sim, frame_interval_s: float):
-        from soil_dem.recording import RerunRecorder, size_colors
-        self.rec = RerunRecorder(path)
-        self.interval = frame_interval_s
-        self.next_t = 0.0
-        radii = sim.radii()
-        self.classes = sorted(set(radii.tolist()))
-        self.colors = size_colors(radii, classes=self.classes)
-        for wall, (verts, tris) in zip(sim.walls, sim.wall_meshes()):
-            self.rec.log_mesh(f"world/walls/{wall.name or 'wall'}", verts, tris)
-        self.frame(sim, None)
-
-    def frame(self, sim, settle) -> None:
-        if sim.time_s + 1e-12 < self.next_t:
-            return
-        self.next_t = sim.time_s + self.interval
-        act = sim.active()
-        self.rec.log_particles(sim.time_s, sim.positions()[act], sim.radii()[act], self.colors[act])
-        if settle is not None:
-            self.rec.log_scalar("series/kinetic_energy_j", sim.time_s, settle.kinetic_energy_j)
-            self.rec.log_scalar("series/particles_moving", sim.time_s, settle.moving)
+class _FunnelRecording(PourRecording):
+    """The pour recording; at the end the heap's flank lines."""
 
     def finish(self, sim, measurement) -> None:
         self.next_t = -1.0

@@ -70,8 +70,8 @@ from soil_dem.walls import Cylinder, Disk, Servo
 
 from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
                      experiment_config, parse_sections)
-from .density import InsertionSpec, ParticleSpec, fill_cylinder, fit_time_step, random_velocities
-from .funnel import RunSpec, _Recording
+from .specimen import (InsertionSpec, ParticleSpec, PourRecording, SettleSpec, fill_cylinder,
+                       fit_time_step, random_velocities)
 
 DATA_DIR = Path(__file__).parent / "data"
 LAB_TABLE = DATA_DIR / "paper_table1_direct_shear.csv"
@@ -228,8 +228,8 @@ class ShearBondSpec(BondSettings):
             raise ValueError(f"bonds.form_at = {self.form_at!r}: allowed {', '.join(BOND_STAGES)}")
 
 
-def _default_shear_pour() -> RunSpec:
-    return RunSpec(max_time_s=1.5, check_interval_s=0.01, settle_speed_m_s=0.05,
+def _default_shear_pour() -> SettleSpec:
+    return SettleSpec(max_time_s=1.5, check_interval_s=0.01, settle_speed_m_s=0.05,
                    settle_hold_s=0.05, frame_interval_s=0.005)
 
 
@@ -241,7 +241,7 @@ class ShearTest:
     particles: ParticleSpec = field(default_factory=ParticleSpec)
     specimen: SpecimenSpec = field(default_factory=SpecimenSpec)
     pour: InsertionSpec = field(default_factory=InsertionSpec)
-    fill: RunSpec = field(default_factory=_default_shear_pour)
+    fill: SettleSpec = field(default_factory=_default_shear_pour)
     consolidation: ConsolidationSpec = field(default_factory=ConsolidationSpec)
     shear: ShearSpec = field(default_factory=ShearSpec)
     checks: ChecksSpec = field(default_factory=ChecksSpec)
@@ -264,19 +264,6 @@ FIDELITY_NOTE = {
              "particles, contact physics and time step",
     "paper": "paper: the ZJ box (61.8 mm x 20 mm), 6 mm of shear",
 }
-
-
-@dataclass
-class _Annulus(Disk):
-    """A flat ring (flange) from ``inner_radius_m`` to ``radius_m`` (a holed disk).
-    (A candidate for soil_dem.walls; defined here as the engine needs no change.)"""
-
-    inner_radius_m: float = 0.0
-
-    def meridian(self):
-        if not 0 <= self.inner_radius_m < self.radius_m:
-            raise ValueError("annulus: need 0 <= inner radius < outer radius")
-        return float(self.inner_radius_m), 0.0, float(self.radius_m), 0.0
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -475,11 +462,11 @@ def build(test: ShearTest, mats: MaterialSet, seed: int):
     walls = [
         Cylinder(b.material, origin_m=(0, 0, 0), radius_m=R, height_m=z_low, name="lower_ring"),
         Disk(b.material, origin_m=(0, 0, 0), radius_m=R, name="bottom"),
-        _Annulus(b.material, inner_radius_m=flange_in, origin_m=(0, 0, z_low), radius_m=R + b.flange_width_m,
+        Disk(b.material, inner_radius_m=flange_in, origin_m=(0, 0, z_low), radius_m=R + b.flange_width_m,
                  name="lower_flange"),
         Cylinder(b.material, origin_m=(0, 0, z_up), radius_m=R, height_m=top - z_up,
                  name="upper_ring"),
-        _Annulus(b.material, inner_radius_m=flange_in, origin_m=(0, 0, z_up), radius_m=R + b.flange_width_m,
+        Disk(b.material, inner_radius_m=flange_in, origin_m=(0, 0, z_up), radius_m=R + b.flange_width_m,
                  name="upper_flange"),
         Disk(b.material, origin_m=(0, 0, platen_z), radius_m=R - 0.2 * r_min, name="platen",
              servo=Servo(axis=(0.0, 0.0, 1.0), target_force_n=0.0,
@@ -502,7 +489,7 @@ def fill(test: ShearTest, mats: MaterialSet, seed: int, progress: bool = True, r
     every = max(1, int(round(run.check_interval_s / sim.settings.time_step_s)))
     settle = SettleMonitor(run.settle_speed_m_s, run.settle_hold_s)
     bar = Progress(run.max_time_s, f"shear box fill ({sim.n} particles)", progress)
-    recorder = _Recording(record, sim, run.frame_interval_s) if record else None
+    recorder = PourRecording(record, sim, run.frame_interval_s) if record else None
 
     def observe(s) -> bool:
         done = settle.update(s)

@@ -61,6 +61,14 @@ def from_dict(cls, data: dict, path: str):
         return cls(**kwargs)
     except TypeError as exc:
         raise ValueError(f"{path}: {exc}") from None
+    except ValueError as exc:
+        # a section type used under another name (a settling run as ``fill``): name the key
+        # where it really is
+        head, dot, rest = str(exc).partition(".")
+        if dot and head.isidentifier() and head != path.rsplit(".", 1)[-1] \
+                and rest.split(" ", 1)[0].split("[", 1)[0] in fields:
+            raise ValueError(f"{path}.{rest}") from None
+        raise
 
 
 def to_dict(obj) -> Any:

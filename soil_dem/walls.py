@@ -157,12 +157,18 @@ class _Axisymmetric(Wall):
 
 @dataclass
 class Disk(_Axisymmetric):
-    """Flat disk (a plate) of ``radius_m`` centred on ``origin_m``, normal ``axis``."""
+    """Flat disk (a plate) of ``radius_m`` centred on ``origin_m``, normal ``axis``; with
+    ``inner_radius_m`` > 0 a flat ring (e.g. the flange of a shear ring)."""
 
     radius_m: float = 0.05
+    inner_radius_m: float = 0.0
 
     def meridian(self):
-        return 0.0, 0.0, _positive(self.radius_m, "disk.radius_m"), 0.0
+        outer = _positive(self.radius_m, "disk.radius_m")
+        if not 0 <= self.inner_radius_m < outer:
+            raise ValueError(f"disk.inner_radius_m = {self.inner_radius_m} must be >= 0 and below "
+                             f"disk.radius_m = {outer}")
+        return float(self.inner_radius_m), 0.0, outer, 0.0
 
 
 @dataclass
