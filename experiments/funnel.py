@@ -30,12 +30,12 @@ import numpy as np
 
 from soil_dem.config import material_set
 from soil_dem.io_utils import atomic_write_json
-from soil_dem.particles import ConeFrustumRegion, CylinderRegion, SizeDistribution, UnionRegion, fill_region
+from soil_dem.particles import ConeFrustumRegion, CylinderRegion, UnionRegion, fill_region
 from soil_dem.settings import SimulationSettings
 
 from .common import Progress, SettleMonitor, check_materials, experiment_config, parse_sections
 from .heap_angle import measure_heap, plot_heap, write_profile_csv
-from .specimen import PourRecording, SettleSpec
+from .specimen import ParticleSpec, PourRecording, SettleSpec
 
 
 @dataclass(frozen=True)
@@ -65,19 +65,6 @@ class PlateSpec:
 
 
 @dataclass(frozen=True)
-class ParticleSpec:
-    count: int = 2500
-    radii_m: tuple = (1.0e-3, 1.5e-3, 2.0e-3)
-    mass_fractions: tuple = (0.27, 0.484, 0.246)
-    material: str = "soil"
-
-    def __post_init__(self):
-        if not (isinstance(self.count, int) and self.count >= 1):
-            raise ValueError(f"particles.count = {self.count!r} must be an integer >= 1")
-        SizeDistribution(tuple(self.radii_m), tuple(self.mass_fractions))
-
-
-@dataclass(frozen=True)
 class MeasurementSpec:
     n_sectors: int = 8
     lower_fraction: float = 0.2
@@ -94,7 +81,7 @@ class FunnelTest:
 
     funnel: FunnelGeometry = field(default_factory=FunnelGeometry)
     plate: PlateSpec = field(default_factory=PlateSpec)
-    particles: ParticleSpec = field(default_factory=ParticleSpec)
+    particles: ParticleSpec = field(default_factory=lambda: ParticleSpec(count=2500))
     run: SettleSpec = field(default_factory=SettleSpec)
     measurement: MeasurementSpec = field(default_factory=MeasurementSpec)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
@@ -137,6 +124,9 @@ def parse(config: dict) -> tuple[FunnelTest, object]:
     check_materials(mats, **{"funnel.material": test.funnel.material,
                              "plate.material": test.plate.material,
                              "particles.material": test.particles.material})
+    if test.particles.count < 1:
+        raise ValueError(f"particles.count = {test.particles.count} must be an integer >= 1 (the "
+                         "funnel has no container volume to choose it from)")
     return test, mats
 
 
@@ -145,7 +135,7 @@ def build(test: FunnelTest, mats, seed: int):
     from soil_dem.simulation import Simulation
     from soil_dem.walls import ConeFrustum, Disk
     f, p = test.funnel, test.plate
-    dist = SizeDistribution(tuple(test.particles.radii_m), tuple(test.particles.mass_fractions))
+    dist = test.particles.distribution
     r_max = max(dist.radii_m)
     funnel_top_z = f.outlet_height_m + f.height_m
     spacing = 2.1 * r_max
