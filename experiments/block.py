@@ -53,12 +53,13 @@ from pathlib import Path
 import numpy as np
 
 from soil_dem.config import material_set
-from soil_dem.io_utils import atomic_write_bytes, atomic_write_json, atomic_write_text
+from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import BondSettings, SimulationSettings
 
 from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
                      experiment_config, parse_sections)
+from .plotting import figure, save_png
 from .specimen import ParticleSpec, PourSpec, SettleSpec, fill_cylinder, fit_time_step, random_velocities
 
 MODES = ("compression", "tension")
@@ -403,7 +404,8 @@ def reduce_curve(samples: dict, test: BlockTest) -> dict:
     curve = []
     for b in np.unique(idx):
         sel = idx == b
-        curve.append({"strain": float(strain[sel].mean()), "stress_kpa": float(stress[sel].mean() / 1e3),
+        curve.append({"time_s": float(samples["t_s"][sel].mean()),
+                      "strain": float(strain[sel].mean()), "stress_kpa": float(stress[sel].mean() / 1e3),
                       "bottom_stress_kpa": float(samples["bottom_stress_pa"][sel].mean() / 1e3),
                       "intact": int(samples["intact"][sel][-1]),
                       "broken_normal": int(samples["broken_normal"][sel][-1]),
@@ -561,16 +563,15 @@ def _write_csv(rows: list[dict], path: Path, columns=None) -> None:
 def _plot(result: dict, curve: list[dict], cracks: list[dict], path: Path, grains_m=None) -> None:
     """Stress-strain curve with the broken-bond counts; the broken bonds projected on x-z and
     y-z over the grains (grey, at the end of the run)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4.2))
+    from matplotlib.ticker import MaxNLocator
+    fig = figure((12.0, 4.2))
+    axes = [fig.add_subplot(1, 3, k) for k in (1, 2, 3)]
     e = [c["strain"] for c in curve]
     ax = axes[0]
     ax.plot(e, [c["stress_kpa"] for c in curve], "k-", label="top end")
     ax.plot(e, [c["bottom_stress_kpa"] for c in curve], "0.6", lw=0.8, label="bottom end")
     ax.set_xlabel("strain")
-    ax.xaxis.set_major_locator(plt.MaxNLocator(5))
+    ax.xaxis.set_major_locator(MaxNLocator(5))
     ax.set_ylabel(f"{result['mode']} stress (kPa)")
     ax2 = ax.twinx()
     ax2.plot(e, [c["broken_normal"] for c in curve], "r--", lw=0.8, label="broken: tension")
@@ -596,11 +597,7 @@ def _plot(result: dict, curve: list[dict], cracks: list[dict], path: Path, grain
         ax.set_title(f"broken bonds (crack pattern), {label}-z projection", fontsize=9)
         if cracks:
             ax.legend(fontsize=7)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path)
 
 
 class _BlockRecording:
@@ -633,6 +630,8 @@ class _BlockRecording:
         counts = sim.bond_counts()
         self.rec.log_scalar("series/bonds_broken", sim.time_s,
                             counts["broken_normal"] + counts["broken_shear"])
+        self.rec.log_scalar("series/bonds_broken_tension", sim.time_s, counts["broken_normal"])
+        self.rec.log_scalar("series/bonds_broken_shear", sim.time_s, counts["broken_shear"])
 
     def close(self, success: bool = True) -> None:
         self.rec.close(success=success)

@@ -34,6 +34,7 @@ from soil_dem.stats import (Factor, box_behnken, central_composite, evaluate_poi
 
 from .campaign import RunLog, RunSpec, default_workers, execute, number
 from .funnel import default_config, parse, run_funnel
+from .plotting import figure, save_png
 
 PAPER_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
                  "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=3:15")
@@ -274,9 +275,6 @@ def summarise_verification(log, keys, target, tolerance, out) -> dict:
 def plot_interactions(surface, fac, bounds, optimum_x, significant, out, response) -> list:
     """Response surface + contour of every significant two-factor interaction (paper Fig. 11),
     the other factors held at the optimum."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     names = [f.name for f in fac]
     files = []
     for term in significant:
@@ -290,7 +288,7 @@ def plot_interactions(surface, fac, bounds, optimum_x, significant, out, respons
         pts = np.tile([optimum_x[n] for n in names], (A.size, 1))
         pts[:, ia], pts[:, ib] = A.ravel(), B.ravel()
         Z = surface.predict_real(pts).reshape(A.shape)
-        fig = plt.figure(figsize=(10, 4.2))
+        fig = figure((10.0, 4.2))
         ax3 = fig.add_subplot(1, 2, 1, projection="3d")
         ax3.plot_surface(A, B, Z, cmap="viridis")
         ax3.set_xlabel(a), ax3.set_ylabel(b), ax3.set_zlabel(response)
@@ -300,10 +298,7 @@ def plot_interactions(surface, fac, bounds, optimum_x, significant, out, respons
         ax.set_xlabel(a), ax.set_ylabel(b)
         fig.suptitle(f"effect of {a} x {b} (others at the optimum)")
         path = out / f"surface_{a}_{b}.png"
-        tmp = path.with_suffix(".tmp.png")
-        fig.savefig(tmp, dpi=90)
-        plt.close(fig)
-        tmp.replace(path)
+        save_png(fig, path, dpi=90, tight=False)
         files.append(path.name)
     return files
 

@@ -104,11 +104,14 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+
+from soil_dem.io_utils import atomic_write_text
+
+from .plotting import figure, save_png
 
 __all__ = [
     "HeapMeasurement",
@@ -742,27 +745,6 @@ def _cone_fit(profiles: list[SectorProfile], floor: float, plate_top: float,
 
 
 # -- output ----------------------------------------------------------------------------
-def _atomic_write(path: str | os.PathLike, write: Callable[[Any], None], *,
-                  binary: bool = False) -> None:
-    """Write via a temporary file in the target directory, then ``os.replace``."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
-                               dir=directory)
-    try:
-        with (os.fdopen(fd, "wb") if binary else
-              os.fdopen(fd, "w", newline="", encoding="utf-8")) as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def write_profile_csv(measurement: HeapMeasurement, path: str | os.PathLike) -> None:
     """Long-format surface profiles: one row per non-empty (sector, radial bin).
 
@@ -770,18 +752,17 @@ def write_profile_csv(measurement: HeapMeasurement, path: str | os.PathLike) -> 
     (highest top in the bin, absolute), ``used_in_fit`` (0/1, the z(r) flank points),
     then ``r_top_m`` (radial position of that top), ``n_particles`` and ``fit_method``.
     """
-    def write(fh: Any) -> None:
-        w = csv.writer(fh)
-        w.writerow(["sector", "azimuth_deg", "r_m", "z_top_m", "used_in_fit", "r_top_m",
-                    "n_particles", "fit_method"])
-        for p in measurement.profiles:
-            for i in np.nonzero(np.isfinite(p.z_top_m))[0]:
-                w.writerow([p.label, f"{p.azimuth_deg:g}", f"{p.r_bin_m[i]:.6g}",
-                            f"{p.z_top_m[i]:.6g}", int(bool(p.used_in_fit[i])),
-                            f"{p.r_top_m[i]:.6g}", int(p.n_particles[i]),
-                            p.fit_method or ""])
-
-    _atomic_write(path, write)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["sector", "azimuth_deg", "r_m", "z_top_m", "used_in_fit", "r_top_m",
+                "n_particles", "fit_method"])
+    for p in measurement.profiles:
+        for i in np.nonzero(np.isfinite(p.z_top_m))[0]:
+            w.writerow([p.label, f"{p.azimuth_deg:g}", f"{p.r_bin_m[i]:.6g}",
+                        f"{p.z_top_m[i]:.6g}", int(bool(p.used_in_fit[i])),
+                        f"{p.r_top_m[i]:.6g}", int(p.n_particles[i]),
+                        p.fit_method or ""])
+    atomic_write_text(path, buf.getvalue())
 
 
 def write_measurement_json(measurement: HeapMeasurement, path: str | os.PathLike, *,
@@ -789,22 +770,18 @@ def write_measurement_json(measurement: HeapMeasurement, path: str | os.PathLike
     """``measurement.to_dict()`` as JSON, written atomically."""
     text = json.dumps(measurement.to_dict(include_profiles=include_profiles), indent=2,
                       allow_nan=False)
-    _atomic_write(path, lambda fh: fh.write(text + "\n"))
+    atomic_write_text(path, text + "\n")
 
 
 def plot_heap(measurement: HeapMeasurement, path_png: str | os.PathLike,
               title: str | None = None) -> None:
     """Sector profiles (height above the plate vs distance from the axis) with the fitted
     flank lines, the band limits and every reading in the legend; written atomically."""
-    import matplotlib
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     m = measurement
-    fig = Figure(figsize=(8.0, 5.0))
-    FigureCanvasAgg(fig)  # Agg without touching the global pyplot backend
+    fig = figure((8.0, 5.0))
     axp = fig.add_subplot(1, 1, 1)
     z0 = m.plate_top_z_m
+    import matplotlib
     colours = matplotlib.colormaps["tab10"]
     for k, p in enumerate(m.profiles):
         c = colours(k % 10)
@@ -844,8 +821,4 @@ def plot_heap(measurement: HeapMeasurement, path_png: str | os.PathLike,
     if cone is not None and math.isfinite(cone):
         head += f"  (cone fit {cone:.1f}°)"
     axp.set_title(head if title is None else f"{title}\n{head}", fontsize=10)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    data = buf.getvalue()
-    _atomic_write(path_png, lambda fh: fh.write(data), binary=True)
+    save_png(fig, path_png, dpi=120)

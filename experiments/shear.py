@@ -70,6 +70,7 @@ from soil_dem.walls import Cylinder, Disk, Servo
 
 from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
                      experiment_config, parse_sections)
+from .plotting import figure, save_png
 from .specimen import (InsertionSpec, ParticleSpec, PourRecording, SettleSpec, fill_cylinder,
                        fit_time_step, random_velocities)
 
@@ -753,6 +754,10 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
     if rec:
         rec.close()
     curve = reduce_curve(samples, test)
+    if tracker is not None:  # bonds broken in shearing up to each bin's end
+        half_bin_mm = test.shear.bin_width_m * 1e3 / 2
+        for row in curve["curve"]:
+            row["bonds_broken"] = int(np.sum(tracker.broken_at * 1e3 <= row["displacement_mm"] + half_bin_mm))
     density = mats.materials[test.particles.material].density_kg_m3
     area = test.box.area_m2
     plane = (samples["normal_force_n"] + samples["upper_ring_z_force_n"]) / area / 1e3 \
@@ -982,33 +987,16 @@ def _record_path(record, sigma_kpa) -> str:
 def _write_curve_csv(rows: list[dict], path: Path) -> None:
     buf = io.StringIO()
     keys = ("displacement_mm", "shear_stress_kpa", "shear_stress_lower_kpa", "normal_stress_kpa",
-            "platen_rise_mm", "samples")
+            "platen_rise_mm", "samples") + (("bonds_broken",) if rows and "bonds_broken" in rows[0] else ())
     w = csv.writer(buf)
     w.writerow(keys)
     for row in rows:
-        w.writerow([row[k] if k == "samples" else f"{row[k]:.6g}" for k in keys])
+        w.writerow([row[k] if k in ("samples", "bonds_broken") else f"{row[k]:.6g}" for k in keys])
     atomic_write_text(path, buf.getvalue())
 
 
-def _figure(size=(7.0, 4.5)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    fig = Figure(figsize=size)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig, path: Path) -> None:
-    from .heap_angle import _atomic_write
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    data = buf.getvalue()
-    _atomic_write(path, lambda fh: fh.write(data), binary=True)
-
-
 def _plot_curve(run: dict, path: Path) -> None:
-    fig = _figure()
+    fig = figure()
     ax = fig.add_subplot(2, 1, 1)
     d = [r["displacement_mm"] for r in run["curve"]]
     ax.plot(d, [r["shear_stress_kpa"] for r in run["curve"]], "-", label="upper box (fixed)")
@@ -1024,11 +1012,11 @@ def _plot_curve(run: dict, path: Path) -> None:
     ax2.plot(d, [r["platen_rise_mm"] for r in run["curve"]], "-", color="C2")
     ax2.set_ylabel("platen rise [mm]")
     ax2.set_xlabel("shear displacement [mm]")
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def _plot_curves(runs: list[dict], path: Path) -> None:
-    fig = _figure()
+    fig = figure()
     ax = fig.add_subplot(1, 1, 1)
     for run in runs:
         ax.plot([r["displacement_mm"] for r in run["curve"]],
@@ -1037,11 +1025,11 @@ def _plot_curves(runs: list[dict], path: Path) -> None:
     ax.set_xlabel("shear displacement [mm]")
     ax.set_ylabel("shear stress [kPa]")
     ax.legend(fontsize=8)
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def _plot_mohr(result: dict, path: Path) -> None:
-    fig = _figure((6.0, 4.5))
+    fig = figure((6.0, 4.5))
     ax = fig.add_subplot(1, 1, 1)
     s = [r["normal_stress_kpa"] for r in result["stresses"]]
     t = [r["peak_shear_kpa"] for r in result["stresses"]]
@@ -1065,7 +1053,7 @@ def _plot_mohr(result: dict, path: Path) -> None:
     ax.set_ylabel("peak shear stress [kPa]")
     ax.legend(fontsize=7)
     ax.set_title(f"Mohr-Coulomb ({result['fidelity']})", fontsize=9)
-    _save(fig, path)
+    save_png(fig, path)
 
 
 class _ShearRecording:

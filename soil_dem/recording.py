@@ -344,6 +344,7 @@ class RerunRecorder:
             if os.path.exists(self._tmp):
                 os.remove(self._tmp)
             raise
+        os.chmod(self._tmp, 0o644)  # mkstemp makes it owner-only
         os.replace(self._tmp, dest)
         return dest
 

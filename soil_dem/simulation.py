@@ -654,6 +654,7 @@ class Simulation:
         try:
             with os.fdopen(fd, "wb") as handle:
                 pickle.dump(payload, handle, protocol=pickle.HIGHEST_PROTOCOL)
+            os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):

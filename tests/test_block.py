@@ -116,7 +116,7 @@ def test_block_outputs_and_recording_coloured_by_broken_bonds(tension):
     assert (out / "block.png").stat().st_size > 10_000
     summary = read_recording(out / "block.rrd")
     for entity in ("world/particles", "world/bonds/broken_normal", "world/walls/platen",
-                   "series/stress_kpa", "series/bonds_broken"):
+                   "series/stress_kpa", "series/bonds_broken_tension", "series/bonds_broken_shear"):
         assert entity in summary, entity
     colors = read_component(out / "block.rrd", "world/particles", "colors")
     last = np.asarray(colors[-1]).reshape(-1)

@@ -38,6 +38,7 @@ def test_write_and_read_back(tmp_path):
     frames = _write(path)
     assert path.exists()
     assert [p.name for p in tmp_path.iterdir()] == ["run.rrd"]  # temp moved
+    assert path.stat().st_mode & 0o044 == 0o044  # readable by others, not mkstemp's 0600
 
     summary = read_recording(path)
     assert set(summary) == {

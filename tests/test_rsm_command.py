@@ -69,6 +69,7 @@ def test_rsm_reproduces_table5_and_writes_all_outputs(table4, tmp_path, capsys):
     assert summary["equation_real"].startswith("response = +1.70")
     assert not (out / "optimum.json").exists()
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporary files
+    assert all(p.stat().st_mode & 0o044 == 0o044 for p in out.iterdir())  # readable by others
 
 
 def test_explicit_coding_gives_the_same_fit(table4, tmp_path):

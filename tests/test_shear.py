@@ -132,7 +132,7 @@ def test_bonded_specimen_is_stronger_and_breaks_at_the_shear_plane(series, tmp_p
     config = default_config("quick", overrides=SMALL + [
         "soil-soil.static_friction=0.5", "consolidation.stresses_kpa=[20]", "bonds.enabled=true",
         "bonds.critical_normal_stress_pa=6e3", "bonds.critical_shear_stress_pa=4e3"])
-    bonded = run_shear(config, record=tmp_path / "bonded.rrd", progress=False)
+    bonded = run_shear(config, out_dir=tmp_path, record=tmp_path / "bonded.rrd", progress=False)
     run = bonded["stresses"][0]
     unbonded = high["stresses"][0]["peak_shear_kpa"]
     assert bonded["bonded"] and bonded["bonds_formed_seated"] > 2 * bonded["particles"]
@@ -145,6 +145,11 @@ def test_bonded_specimen_is_stronger_and_breaks_at_the_shear_plane(series, tmp_p
     assert b["localisation"] > 1.4
     assert b["median_distance_to_plane_broken_mm"] < 0.75 * b["median_distance_to_plane_all_mm"]
     assert "world/bonds/broken_shear" in read_recording(tmp_path / "bonded_20kpa.rrd")
+    # bonds broken over the shear displacement: cumulative, ending at the total
+    lines = (tmp_path / "curve_20kpa.csv").read_text().splitlines()
+    assert lines[0].endswith(",bonds_broken")
+    counts = [int(line.rsplit(",", 1)[1]) for line in lines[1:]]
+    assert counts == sorted(counts) and counts[-1] == b["broken_in_shearing"] and counts[0] < counts[-1]
 
 
 @pytest.mark.parametrize("extra, pattern", [

@@ -6,7 +6,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import textwrap
 from dataclasses import dataclass, field
 from importlib import resources
@@ -15,6 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from soil_dem.io_utils import atomic_write_text
+
+from ..plotting import figure, save_png
 from . import formulas as F
 from .tables import (LabDataError, read_sheet, reduce_density, reduce_direct_shear,
                      reduce_shear_curves, reduce_sieve, reduce_texture)
@@ -59,26 +61,6 @@ class LabResult:
 
 
 # ----------------------------------------------------------------------------- helpers
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
 
 def _jsonable(obj: Any) -> Any:
     """numpy -> Python, non-finite floats -> None, recursively."""
@@ -371,11 +353,11 @@ def write_outputs(result: LabResult, out_dir: str | os.PathLike, material_name: 
     out = Path(out_dir)
     written = []
     p = out / "summary.json"
-    _atomic_write_text(p, json.dumps(result.summary, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(p, json.dumps(result.summary, indent=2, allow_nan=False) + "\n")
     written.append(p)
     if result.material is not None:
         p = out / "material.toml"
-        _atomic_write_text(p, material_toml(material_name, result.material))
+        atomic_write_text(p, material_toml(material_name, result.material))
         written.append(p)
     if result.curves is not None:
         c = result.curves
@@ -384,7 +366,7 @@ def write_outputs(result: LabResult, out_dir: str | os.PathLike, material_name: 
                   zip(c["vertical_stress_kpa"], c["displacement_mm"], c["shear_strain"],
                       c["shear_stress_kpa"])]
         p = out / "shear_curves_reduced.csv"
-        _atomic_write_text(p, "\n".join(lines) + "\n")
+        atomic_write_text(p, "\n".join(lines) + "\n")
         written.append(p)
     if plot:
         written.append(_plot(result, out / "lab_plots.png"))
@@ -392,12 +374,9 @@ def write_outputs(result: LabResult, out_dir: str | os.PathLike, material_name: 
 
 
 def _plot(result: LabResult, path: Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     s = result.summary
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig = figure((10.0, 4.0))
+    axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
     ax = axes[0]
     if result.curves is not None:
         c = result.curves
@@ -420,19 +399,7 @@ def _plot(result: LabResult, path: Path) -> Path:
                 label=(f"c = {s['cohesion_kpa']:.2f} kPa, phi = {s['friction_angle_deg']:.2f} deg"))
         ax.legend()
     ax.set(xlabel="vertical stress [kPa]", ylabel="shear strength [kPa]", title="Mohr-Coulomb")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    finally:
-        plt.close(fig)
+    save_png(fig, path, dpi=120)
     return path
 
 
