@@ -30,8 +30,8 @@ Procedure:
 
 Measurements (``result.json``, ``curve.csv``, ``broken_bonds.csv``, ``block.png``):
 strength = peak of the curve (binned in ``loading.bin_strain`` steps), strain at the peak, the
-modulus (least-squares slope of the curve between 10 % and 50 % of the peak stress, i.e. an
-E50-like secant fit), status ``failed`` when the stress fell ``loading.failure_drop`` below the
+modulus (the least-squares slope of the curve between 10 % and 50 % of the peak stress,
+before the peak), status ``failed`` when the stress fell ``loading.failure_drop`` below the
 peak afterwards, else ``strain_limit`` (no clear failure; as in ASTM D2166 the strength is
 the largest stress up to the largest strain, 15 % by default); bonds intact and broken by mode along the curve; the crack pattern (midpoint,
 mode and strain of every broken bond; the axis of the broken bonds against the loading axis
@@ -257,7 +257,7 @@ def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
     solid = float(np.sum(4.0 / 3.0 * math.pi * r**3))
     height = float((x[:, 2] + r).max())
     info = {"poured": count, "grains": int(keep.sum()), "trimmed": int((~keep).sum()),
-            "pack_simulated_s": sim.time_s, "pack_settled": settle.since_s is not None,
+            "pack_simulated_s": sim.time_s, "pack_settled": settle.settled(sim),
             "packing_fraction": solid / (s.area_m2 * height), "packed_height_m": height,
             "time_step_note": note, "lost": int((~act).sum())}
     return x, r, info
@@ -298,53 +298,59 @@ def relax(sim, test: BlockTest, progress: bool = False) -> dict:
     if ld.relax_max_s > 0:
         sim.run(duration_s=ld.relax_max_s, callback=settle.update,
                 every=max(1, int(round(0.005 / sim.settings.time_step_s))))
-    return {"relax_simulated_s": sim.time_s - t0, "relaxed": settle.since_s is not None,
+    return {"relax_simulated_s": sim.time_s - t0, "relaxed": settle.settled(sim),
             "rms_speed_m_s": settle.rms_speed_m_s}
 
 
 def _grips(sim, thickness_m: float):
+    """The grains within ``thickness_m`` of the specimen's ends (lost grains left out), and
+    the gauge length between the grips (lowest top-grip centre - highest bottom-grip centre)."""
     x, r = sim.positions(), sim.radii()
-    bottom, top = float((x[:, 2] - r).min()), float((x[:, 2] + r).max())
-    low = np.flatnonzero(x[:, 2] - r < bottom + thickness_m)
-    high = np.flatnonzero(x[:, 2] + r > top - thickness_m)
-    return low, high, top - bottom
+    act = sim.active()
+    bottom, top = float((x[act, 2] - r[act]).min()), float((x[act, 2] + r[act]).max())
+    low = np.flatnonzero(act & (x[:, 2] - r < bottom + thickness_m))
+    high = np.flatnonzero(act & (x[:, 2] + r > top - thickness_m))
+    return low, high, float(x[high, 2].min() - x[low, 2].max())
 
 
 def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
     """Load the bonded specimen to ``loading.max_strain`` (or past failure); returns the
-    samples, the bond tracker and the loading geometry."""
+    samples, the bond tracker and the loading geometry.  Strain is the end displacement over
+    the specimen height between the platens, or over the gauge length between the glued grips
+    (the grips are rigid)."""
     ld = test.loading
     area = test.specimen.area_m2
     sign = 1.0 if ld.mode == "compression" else -1.0  # +: loading sense
+    act = sim.active()
     x, r = sim.positions(), sim.radii()
-    weight = float(sim.masses().sum() * abs(sim.settings.gravity_m_s2[2]))
     g = np.asarray(sim.settings.gravity_m_s2, float)
+    m = sim.masses()
+    height = float((x[act, 2] + r[act]).max() - (x[act, 2] - r[act]).min())
     if ld.glued:
-        low, high, h0 = _grips(sim, grip_thickness(test))
-        if np.intersect1d(low, high).size:
-            raise ValueError("loading.grip_thickness_m: the two grips share grains")
-        speed = ld.strain_rate_per_s * h0
+        low, high, length = _grips(sim, grip_thickness(test))
+        if np.intersect1d(low, high).size or length <= 0:
+            raise ValueError("loading.grip_thickness_m: the two grips overlap")
+        speed = ld.strain_rate_per_s * length
         sim.set_wall_enabled(BASE, False)
         sim.set_fixed(low)
         sim.set_fixed(high, velocity_m_s=(0.0, 0.0, -sign * speed))
-        m = sim.masses()
-        free = np.ones(sim.n, bool)
+        free = act.copy()
         free[low] = free[high] = False
         free_weight = float(m[free].sum() * abs(g[2]))
-        x_start = float(sim.positions()[high, 2].mean())
+        z_start = float(sim.positions()[high, 2].mean())
 
         def end_forces(sm):
             # (force on the top end, the same from the bottom end's balance, top displacement)
             f = sm.forces()
             top = float((f[high, 2] - m[high] * g[2]).sum())
             bottom = -float((f[low, 2] - m[low] * g[2]).sum()) - free_weight
-            disp = x_start - float(sm.positions()[high, 2].mean())
+            disp = z_start - float(sm.positions()[high, 2].mean())
             return top, bottom, disp
     else:
-        bottom_z = 0.0
-        top_z = float((x[:, 2] + r).max())
-        h0 = top_z - bottom_z
-        speed = ld.strain_rate_per_s * h0
+        weight = float(m[act].sum() * abs(g[2]))
+        top_z = float((x[act, 2] + r[act]).max())
+        length = top_z  # the base is at z = 0
+        speed = ld.strain_rate_per_s * length
         sim.translate_wall(PLATEN, (0.0, 0.0, top_z - float(sim.wall_state()[PLATEN, 2])))
         sim.set_wall_enabled(PLATEN, True)
         sim.set_wall_motion(PLATEN, velocity_m_s=(0.0, 0.0, -speed))
@@ -355,7 +361,7 @@ def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
             return float(f[PLATEN, 2]), -float(f[BASE, 2]) - weight, disp
     tracker = BondTracker(sim)
     rows = []
-    peak = [0.0]
+    peak = [0.0]  # of the running mean over the last 5 samples (one noisy sample cannot stop it)
     stop_at = [math.inf]  # after the stress has dropped: load 5 more bins, then stop
     duration = ld.max_strain / ld.strain_rate_per_s
     bar = Progress(duration, f"block {ld.mode} ({sim.n} grains, {sum(tracker.last.values())} bonds)", progress)
@@ -363,17 +369,18 @@ def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
 
     def sample(sm) -> bool:
         top, bottom, disp = end_forces(sm)
-        strain = sign * disp / h0
+        strain = sign * disp / length
         stress = sign * top / area
         counts = tracker.update(sm, strain)
         rows.append((sm.time_s - t0, strain, stress, sign * bottom / area, counts["intact"],
                      counts["broken_normal"], counts["broken_shear"]))
-        peak[0] = max(peak[0], stress)
+        smooth = float(np.mean([row[2] for row in rows[-5:]]))
+        peak[0] = max(peak[0], smooth)
         bar.show(sm.time_s - t0, f"strain {strain:6.4f} stress {stress / 1e3:8.2f} kPa "
                                  f"broken {counts['broken_normal'] + counts['broken_shear']}")
         if recorder is not None:
             recorder.frame(sm, stress, strain)
-        if peak[0] > 0 and stress < (1 - ld.stop_drop) * peak[0] and strain > 2 * ld.bin_width:
+        if peak[0] > 0 and smooth < (1 - ld.stop_drop) * peak[0] and strain > 2 * ld.bin_width:
             stop_at[0] = min(stop_at[0], strain + 5 * ld.bin_width)
         return strain >= min(ld.max_strain, stop_at[0])
 
@@ -387,8 +394,9 @@ def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
         sim.set_wall_motion(PLATEN, velocity_m_s=(0.0, 0.0, 0.0))
     cols = ("t_s", "strain", "stress_pa", "bottom_stress_pa", "intact", "broken_normal", "broken_shear")
     samples = {k: np.array([row[i] for row in rows]) for i, k in enumerate(cols)}
-    return {"samples": samples, "tracker": tracker, "initial_height_m": h0, "speed_m_s": speed,
-            "weight_n": weight, "grips": (len(low), len(high)) if ld.glued else None}
+    return {"samples": samples, "tracker": tracker, "initial_height_m": height,
+            "strain_length_m": length, "speed_m_s": speed,
+            "grips": (len(low), len(high)) if ld.glued else None}
 
 
 # ----------------------------------------------------------------------------- measurement
@@ -436,11 +444,12 @@ def reduce_curve(samples: dict, test: BlockTest) -> dict:
 
 
 def crack_pattern(sim, tracker: BondTracker, test: BlockTest) -> dict:
-    """Where and how the bonds broke: midpoints (at the end of the run), modes, strain at
-    breaking, the bond axes against the loading axis (z) and the best-fit crack plane."""
+    """Where and how the bonds broke under load: midpoints (at the end of the run), modes,
+    strain at breaking, the bond axes against the loading axis (z) and the best-fit crack
+    plane.  Bonds already broken when loading began (relaxation) are counted apart."""
     b = sim.bonds()
     x = sim.positions()
-    broken = b["state"] != 0
+    broken = (b["state"] != 0) & ~tracker.broken_before
     mid = 0.5 * (x[b["i"]] + x[b["j"]])
     axis = x[b["j"]] - x[b["i"]]
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
@@ -453,8 +462,10 @@ def crack_pattern(sim, tracker: BondTracker, test: BlockTest) -> dict:
             for p, st, e, a in zip(mid[broken], b["state"][broken], tracker.broken_at[broken],
                                    angle[broken])]
     out = {"broken": int(broken.sum()), "total": int(len(broken)),
+           "broken_before_loading": int(tracker.broken_before.sum()),
            "broken_fraction": float(broken.mean()) if len(broken) else 0.0,
-           "broken_tension": int(np.sum(b["state"] == 1)), "broken_shear": int(np.sum(b["state"] == 2)),
+           "broken_tension": int(np.sum(broken & (b["state"] == 1))),
+           "broken_shear": int(np.sum(broken & (b["state"] == 2))),
            "mean_bond_axis_to_load_deg_broken": float(angle[broken].mean()) if broken.any() else None,
            "mean_bond_axis_to_load_deg_all": float(angle.mean()) if len(angle) else None,
            "crack_plane": None, "rows": rows}
@@ -521,10 +532,12 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
         "strength_kpa": curve["strength_kpa"],
         **{k: v for k, v in curve.items() if k not in ("status", "strength_kpa", "curve")},
         "bonds": {"formed": bond_info["bonds_formed"], "per_grain": bond_info["bonds_per_grain"],
-                  "broken": crack["broken"], "broken_tension": crack["broken_tension"],
+                  "broken": crack["broken"], "broken_before_loading": crack["broken_before_loading"],
+                  "broken_tension": crack["broken_tension"],
                   "broken_shear": crack["broken_shear"], "broken_fraction": crack["broken_fraction"],
                   "breaking_stretch_m": test.bonds.breaking_stretch_m},
         "crack": {k: v for k, v in crack.items() if k != "rows"},
+        "strain_length_m": loaded["strain_length_m"],
         "specimen": {"diameter_m": test.specimen.diameter_m, "height_m": loaded["initial_height_m"],
                      "area_m2": test.specimen.area_m2, "grains": sim.n, **pack_info},
         "relaxation": relaxed,
@@ -623,8 +636,9 @@ class _BlockRecording:
         self.rec.log_particles(sim.time_s, x[act], sim.radii()[act], colors[act])
         self.rec.log_bonds(sim.time_s, x, bonds)
         for k, (verts, tris) in enumerate(sim.wall_meshes()):
-            self.rec.log_mesh(f"world/walls/{sim.walls[k].name}", verts, tris, static=False,
-                              t_s=sim.time_s)
+            if sim.wall_enabled(k):  # glued grips: no walls; the parked platen is not drawn
+                self.rec.log_mesh(f"world/walls/{sim.walls[k].name}", verts, tris, static=False,
+                                  t_s=sim.time_s)
         self.rec.log_scalar("series/stress_kpa", sim.time_s, stress_pa / 1e3)
         self.rec.log_scalar("series/strain", sim.time_s, strain)
         counts = sim.bond_counts()

@@ -129,7 +129,7 @@ class SettleMonitor:
     rms_speed_m_s: float = math.inf
 
     def update(self, sim) -> bool:
-        act = sim.active()
+        act = sim.active() & ~sim.fixed()  # free particles (clamps move as prescribed)
         speed = np.linalg.norm(sim.velocities()[act], axis=1)
         self.moving = int(np.sum(speed > self.speed_m_s))
         self.kinetic_energy_j = sim.kinetic_energy()
@@ -140,7 +140,11 @@ class SettleMonitor:
             return False
         if self.since_s is None:
             self.since_s = sim.time_s
-        return sim.time_s - self.since_s >= self.hold_s
+        return self.settled(sim)
+
+    def settled(self, sim) -> bool:
+        """The criterion held for ``hold_s`` up to now."""
+        return self.since_s is not None and sim.time_s - self.since_s >= self.hold_s
 
 
 class BondTracker:

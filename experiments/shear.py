@@ -320,7 +320,7 @@ def shear_band_m(test: ShearTest) -> float:
     return min(test.box.height_m, 10.0 * mean_diameter_m(test))
 
 
-def inertialcheck_number(velocity_m_s: float, sigma_pa: float, test: ShearTest, density: float) -> float:
+def inertial_number(velocity_m_s: float, sigma_pa: float, test: ShearTest, density: float) -> float:
     """I = gamma_dot d sqrt(rho_p / sigma) with gamma_dot = v / h (see module)."""
     if sigma_pa <= 0:
         return math.inf
@@ -335,7 +335,7 @@ def shear_plan(test: ShearTest, mats: MaterialSet, sigma_kpa: float) -> dict:
     if v <= 0:
         v = (test.shear.target_inertial_number * shear_band_m(test) / mean_diameter_m(test)
              * math.sqrt(sigma / density))
-    return {"velocity_m_s": v, "inertial_number": inertialcheck_number(v, sigma, test, density),
+    return {"velocity_m_s": v, "inertial_number": inertial_number(v, sigma, test, density),
             "shear_band_m": shear_band_m(test), "velocity_source":
                 "shear.velocity_m_s" if test.shear.velocity_m_s > 0 else "shear.target_inertial_number"}
 
@@ -501,7 +501,7 @@ def fill(test: ShearTest, mats: MaterialSet, seed: int, progress: bool = True, r
 
     try:
         sim.run(duration_s=run.max_time_s, callback=observe, every=every)
-        settled = settle.since_s is not None and sim.time_s - settle.since_s >= run.settle_hold_s
+        settled = settle.settled(sim)
         seat_kpa = test.consolidation.seating_fraction * min(test.consolidation.stresses_kpa)
 
         def on_check(s, phase, stress):
@@ -775,7 +775,7 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         "dilation_at_peak_mm": curve["dilation_at_peak_mm"],
         "velocity_m_s": plan["velocity_m_s"],
         "velocity_source": plan["velocity_source"],
-        "inertial_number": inertialcheck_number(plan["velocity_m_s"], curve["normal_stress_kpa"] * 1e3,
+        "inertial_number": inertial_number(plan["velocity_m_s"], curve["normal_stress_kpa"] * 1e3,
                                            test, density),
         "consolidation": cons,
         "specimen_height_mm": height * 1e3,
@@ -803,8 +803,9 @@ def form_specimen_bonds(sim, test: ShearTest) -> int:
 
 
 def bond_summary(sim, tracker: BondTracker, test: ShearTest) -> dict:
-    """Bonds broken before / during shearing and how closely the breaks gather at the shear
-    plane: ``localisation`` = (share of the bonds broken in shearing that lie within one
+    """Bonds broken before / during shearing (``broken_tension`` / ``broken_shear``: all
+    broken bonds by mode, before and during) and how closely the breaks in shearing gather at
+    the shear plane: ``localisation`` = (share of the bonds broken in shearing that lie within one
     largest grain diameter of the plane) / (share of all bonds there); 1 = no localisation."""
     b = sim.bonds()
     x = sim.positions()

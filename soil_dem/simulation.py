@@ -487,8 +487,9 @@ class Simulation:
         self.a["wi"].from_numpy(wi)
 
     def translate_wall(self, index: int, offset_m) -> None:
-        """Shift a wall by ``offset_m`` at once (not a motion: no velocity, no contact
-        history kept), e.g. to bring a platen onto a specimen before loading it."""
+        """Shift a wall by ``offset_m`` at once, e.g. to bring a platen onto a specimen before
+        loading it.  Not a motion: the wall's velocity is unchanged, and contact history is
+        kept (the tangential springs grow from relative velocity only, so the jump adds none)."""
         from .walls import W_CENTRE, W_ORIGIN
         if not 0 <= index < len(self.walls):
             raise ValueError(f"wall index {index} out of range 0..{len(self.walls) - 1}")
@@ -507,6 +508,10 @@ class Simulation:
             self.a["tv"].from_numpy(tv)
             gi[self._k.I_NEED_REBUILD] = 1
             self.a["gi"].from_numpy(gi)
+
+    def wall_enabled(self, index: int) -> bool:
+        """False for a wall switched off with :meth:`set_wall_enabled`."""
+        return int(self.a["wi"].to_numpy()[index, 2]) != MODE_DISABLED
 
     def set_wall_enabled(self, index: int, enabled: bool) -> None:
         """Disable a wall (e.g. pull the funnel's shutter) or enable it again."""

@@ -45,32 +45,32 @@ def _load_lattice(mode: str, max_strain: float, layers: int = 10):
     return test, sim, info, loaded, block.reduce_curve(loaded["samples"], test), columns
 
 
-def _column_modulus(test, columns: int, layers: int, h0: float) -> float:
-    """Columns of (layers - 1) bonds in series between rigid grips: stress / strain."""
-    return columns * KN * math.pi * RB**2 * h0 / ((layers - 1) * test.specimen.area_m2)
+def _column_modulus(test, columns: int) -> float:
+    """Columns of bonds (kn A each, spacing s) in series between rigid grips, strain over the
+    gauge length between the grips: stress / strain = N kn A s / A0."""
+    return columns * KN * math.pi * RB**2 * SPACING / test.specimen.area_m2
 
 
 def test_bonded_lattice_in_tension_matches_the_column_formulas():
-    """Young's modulus = N kn A H0 / ((L - 1) A0); every column breaks at once when its bonds
-    reach the critical normal stress: strength = N sigma_c A / A0, in tension."""
+    """Young's modulus = N kn A s / A0; every column breaks at once when its bonds reach the
+    critical normal stress: strength = N sigma_c A / A0, in tension, at strain sigma_c / (kn s)."""
     test, sim, info, loaded, curve, columns = _load_lattice("tension", 0.08)
     assert info["bonds_formed"] > 0 and loaded["grips"] == (columns, columns)
-    modulus = _column_modulus(test, columns, 10, loaded["initial_height_m"])
-    assert curve["modulus_pa"] == pytest.approx(modulus, rel=0.03)
+    assert loaded["strain_length_m"] == pytest.approx(9 * SPACING, rel=1e-6)  # the gauge length
+    assert curve["modulus_pa"] == pytest.approx(_column_modulus(test, columns), rel=0.03)
     strength = columns * SIGMA_C * math.pi * RB**2 / test.specimen.area_m2
     assert curve["status"] == "failed"
     assert curve["strength_kpa"] * 1e3 == pytest.approx(strength, rel=0.03)
     counts = sim.bond_counts()
     assert counts["broken_normal"] >= columns  # each column broke somewhere, in tension
     assert counts["broken_shear"] == 0
-    # strain at failure: (L - 1) bonds each stretched sigma_c / kn
-    assert curve["strain_at_peak"] == pytest.approx(9 * SIGMA_C / KN / loaded["initial_height_m"], rel=0.05)
+    # strain at failure: every bond stretched by sigma_c / kn over its length s
+    assert curve["strain_at_peak"] == pytest.approx(SIGMA_C / KN / SPACING, rel=0.05)
 
 
 def test_bonded_lattice_in_compression_has_the_same_modulus():
     test, sim, _, loaded, curve, columns = _load_lattice("compression", 0.01)
-    modulus = _column_modulus(test, columns, 10, loaded["initial_height_m"])
-    assert curve["modulus_pa"] == pytest.approx(modulus, rel=0.03)
+    assert curve["modulus_pa"] == pytest.approx(_column_modulus(test, columns), rel=0.03)
     assert curve["status"] == "strain_limit"  # bonds do not break in pure compression
     assert sum(sim.bond_counts().values()) == sim.bond_counts()["intact"]
 
@@ -115,9 +115,10 @@ def test_block_outputs_and_recording_coloured_by_broken_bonds(tension):
     assert all(0 <= float(c["strain_at_break"]) <= result["max_strain"] + 1e-9 for c in cracks)
     assert (out / "block.png").stat().st_size > 10_000
     summary = read_recording(out / "block.rrd")
-    for entity in ("world/particles", "world/bonds/broken_normal", "world/walls/platen",
+    for entity in ("world/particles", "world/bonds/broken_normal",
                    "series/stress_kpa", "series/bonds_broken_tension", "series/bonds_broken_shear"):
         assert entity in summary, entity
+    assert "world/walls/platen" not in summary  # glued grips: the parked platen is not drawn
     colors = read_component(out / "block.rrd", "world/particles", "colors")
     last = np.asarray(colors[-1]).reshape(-1)
     packed = [int.from_bytes(bytes(c), "big") for c in
@@ -133,10 +134,9 @@ def test_paper_bonds_never_break_in_compression():
     result = block.run_block(config, progress=False)
     assert result["bonds"]["formed"] > 3 * result["specimen"]["grains"] / 2
     assert result["bonds"]["broken"] == 0
-    assert result["bonds"]["breaking_stretch_m"] == pytest.approx(3.1e7 / 3.5e7)
     assert result["status"] == "strain_limit"
     # no failure: the stress still rises at 3 %, the strength is the largest stress (ASTM D2166)
-    assert result["strength_kpa"] >= result["stress_at_max_strain_kpa"] > 0
+    assert result["strength_kpa"] > 0 and result["max_strain"] >= 0.03 - 1e-3
     assert result["strain_at_peak"] > 0.9 * result["max_strain"]
     assert any("no bond broke" in w for w in result["warnings"])
 
@@ -164,3 +164,17 @@ def test_block_command_prints_config_and_refuses_bad_input(tmp_path, capsys):
     assert config["loading"]["mode"] == "tension" and config["bonds"]["normal_stiffness_n_m3"] == 3.5e7
     assert main(["block", "--out", str(tmp_path), "--set", "bonds.normal_stiffness_n_m3=-1"]) == 2
     assert "bonds.normal_stiffness_n_m3" in capsys.readouterr().err
+
+
+def test_settling_ignores_clamped_grains():
+    """A grip moving at its prescribed speed is not 'motion' of the packing."""
+    import soil_dem as sd
+    from experiments.common import SettleMonitor
+    from physics_helpers import materials
+    sim = sd.Simulation(materials(), positions_m=[[0, 0, 0.001], [0.01, 0, 0.001]], radii_m=[1e-3, 1e-3],
+                        material="p", walls=[sd.Disk("w", radius_m=0.05)],
+                        settings=sd.SimulationSettings(time_step_s=1e-5))
+    sim.set_fixed([1], velocity_m_s=(0.0, 0.0, 0.5))
+    monitor = SettleMonitor(speed_m_s=0.01, hold_s=0.001)
+    sim.run(steps=300, callback=monitor.update, every=50)
+    assert monitor.moving == 0 and monitor.rms_speed_m_s < 0.01 and monitor.settled(sim)

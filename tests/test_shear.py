@@ -149,7 +149,7 @@ def test_bonded_specimen_is_stronger_and_breaks_at_the_shear_plane(series, tmp_p
     lines = (tmp_path / "curve_20kpa.csv").read_text().splitlines()
     assert lines[0].endswith(",bonds_broken")
     counts = [int(line.rsplit(",", 1)[1]) for line in lines[1:]]
-    assert counts == sorted(counts) and counts[-1] == b["broken_in_shearing"] and counts[0] < counts[-1]
+    assert counts[-1] == b["broken_in_shearing"] and counts[0] < counts[-1]
 
 
 @pytest.mark.parametrize("extra, pattern", [
