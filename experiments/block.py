@@ -622,6 +622,7 @@ class _BlockRecording:
         self.rec = RerunRecorder(path)
         self.interval = frame_interval_s
         self.next_t = -1.0
+        self.drawn: set[str] = set()
         self.frame(sim, 0.0, 0.0)
 
     def frame(self, sim, stress_pa: float, strain: float) -> None:
@@ -636,9 +637,13 @@ class _BlockRecording:
         self.rec.log_particles(sim.time_s, x[act], sim.radii()[act], colors[act])
         self.rec.log_bonds(sim.time_s, x, bonds)
         for k, (verts, tris) in enumerate(sim.wall_meshes()):
+            entity = f"world/walls/{sim.walls[k].name}"
             if sim.wall_enabled(k):  # glued grips: no walls; the parked platen is not drawn
-                self.rec.log_mesh(f"world/walls/{sim.walls[k].name}", verts, tris, static=False,
-                                  t_s=sim.time_s)
+                self.rec.log_mesh(entity, verts, tris, static=False, t_s=sim.time_s)
+                self.drawn.add(entity)
+            elif entity in self.drawn:  # switched off since the last frame
+                self.rec.clear(entity, sim.time_s)
+                self.drawn.discard(entity)
         self.rec.log_scalar("series/stress_kpa", sim.time_s, stress_pa / 1e3)
         self.rec.log_scalar("series/strain", sim.time_s, strain)
         counts = sim.bond_counts()

@@ -311,6 +311,13 @@ class RerunRecorder:
             self._set_time(t_s)
             self._rec.log(_norm_entity(entity), rr.LineStrips3D(s, **kw))
 
+    def clear(self, entity: str, t_s: float) -> None:
+        """Remove ``entity`` from the view from ``t_s`` on (e.g. a wall switched off)."""
+        self._check_open()
+        self._set_time(t_s)
+        self._rec.log(_norm_entity(entity), self._rr.Clear(recursive=False))
+        self._last.pop(_norm_entity(entity), None)
+
     def log_bonds(self, t_s: float, positions_m, bonds: dict, entity: str = "world/bonds",
                   intact: bool = False) -> None:
         """Log the broken bonds (``Simulation.bonds()``) as segments between the current

@@ -8,7 +8,7 @@ import pytest
 
 from experiments import block
 from experiments.cli import main
-from soil_dem.recording import BOND_COLORS, read_component, read_recording
+from soil_dem.recording import BOND_COLORS, read_component, read_recording, recording_times
 
 R = 1e-3
 RB = 2e-3  # the paper's bonded-disk radius
@@ -119,6 +119,8 @@ def test_block_outputs_and_recording_coloured_by_broken_bonds(tension):
                    "series/stress_kpa", "series/bonds_broken_tension", "series/bonds_broken_shear"):
         assert entity in summary, entity
     assert "world/walls/platen" not in summary  # glued grips: the parked platen is not drawn
+    # the base is drawn while the specimen relaxes on it, then cleared when the grips take over
+    assert len(recording_times(out / "block.rrd", "world/walls/base")) == 2
     colors = read_component(out / "block.rrd", "world/particles", "colors")
     last = np.asarray(colors[-1]).reshape(-1)
     packed = [int.from_bytes(bytes(c), "big") for c in
