@@ -290,7 +290,7 @@ def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m):
                  "time_step_note": note}
 
 
-def relax(sim, test: BlockTest, progress: bool = False) -> dict:
+def relax(sim, test: BlockTest) -> dict:
     """Let the freshly bonded specimen find its equilibrium (cohesion and gravity on)."""
     ld = test.loading
     settle = SettleMonitor(ld.relax_speed_m_s, 0.02)
@@ -496,7 +496,7 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
     x, r, pack_info = pack(test, mats, seed, progress)
     pack_wall = time.perf_counter() - wall_start
     sim, bond_info = bonded_simulation(test, mats, x, r)
-    relaxed = relax(sim, test, progress)
+    relaxed = relax(sim, test)
     recorder = _BlockRecording(record, sim, test.loading.frame_interval_s) if record else None
     try:
         loaded = load(sim, test, progress, recorder)
