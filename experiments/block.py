@@ -91,7 +91,7 @@ def _bonded_grains() -> ParticleSpec:
 
 def _pack_settle() -> SettleSpec:
     return SettleSpec(max_time_s=1.0, check_interval_s=0.01, settle_speed_m_s=0.02,
-                   settle_hold_s=0.05, frame_interval_s=0.01)
+                      settle_hold_s=0.05, frame_interval_s=0.01)
 
 
 @dataclass(frozen=True)

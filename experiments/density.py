@@ -86,7 +86,7 @@ class InverseSpec:
 
 def _default_density_run() -> SettleSpec:
     return SettleSpec(max_time_s=3.0, check_interval_s=0.02, settle_speed_m_s=0.02,
-                   settle_hold_s=0.1, frame_interval_s=0.02)
+                      settle_hold_s=0.1, frame_interval_s=0.02)
 
 
 @dataclass(frozen=True)

@@ -231,7 +231,7 @@ class ShearBondSpec(BondSettings):
 
 def _default_shear_pour() -> SettleSpec:
     return SettleSpec(max_time_s=1.5, check_interval_s=0.01, settle_speed_m_s=0.05,
-                   settle_hold_s=0.05, frame_interval_s=0.005)
+                      settle_hold_s=0.05, frame_interval_s=0.005)
 
 
 @dataclass(frozen=True)
