@@ -29,7 +29,7 @@ that batch and goes on with the same decisions.  Seeds: the n-th search/start ru
 proposal order) uses ``seed + n``; verification round r, seed j uses
 ``seed + 1000 + r * verification_seeds + j`` (round 0 = the CCD's verification seeds).
 
-Several responses: each response belongs to a virtual test (:data:`RESPONSES`), every point
+Several responses: each response belongs to a virtual test (:mod:`experiments.virtual_test`), every point
 runs each test involved once per seed, and all responses of one test come from the same run.
 The consistent set (every surrogate mean within its tolerance, P(feasible) >= 0.5) is
 reported with its size, per-factor ranges and the surrogate sd there; with several responses
@@ -47,232 +47,21 @@ budget and the report lists the statuses.
 """
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import inspect
 import json
 import math
 import time
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
-from .campaign import RunLog, RunSpec, default_workers, execute, number
+from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
 
 DEFAULT_BUDGET_PER_TEST = 15
 MIN_LAST_VERIFY = 0.01  # below this P(verified), the last runs search rather than verify
-TEST_KEY = "_test"  # key of RunSpec.point naming the virtual test (not a configuration key)
-
-
-# ---- registry: response name -> virtual test -------------------------------------------------
-
-@dataclass(frozen=True)
-class VirtualTest:
-    """A virtual lab test usable in a campaign.
-
-    ``module.runner(config, progress=False)`` runs one test and returns a dict holding every
-    name in ``responses`` (None / missing when the run gave none) and optionally ``status``,
-    ``message`` and ``wall_s``; ``module.config(fidelity, preset_name, overrides, seed)``
-    returns the resolved configuration; ``module.validate(config)`` (optional) raises
-    ValueError on a bad one.  ``worker`` replaces the generic worker (signature
-    ``worker(spec, base_config, response_keys) -> outcome``), ``extra_columns`` are outcome
-    keys written to runs.csv.
-    """
-
-    name: str
-    module: str
-    runner: str
-    responses: tuple
-    config: str = "default_config"
-    validate: str | None = "parse"
-    worker: Callable | None = None
-    extra_columns: tuple = ()
-    note: str = ""
-
-    def load(self):
-        if importlib.util.find_spec(self.module) is None:
-            raise ValueError(
-                f"responses {', '.join(self.responses)} need the {self.name} test ({self.module}."
-                f"{self.runner}), which is not installed in this version of soil_dem")
-        module = importlib.import_module(self.module)
-        for attr in (self.runner, self.config):
-            if not hasattr(module, attr):
-                raise ValueError(f"{self.module} has no {attr}(); the {self.name} test cannot be "
-                                 "used in a campaign yet")
-        return module
-
-
-def funnel_test_worker(spec: RunSpec, base_config: dict, keys: tuple) -> dict:
-    """The CCD campaign's funnel worker (same statuses and runs.csv columns)."""
-    from .calibrate import funnel_worker
-    outcome = funnel_worker(spec, base_config, keys[0])
-    outcome[keys[0]] = outcome.get("response") if outcome.get("status") == "ok" else None
-    return outcome
-
-
-def _funnel_extra():
-    return ("heap_status", "ended_by", "angle_sd_deg", "wall_angle_deg", "particles_lost",
-            "particles_in_funnel", "simulated_s")
-
-
-TESTS: dict[str, VirtualTest] = {}
-RESPONSES: dict[str, str] = {}  # response name -> test name
-
-
-def register_test(test: VirtualTest) -> None:
-    """Add (or replace) a virtual test and its responses in the registry."""
-    for name in test.responses:
-        owner = RESPONSES.get(name)
-        if owner is not None and owner != test.name:
-            raise ValueError(f"response {name!r} already belongs to the {owner} test")
-    TESTS[test.name] = test
-    for name in test.responses:
-        RESPONSES[name] = test.name
-
-
-register_test(VirtualTest("funnel", "experiments.funnel", "run_funnel", ("angle_of_repose_deg",),
-                          worker=funnel_test_worker, extra_columns=_funnel_extra(),
-                          note="funnel angle of repose"))
-register_test(VirtualTest("density", "experiments.density", "run_density", ("bulk_density_kg_m3",),
-                          note="ring-cutter bulk density"))
-register_test(VirtualTest("shear", "experiments.shear", "run_shear", ("cohesion_kpa", "friction_angle_deg"),
-                          note="direct shear: Mohr-Coulomb cohesion and friction angle"))
-
-
-def generic_worker(spec: RunSpec, test: VirtualTest, base_config: dict, keys: tuple) -> dict:
-    """One run of any registered test at a point: status ``ok`` iff every response is a number."""
-    module = test.load()
-    runner = getattr(module, test.runner)
-    config = apply_overrides(base_config, spec.point)
-    config["seed"] = spec.seed
-    try:
-        accepts_progress = "progress" in inspect.signature(runner).parameters
-    except (TypeError, ValueError):
-        accepts_progress = False
-    start = time.perf_counter()
-    result = runner(config, progress=False) if accepts_progress else runner(config)
-    wall = time.perf_counter() - start
-    values = {k: _finite(result.get(k)) for k in keys}
-    missing = [k for k, v in values.items() if v is None]
-    given = result.get("status")
-    status = "ok" if not missing else (given if given not in (None, "ok") else "no_response")
-    outcome = {"status": status, "response": values[keys[0]], "wall_s": wall,
-               "error": "" if not missing else str(result.get("message") or f"no {', '.join(missing)}")}
-    outcome.update(values)
-    for column in test.extra_columns:
-        outcome.setdefault(column, result.get(column))
-    return outcome
-
-
-def campaign_worker(spec: RunSpec, plan: dict) -> dict:
-    """Runs in a worker process: the test named in the spec's point, at that point."""
-    name = spec.point[TEST_KEY]
-    test, base, keys = plan[name]
-    inner = RunSpec(spec.run_id, spec.kind, spec.seed, {k: v for k, v in spec.point.items() if k != TEST_KEY})
-    outcome = test.worker(inner, base, keys) if test.worker is not None else generic_worker(inner, test, base, keys)
-    outcome["test"] = name
-    return outcome
-
-
-def _finite(value):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-# ---- synthetic tests (benchmarks and tests of the strategy; no simulation) -------------------
-
-SYNTHETIC_BOX = {"restitution": (0.12, 0.40), "static_friction": (0.05, 0.25),
-                 "rolling_friction": (0.10, 0.30), "surface_energy_j_m2": (0.0, 0.3)}
-SYNTHETIC_FACTORS = ",".join(f"synthetic.{k}={lo}:{hi}" for k, (lo, hi) in SYNTHETIC_BOX.items())
-
-
-def synthetic_config(fidelity: str = "quick", preset_name: str = "synthetic", overrides=None, seed: int = 1) -> dict:
-    """Configuration of the synthetic tests: the four paper factors, a noise scale and an
-    optional plug region (``synthetic.plug = true``)."""
-    base = {"synthetic": {"restitution": 0.26, "static_friction": 0.15, "rolling_friction": 0.2,
-                          "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False},
-            "seed": seed, "fidelity": fidelity, "preset": preset_name}
-    return apply_overrides(base, overrides or [])
-
-
-def _synthetic_unit(config: dict) -> np.ndarray:
-    p = config["synthetic"]
-    return np.array([(p[k] - lo) / (hi - lo) for k, (lo, hi) in SYNTHETIC_BOX.items()])
-
-
-def _synthetic_rng(config: dict, salt: str) -> np.random.Generator:
-    p = config["synthetic"]
-    text = salt + repr([round(float(p[k]), 12) for k in SYNTHETIC_BOX]) + repr(int(config.get("seed", 1)))
-    return np.random.default_rng(zlib.crc32(text.encode()))
-
-
-def synthetic_angle(u: np.ndarray) -> np.ndarray:
-    """Noise-free synthetic 'angle of repose' (deg) on the unit cube (e, mu_s, mu_r, gamma):
-    saturating in static friction, enhanced by rolling friction, a ridge of solutions."""
-    u = np.atleast_2d(u)
-    e, s, r, g = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
-    return 22.0 + 16.0 * (1 - np.exp(-3 * s)) / (1 - np.exp(-3)) * (0.7 + 0.3 * r) + 6.0 * r - 2.0 * e + 3.0 * g**2
-
-
-def synthetic_density(u):
-    u = np.atleast_2d(u)
-    e, s, r, g = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
-    return 1480.0 + 120.0 * r + 60.0 * s - 50.0 * e + 90.0 * g - 40.0 * g * s
-
-
-def synthetic_cohesion(u):
-    u = np.atleast_2d(u)
-    return 0.5 + 9.0 * u[:, 3] ** 1.5 + 0.5 * u[:, 1]
-
-
-def synthetic_friction(u):
-    u = np.atleast_2d(u)
-    return 24.0 + 14.0 * u[:, 1] + 4.0 * u[:, 2] - 1.5 * u[:, 0]
-
-
-SYNTHETIC_NOISE_SD = {"synthetic_angle_deg": 0.5, "synthetic_density_kg_m3": 4.0,
-                      "synthetic_cohesion_kpa": 0.15, "synthetic_friction_deg": 0.4}
-
-
-def synthetic_funnel(config: dict, progress: bool = False) -> dict:
-    u = _synthetic_unit(config)
-    scale = float(config["synthetic"]["noise"])
-    if config["synthetic"].get("plug") and u[3] > 0.75 and u[1] + u[2] > 1.0:
-        return {"status": "plug", "synthetic_angle_deg": None, "message": "synthetic cohesive plug", "wall_s": 0.0}
-    y = synthetic_angle(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_angle_deg"] * _synthetic_rng(config, "a").normal()
-    return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0}
-
-
-def synthetic_density_test(config: dict, progress: bool = False) -> dict:
-    u = _synthetic_unit(config)
-    scale = float(config["synthetic"]["noise"])
-    y = synthetic_density(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_density_kg_m3"] * _synthetic_rng(config, "d").normal()
-    return {"status": "ok", "synthetic_density_kg_m3": float(y), "wall_s": 0.0}
-
-
-def synthetic_shear(config: dict, progress: bool = False) -> dict:
-    u = _synthetic_unit(config)
-    scale = float(config["synthetic"]["noise"])
-    rng = _synthetic_rng(config, "s")
-    c = synthetic_cohesion(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_cohesion_kpa"] * rng.normal()
-    phi = synthetic_friction(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_friction_deg"] * rng.normal()
-    return {"status": "ok", "synthetic_cohesion_kpa": float(c), "synthetic_friction_deg": float(phi), "wall_s": 0.0}
-
-
-for _name, _runner, _responses in (("synthetic-funnel", "synthetic_funnel", ("synthetic_angle_deg",)),
-                                   ("synthetic-density", "synthetic_density_test", ("synthetic_density_kg_m3",)),
-                                   ("synthetic-shear", "synthetic_shear", ("synthetic_cohesion_kpa", "synthetic_friction_deg"))):
-    register_test(VirtualTest(_name, "experiments.bayes", _runner, _responses, config="synthetic_config",
-                              validate=None, note="analytic test problem with seeded noise (benchmarks, tests)"))
 
 
 # ---- responses and targets ----------------------------------------------------------------------
@@ -311,23 +100,6 @@ def parse_responses(text: str) -> list[ResponseTarget]:
     return out
 
 
-def _split_overrides(overrides, tests) -> dict:
-    """``--set KEY=VALUE`` for every test, ``--set TEST:KEY=VALUE`` for one."""
-    scoped = {t: [] for t in tests}
-    for item in overrides or []:
-        key, sep, value = item.partition("=")
-        test, colon, rest = key.partition(":")
-        if colon and sep:
-            if test.strip() not in scoped:
-                raise ValueError(f"--set {item!r}: {test.strip()!r} is not a test of this campaign "
-                                 f"({', '.join(scoped)})")
-            scoped[test.strip()].append(f"{rest.strip()}={value}")
-        else:
-            for t in scoped:
-                scoped[t].append(item)
-    return scoped
-
-
 # ---- the campaign ----------------------------------------------------------------------------
 
 @dataclass
@@ -351,8 +123,8 @@ class _Plan:
     def n_tests(self) -> int:
         return len(self.tests)
 
-    def response_test(self, name: str) -> str:
-        return RESPONSES[name]
+    def test_of(self, response: str) -> str:
+        return next(name for name, (_, _, keys) in self.plan.items() if response in keys)
 
 
 def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
@@ -372,9 +144,6 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
         responses = parse_responses(responses)
     targets = list(responses) if responses else [ResponseTarget(response, float(target), float(tolerance))]
     for t in targets:
-        if t.name not in RESPONSES:
-            raise ValueError(f"response {t.name!r} is not known; known responses: "
-                             + ", ".join(f"{n} ({RESPONSES[n]} test)" for n in RESPONSES))
         if not t.tolerance > 0:
             raise ValueError(f"tolerance of {t.name} must be > 0")
     if acquisition not in ("ei", "pwt"):
@@ -387,25 +156,9 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
         raise ValueError("--verify-probability must be in (0, 1]")
     specs = parse_factors(factors)
     k = len(specs)
-    tests = []
-    for t in targets:
-        if RESPONSES[t.name] not in tests:
-            tests.append(RESPONSES[t.name])
-    scoped = _split_overrides(overrides, tests)
-    plan = {}
-    for name in tests:
-        test = TESTS[name]
-        module = test.load()
-        base = getattr(module, test.config)(fidelity, preset, scoped[name], seed)
-        validate = getattr(module, test.validate, None) if test.validate else None
-        for s in specs:  # every factor must be a configuration key of every test (checked first)
-            checked = apply_overrides(base, {s.key: s.low})
-            if validate:
-                validate(checked)
-        if validate:
-            validate(base)
-        keys = tuple(t.name for t in targets if RESPONSES[t.name] == name)
-        plan[name] = (test, base, keys)
+    plan = plan_tests([t.name for t in targets], specs, fidelity=fidelity, preset=preset,
+                      overrides=overrides, seed=seed)
+    tests = list(plan)
     initial = int(initial) if initial is not None else max(k + 2, 4)
     budget = int(budget) if budget is not None else DEFAULT_BUDGET_PER_TEST * len(tests)
     need = (initial + initial_replicates + verification_seeds) * len(tests)
@@ -429,7 +182,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
         "verify_probability": verify_probability, "config": {n: plan[n][1] for n in tests}})
     extra = ["test"] + [t.name for t in targets]
     for name in tests:
-        extra += [c for c in TESTS[name].extra_columns if c not in extra]
+        extra += [c for c in ("test_status",) + plan[name][0].extra_columns if c not in extra]
     log = RunLog.open(out / "runs.csv", p.keys, extra)
     proposals_path = out / "proposals.json"
     proposals = json.loads(proposals_path.read_text())["batches"] if proposals_path.exists() else []
@@ -448,7 +201,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
             proposals.append(batch_record)
             atomic_write_json(proposals_path, {"batches": proposals})
         run_specs = [RunSpec(s["run_id"], s["kind"], int(s["seed"]), dict(s["point"])) for s in batch_record["runs"]]
-        execute(run_specs, campaign_worker, (plan,), log, workers=workers, scheduler=scheduler,
+        execute(run_specs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
                 progress=progress, label=f"runs of batch {index} ({batch_record['kind']})")
         index += 1
         if batch_record.get("verification_round") is not None:
@@ -501,7 +254,7 @@ def _data(p: _Plan, log: RunLog):
         unit_of[r["run_id"]] = p.box.to_unit(real.reshape(1, -1))[0]
     per_response = {}
     for t in p.targets:
-        test = RESPONSES[t.name]
+        test = p.test_of(t.name)
         sel = [r for r in rows if r["test"] == test]
         x = np.array([unit_of[r["run_id"]] for r in sel]).reshape(-1, len(p.keys))
         y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in sel])
@@ -653,7 +406,7 @@ def _verification(p: _Plan, log: RunLog, batch_record: dict) -> dict:
     for r in rows:
         result["statuses"][r["status"]] = result["statuses"].get(r["status"], 0) + 1
     for t in p.targets:
-        test = RESPONSES[t.name]
+        test = p.test_of(t.name)
         values = [number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows if r["test"] == test]
         ok = [v for v in values if math.isfinite(v)]
         complete = len(ok) == len(values) == p.verification_seeds
@@ -835,7 +588,7 @@ def _fmt(v, digits=4):
 def _write_report(out: Path, report: dict, p: _Plan, preset: str, fidelity: str) -> None:
     lines = [f"# Calibration report ({preset}, sequential / Bayesian, {fidelity} fidelity)", "",
              "Targets: " + "; ".join(f"{t.name} = {t.target:g} +- {t.tolerance:g} (weight {t.weight:g}, "
-                                      f"{RESPONSES[t.name]} test)" for t in p.targets), "",
+                                      f"{p.test_of(t.name)} test)" for t in p.targets), "",
              f"**{report['message']}**", "",
              "## Factors", "", "| factor | low | high | scale |", "|---|---|---|---|"]
     lines += [f"| {s.key} | {s.low:g} | {s.high:g} | {'log' if s.log_scale else 'linear'} |" for s in p.specs]
@@ -906,72 +659,3 @@ def _write_report(out: Path, report: dict, p: _Plan, preset: str, fidelity: str)
     for n, r in report["reach"].items():
         lines.append(f"- {n}: {r.get('message', '')}")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-
-
-# ---- benchmark: runs to a verified target, bayes vs the CCD campaign, on the synthetic test ----
-
-def synthetic_bayes_runs(seed: int, out: str | Path, target: float = 36.6, tolerance: float = 0.5,
-                         budget: int = 15, noise: float = 1.0, **kwargs) -> dict:
-    """One bayes campaign on the synthetic funnel; runs used to a verified target (None if not)."""
-    report = bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=[ResponseTarget("synthetic_angle_deg", target, tolerance)],
-                             preset="synthetic", out=out, seed=seed, budget=budget, workers=1, progress=False,
-                             overrides=[f"synthetic.noise={noise}"], **kwargs)
-    truth = None
-    if report.get("verification"):
-        x = np.array(list(report["verification"]["point"].values()))
-        lo = np.array([b[0] for b in SYNTHETIC_BOX.values()])
-        hi = np.array([b[1] for b in SYNTHETIC_BOX.values()])
-        truth = float(synthetic_angle((x - lo) / (hi - lo))[0])
-    return {"seed": seed, "calibrated": report["calibrated"], "runs_to_target": report.get("runs_to_target"),
-            "runs": report["runs"], "true_response_at_point": truth,
-            "consistent_fraction": (report.get("consistent_set") or {}).get("fraction_of_box")}
-
-
-def _synthetic_ccd_worker(spec: RunSpec, base_config: dict, response_key: str) -> dict:
-    config = apply_overrides(base_config, spec.point)
-    config["seed"] = spec.seed
-    result = synthetic_funnel(config)
-    value = result.get("synthetic_angle_deg")
-    return {"status": "ok" if value is not None else result["status"], "response": value, "wall_s": 0.0,
-            "error": "" if value is not None else result.get("message", "")}
-
-
-def synthetic_ccd_runs(seed: int, out: str | Path, target: float = 36.6, tolerance: float = 0.5,
-                       noise: float = 1.0, design: str = "ccd", replicates: int = 1) -> dict:
-    """The real CCD campaign code (:func:`experiments.calibrate.calibrate`) on the synthetic
-    funnel (its worker and configuration swapped in, nothing else); runs used and outcome."""
-    from unittest import mock
-    from . import calibrate as ccd
-    with mock.patch.object(ccd, "funnel_worker", _synthetic_ccd_worker), \
-            mock.patch.object(ccd, "default_config", lambda fidelity, preset, overrides, seed: synthetic_config(
-                fidelity, "synthetic", overrides, seed)), \
-            mock.patch.object(ccd, "parse", lambda config: None), \
-            mock.patch.object(ccd, "plot_interactions", lambda *a, **k: []):
-        report = ccd.calibrate(factors=SYNTHETIC_FACTORS, design=design, response="synthetic_angle_deg",
-                               target=target, tolerance=tolerance, replicates=replicates, workers=1, out=out,
-                               seed=seed, overrides=[f"synthetic.noise={noise}"], verification_seeds=3,
-                               progress=False)
-    v = report.get("verification") or {}
-    runs = report["runs"] + (v.get("runs") or 0)
-    return {"seed": seed, "design": design, "runs": runs, "calibrated_claim": report.get("calibrated"),
-            "verified": bool(v.get("within_tolerance")), "verification_mean": v.get("mean"),
-            "runs_to_target": runs if v.get("within_tolerance") else None}
-
-
-def benchmark(seeds, out: str | Path, budget: int = 15, noise: float = 1.0, tolerance: float = 0.5,
-              target: float = 36.6, ccd_designs=("ccd", "pb"), **kwargs) -> dict:
-    """Runs-to-target distribution of bayes (budget ``budget``) and of the CCD campaign code."""
-    out = Path(out)
-    bayes = [synthetic_bayes_runs(s, out / f"bayes_{s}", target, tolerance, budget, noise, **kwargs) for s in seeds]
-    ccd = {d: [synthetic_ccd_runs(s, out / f"{d}_{s}", target, tolerance, noise, d) for s in seeds] for d in ccd_designs}
-
-    def summary(items, budget_limit=None):
-        runs = [i["runs_to_target"] for i in items]
-        hit = [r for r in runs if r is not None and (budget_limit is None or r <= budget_limit)]
-        return {"n": len(items), "reached": len(hit), "runs_to_target": runs,
-                "median_runs_when_reached": float(np.median(hit)) if hit else None,
-                "success_within_budget": len(hit) / len(items) if items else None}
-    return {"budget": budget, "noise_scale": noise, "tolerance": tolerance, "target": target,
-            "bayes": summary(bayes, budget), "bayes_runs": bayes,
-            "ccd": {d: dict(summary(v), runs_needed=v[0]["runs"] if v else None) for d, v in ccd.items()},
-            "ccd_runs": ccd}

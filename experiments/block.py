@@ -60,7 +60,9 @@ from soil_dem.settings import BondSettings, SimulationSettings
 from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
                      experiment_config, parse_sections)
 from .plotting import figure, save_png
-from .specimen import ParticleSpec, PourSpec, SettleSpec, fill_cylinder, fit_time_step, random_velocities
+from .specimen import (ParticleSpec, PourSpec, SettleSpec, WallDrawing, fill_cylinder, fit_time_step,
+                       random_velocities, settle, steps_of)
+from .virtual_test import VirtualTest, register
 
 MODES = ("compression", "tension")
 ENDS = ("auto", "platens", "glued")
@@ -236,20 +238,7 @@ def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
                      material=p.material, walls=walls, settings=settings,
                      velocities_m_s=random_velocities(count, test.pour.initial_speed_m_s, seed),
                      domain_min_m=(-reach, -reach, -reach), domain_max_m=(reach, reach, top + reach))
-    run = test.fill
-    settle = SettleMonitor(run.settle_speed_m_s, run.settle_hold_s)
-    bar = Progress(run.max_time_s, f"block pack ({count} grains)", progress)
-
-    def observe(sm) -> bool:
-        done = settle.update(sm)
-        bar.show(sm.time_s, f"moving {settle.moving:6d}/{sm.n}")
-        return done
-
-    try:
-        sim.run(duration_s=run.max_time_s, callback=observe,
-                every=max(1, int(round(run.check_interval_s / settings.time_step_s))))
-    finally:
-        bar.done()
+    monitor = settle(sim, test.fill, label=f"block pack ({count} grains)", progress=progress)
     act = sim.active()
     x, r = sim.positions()[act], sim.radii()[act]
     keep = x[:, 2] <= s.height_m
@@ -257,7 +246,7 @@ def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
     solid = float(np.sum(4.0 / 3.0 * math.pi * r**3))
     height = float((x[:, 2] + r).max())
     info = {"poured": count, "grains": int(keep.sum()), "trimmed": int((~keep).sum()),
-            "pack_simulated_s": sim.time_s, "pack_settled": settle.settled(sim),
+            "pack_simulated_s": sim.time_s, "pack_settled": monitor.settled(sim),
             "packing_fraction": solid / (s.area_m2 * height), "packed_height_m": height,
             "time_step_note": note, "lost": int((~act).sum())}
     return x, r, info
@@ -293,13 +282,12 @@ def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m):
 def relax(sim, test: BlockTest) -> dict:
     """Let the freshly bonded specimen find its equilibrium (cohesion and gravity on)."""
     ld = test.loading
-    settle = SettleMonitor(ld.relax_speed_m_s, 0.02)
+    monitor = SettleMonitor(ld.relax_speed_m_s, 0.02)
     t0 = sim.time_s
     if ld.relax_max_s > 0:
-        sim.run(duration_s=ld.relax_max_s, callback=settle.update,
-                every=max(1, int(round(0.005 / sim.settings.time_step_s))))
-    return {"relax_simulated_s": sim.time_s - t0, "relaxed": settle.settled(sim),
-            "rms_speed_m_s": settle.rms_speed_m_s}
+        sim.run(duration_s=ld.relax_max_s, callback=monitor.update, every=steps_of(sim, 0.005))
+    return {"relax_simulated_s": sim.time_s - t0, "relaxed": monitor.settled(sim),
+            "rms_speed_m_s": monitor.rms_speed_m_s}
 
 
 def _grips(sim, thickness_m: float):
@@ -622,7 +610,7 @@ class _BlockRecording:
         self.rec = RerunRecorder(path)
         self.interval = frame_interval_s
         self.next_t = -1.0
-        self.drawn: set[str] = set()
+        self.walls = WallDrawing()
         self.frame(sim, 0.0, 0.0)
 
     def frame(self, sim, stress_pa: float, strain: float) -> None:
@@ -636,14 +624,7 @@ class _BlockRecording:
         colors = broken_bond_colors(sim.n, bonds)
         self.rec.log_particles(sim.time_s, x[act], sim.radii()[act], colors[act])
         self.rec.log_bonds(sim.time_s, x, bonds)
-        for k, (verts, tris) in enumerate(sim.wall_meshes()):
-            entity = f"world/walls/{sim.walls[k].name}"
-            if sim.wall_enabled(k):  # glued grips: no walls; the parked platen is not drawn
-                self.rec.log_mesh(entity, verts, tris, static=False, t_s=sim.time_s)
-                self.drawn.add(entity)
-            elif entity in self.drawn:  # switched off since the last frame
-                self.rec.clear(entity, sim.time_s)
-                self.drawn.discard(entity)
+        self.walls.update(self.rec, sim)  # glued grips: no walls; the parked platen is not drawn
         self.rec.log_scalar("series/stress_kpa", sim.time_s, stress_pa / 1e3)
         self.rec.log_scalar("series/strain", sim.time_s, strain)
         counts = sim.bond_counts()
@@ -654,3 +635,38 @@ class _BlockRecording:
 
     def close(self, success: bool = True) -> None:
         self.rec.close(success=success)
+
+
+# ---- command line and registry --------------------------------------------------------------
+
+def _add_arguments(p) -> None:
+    p.add_argument("--mode", choices=("compression", "tension"),
+                   help="loading mode (default: loading.mode, compression)")
+
+
+def _overrides_from(args) -> list[str]:
+    return [f"loading.mode={args.mode}"] if getattr(args, "mode", None) else []
+
+
+def _report(result: dict) -> str:
+    b = result["bonds"]
+    modulus = result["modulus_pa"]
+    return (f"{result['mode']} ({result['ends']}): strength {result['strength_kpa']:.3g} kPa "
+            f"({result['status']}, peak at strain {result['strain_at_peak']:.4f} of "
+            f"{result['max_strain']:.3g}), modulus "
+            f"{modulus / 1e6 if modulus else float('nan'):.3g} MPa; bonds {b['formed']} formed, "
+            f"{b['broken_tension']} broken in tension, {b['broken_shear']} in shear; "
+            f"{result['wall_s']:.0f} s")
+
+
+TEST = register(VirtualTest(
+    name="block", help="bonded compacted-layer block: unconfined compression or tension strength",
+    description="Pack a cylinder of grains, bond them with parallel bonds ([bonds]: the "
+                "paper's compacted-layer parameters by default) and load it in unconfined "
+                "compression between platens or in direct tension between glued grips; "
+                "reports the strength, modulus and the crack pattern (broken bonds).",
+    responses=("strength_kpa", "modulus_pa"), default_config=default_config, parse=parse, run=run_block,
+    fidelity_help="quick: a 20 mm x 40 mm cylinder; paper: the standard 39.1 mm x 80 mm one",
+    set_example="bonds.critical_normal_stress_pa=3.1e4 or loading.max_strain=0.05",
+    record_help="rerun recording of the loading (.rrd)",
+    add_arguments=_add_arguments, overrides_from=_overrides_from, report=_report))

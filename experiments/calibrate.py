@@ -32,15 +32,12 @@ from soil_dem.stats import (Factor, box_behnken, central_composite, evaluate_poi
                             interaction_terms, linear_terms, plackett_burman, quadratic_terms,
                             rotatable_alpha, two_level_factorial)
 
-from .campaign import RunLog, RunSpec, default_workers, execute, number
-from .funnel import default_config, parse, run_funnel
+from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
 PAPER_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
                  "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=3:15")
 DESIGNS = ("ccd", "ccf", "bbd", "factorial", "pb")
-EXTRA_COLUMNS = ["heap_status", "ended_by", "angle_sd_deg", "wall_angle_deg", "particles_lost",
-                 "particles_in_funnel", "simulated_s"]
 
 
 @dataclass(frozen=True)
@@ -107,22 +104,6 @@ def factor_objects(specs: list[FactorSpec], extreme: float) -> list[Factor]:
     return out
 
 
-def funnel_worker(spec: RunSpec, base_config: dict, response_key: str) -> dict:
-    """One virtual funnel test at a design point (runs in a worker process)."""
-    config = apply_overrides(base_config, spec.point)
-    config["seed"] = spec.seed
-    result = run_funnel(config, progress=False)
-    value = result.get(response_key)
-    status = "ok" if result["status"] in ("heap", "flat") and value is not None else result["status"]
-    return {"status": status, "response": value, "wall_s": result["wall_s"],
-            "heap_status": result["status"], "ended_by": result["ended_by"],
-            "angle_sd_deg": result["angle_sd_deg"],
-            "wall_angle_deg": result["measurement"].get("wall_angle_deg"),
-            "particles_lost": result["particles_lost"],
-            "particles_in_funnel": result["particles_in_funnel"], "simulated_s": result["simulated_s"],
-            "error": "" if status == "ok" else result["message"]}
-
-
 def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str = PAPER_FACTORS,
               response: str = "angle_of_repose_deg", target: float = 36.6, tolerance: float = 0.45,
               replicates: int = 3, fidelity: str = "quick", workers: int | None = None,
@@ -134,17 +115,15 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
     if replicates < 1 or verification_seeds < 0:
         raise ValueError("--replicates must be >= 1 and --verification-seeds >= 0")
     specs = parse_factors(factors)
-    base = default_config(fidelity, preset, overrides, seed)
-    for s in specs:  # every factor must be a configuration key (checked before running)
-        parse(apply_overrides(base, {s.key: s.low}))
-    parse(base)
+    plan = plan_tests([response], specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
+    (name, (test, base, _)), = plan.items()
     coded, extreme, terms = coded_design(design, len(specs), n_centre)
     fac = factor_objects(specs, extreme)
     real = np.column_stack([f.decode(coded[:, i]) for i, f in enumerate(fac)])
     keys = [s.key for s in specs]
-    runs = [RunSpec(f"d{p:03d}r{r}", "design", seed + r, dict(zip(keys, map(float, real[p]))))
+    runs = [RunSpec(f"d{p:03d}r{r}", "design", seed + r, dict(zip(keys, map(float, real[p])), **{TEST_KEY: name}))
             for r in range(replicates) for p in range(len(real))]
-    log = RunLog.open(out / "runs.csv", keys, EXTRA_COLUMNS)
+    log = RunLog.open(out / "runs.csv", keys, ["test", "test_status", *test.extra_columns])
     workers = workers or default_workers()
     previous = out / "campaign.json"
     if previous.exists():
@@ -154,17 +133,17 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
             raise ValueError(f"{out} holds a {strategy} campaign; use another --out for a CCD campaign")
     atomic_write_json(out / "campaign.json", {
         "strategy": "ccd", "preset": preset, "design": design, "factors": [s.__dict__ for s in specs],
-        "response": response, "target": target, "tolerance": tolerance, "replicates": replicates,
-        "fidelity": fidelity, "seed": seed, "n_centre": n_centre, "config": base})
-    execute(runs, funnel_worker, (base, response), log, workers=workers, scheduler=scheduler,
+        "response": response, "test": name, "target": target, "tolerance": tolerance,
+        "replicates": replicates, "fidelity": fidelity, "seed": seed, "n_centre": n_centre, "config": base})
+    execute(runs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
             progress=progress, label="design runs")
     report = analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base)
     optimum = report.get("optimum_x")
     if optimum is not None and verification_seeds:
         vruns = [RunSpec(f"v{k:02d}", "verification", seed + 1000 + k,
-                         {key: float(optimum[s.name]) for key, s in zip(keys, specs)})
+                         {**{key: float(optimum[s.name]) for key, s in zip(keys, specs)}, TEST_KEY: name})
                  for k in range(verification_seeds)]
-        execute(vruns, funnel_worker, (base, response), log, workers=workers, scheduler=scheduler,
+        execute(vruns, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
                 progress=progress, label="verification runs")
         report["verification"] = summarise_verification(log, keys, target, tolerance, out)
     write_report(out, report, specs, design, replicates, fidelity, preset)

@@ -20,9 +20,11 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Callable
 
+from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_text
 
 BASE_COLUMNS = ["run_id", "kind", "seed", "status", "response", "wall_s", "error"]
+TEST_KEY = "_test"  # key of RunSpec.point naming the virtual test (not a configuration key)
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,58 @@ def number(text) -> float:
         return float(text)
     except (TypeError, ValueError):
         return math.nan
+
+
+def _split_overrides(overrides, tests) -> dict:
+    """``--set KEY=VALUE`` for every test, ``--set TEST:KEY=VALUE`` for one."""
+    scoped = {t: [] for t in tests}
+    for item in overrides or []:
+        key, sep, value = item.partition("=")
+        test, colon, rest = key.partition(":")
+        if colon and sep:
+            if test.strip() not in scoped:
+                raise ValueError(f"--set {item!r}: {test.strip()!r} is not a test of this campaign "
+                                 f"({', '.join(scoped)})")
+            scoped[test.strip()].append(f"{rest.strip()}={value}")
+        else:
+            for t in scoped:
+                scoped[t].append(item)
+    return scoped
+
+
+def plan_tests(responses: list, factors: list, *, fidelity: str, preset: str, overrides=None,
+               seed: int = 1) -> dict:
+    """The virtual tests a campaign needs for ``responses``, in order: test name ->
+    (``VirtualTest``, base configuration, the responses it gives).  Every factor must be a
+    configuration key of every test and both its ends valid (checked here, before any run)."""
+    from . import virtual_test
+    tests = {}
+    for response in responses:
+        test = virtual_test.for_response(response)
+        tests.setdefault(test.name, (test, []))[1].append(response)
+    scoped = _split_overrides(overrides, list(tests))
+    plan = {}
+    for name, (test, keys) in tests.items():
+        base = test.default_config(fidelity, preset, scoped[name], seed)
+        test.parse(base)
+        for factor in factors:
+            for value in (factor.low, factor.high):
+                test.parse(apply_overrides(base, {factor.key: value}))
+        plan[name] = (test, base, tuple(keys))
+    return plan
+
+
+def test_worker(spec: RunSpec, plan: dict) -> dict:
+    """One run of a virtual test at a point (runs in a worker process).  ``spec.point`` names
+    the test (:data:`TEST_KEY`) and holds configuration overrides; ``plan`` maps each test name
+    to (``VirtualTest``, base configuration, the response keys the campaign needs)."""
+    name = spec.point[TEST_KEY]
+    test, base, keys = plan[name]
+    config = apply_overrides(base, {k: v for k, v in spec.point.items() if k != TEST_KEY})
+    config["seed"] = spec.seed
+    outcome = test.outcome(test.run(config, progress=False), keys)
+    outcome["test"] = name
+    return outcome
 
 
 def guarded(worker: Callable, spec: RunSpec, *args) -> dict:

@@ -1,8 +1,10 @@
 """``soil-dem``: a thin command line over the experiments.
 
-Each command lives in its own module, which exposes ``add_command(subparsers)``; the
-function it registers with ``set_defaults(func=...)`` receives the parsed arguments and
-returns the process exit code.
+Every registered virtual test (:mod:`experiments.virtual_test`) gets a command of its own
+name (and of each of its aliases) with the shared options (:func:`add_test_arguments`) and
+its own; the other commands live in their own modules, which expose
+``add_command(subparsers)``.  The function a command registers with ``set_defaults(func=...)``
+receives the parsed arguments and returns the process exit code.
 """
 from __future__ import annotations
 
@@ -10,18 +12,43 @@ import argparse
 import importlib
 import sys
 
-# module (inside ``experiments``) -> the command(s) it provides; imported lazily so that
-# ``soil-dem lab`` does not pay for Taichi start-up.
+from . import virtual_test
+from .common import add_test_arguments, command_config
+
+# module (inside ``experiments``) -> the command(s) it provides besides the virtual tests
 COMMAND_MODULES = (
-    "experiments.funnel_command",
     "experiments.calibrate_command",
-    "experiments.density_command",
-    "experiments.shear_command",
-    "experiments.block_command",
     "experiments.rsm_command",
     "experiments.lab",
     "experiments.bench_command",
 )
+
+
+def add_test_command(subparsers, test: virtual_test.VirtualTest, name: str, fixed: tuple = ()) -> None:
+    """``soil-dem NAME``: run ``test`` once (``fixed``: --set items of an alias)."""
+    p = subparsers.add_parser(name, help=test.help if not fixed else f"soil-dem {test.name} with {', '.join(fixed)}",
+                              description=test.description or test.help,
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_test_arguments(p, fidelity_help=test.fidelity_help or "quick or paper fidelity",
+                       set_example=test.set_example, record_help=test.record_help)
+    if test.add_arguments is not None and not fixed:
+        test.add_arguments(p)
+    p.set_defaults(func=run_test, test=test, fixed=tuple(fixed))
+
+
+def run_test(args) -> int:
+    test = args.test
+    extra = list(args.fixed) + (test.overrides_from(args) if test.overrides_from and not args.fixed else [])
+    config = command_config(args, test, extra)
+    if config is None:
+        return 0
+    options = test.run_options(args) if test.run_options and not args.fixed else {}
+    result = test.run(config, out_dir=args.out, record=args.record, progress=not args.quiet, **options)
+    for warning in result.get("warnings", []):
+        print(f"warning: {warning}", file=sys.stderr)
+    line = test.report(result) if test.report else f"status: {result.get('status')}"
+    print(f"{line}  -> {args.out}/result.json")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="DEM simulation and calibration of agricultural soils.",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for test in virtual_test.tests().values():
+        if test.command:
+            add_test_command(subparsers, test, test.name)
+            for alias, fixed in test.aliases.items():
+                add_test_command(subparsers, test, alias, fixed)
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_command(subparsers)
     return parser

@@ -169,23 +169,48 @@ class BondTracker:
 
 
 class Progress:
-    """One status line on stderr: simulated time, particles moving, ETA."""
+    """A status line on stderr: simulated time of the phase (and its percent of ``total_s``
+    when that is finite), ``extra``, wall time and an ETA from the simulation's own pace since
+    the first update (start-up and compilation left out).  On a terminal the line is redrawn in
+    place every ``every_wall_s``; otherwise (a log file) a plain line is written every
+    ``log_every_wall_s``."""
 
-    def __init__(self, total_s: float, label: str, enabled: bool = True, every_wall_s: float = 2.0):
-        self.total_s, self.label, self.enabled, self.every = total_s, label, enabled, every_wall_s
+    def __init__(self, total_s: float, label: str, enabled: bool = True, every_wall_s: float = 2.0,
+                 log_every_wall_s: float = 30.0, stream=None):
+        self.total_s, self.label, self.enabled = total_s, label, enabled
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every = every_wall_s if self.tty else log_every_wall_s
         self.start = time.perf_counter()
+        self.origin: tuple[float, float] | None = None  # (wall, simulated) at the first update
         self.last = -math.inf
+        self.shown = False
 
     def show(self, sim_time_s: float, extra: str = "", force: bool = False) -> None:
         now = time.perf_counter()
+        if self.origin is None:
+            self.origin = (now, sim_time_s)
         if not self.enabled or (now - self.last < self.every and not force):
             return
         self.last = now
+        self.shown = True
         elapsed = now - self.start
-        eta = elapsed * (self.total_s - sim_time_s) / sim_time_s if sim_time_s > 0 else math.nan
-        print(f"\r{self.label}: t = {sim_time_s:6.3f}/{self.total_s:.2f} s  {extra}  "
-              f"wall {elapsed:6.1f} s  ETA <= {eta:6.0f} s ", end="", file=sys.stderr, flush=True)
+        text = f"{self.label}: t = {sim_time_s:6.3f}"
+        if math.isfinite(self.total_s) and self.total_s > 0:
+            text += f"/{self.total_s:.2f} s ({100.0 * min(sim_time_s / self.total_s, 1.0):3.0f} %)"
+            wall0, sim0 = self.origin
+            pace = (now - wall0) / (sim_time_s - sim0) if sim_time_s > sim0 else math.nan
+            eta = pace * (self.total_s - sim_time_s)
+            eta_text = f"ETA <= {eta:5.0f} s" if math.isfinite(eta) else "ETA ?"
+        else:
+            text += " s"
+            eta_text = ""
+        line = f"{text}  {extra}  wall {elapsed:6.1f} s  {eta_text}"
+        if self.tty:
+            print(f"\r{line} ", end="", file=self.stream, flush=True)
+        else:
+            print(line, file=self.stream, flush=True)
 
     def done(self) -> None:
-        if self.enabled:
-            print(file=sys.stderr)
+        if self.enabled and self.tty and self.shown:
+            print(file=self.stream)

@@ -40,9 +40,10 @@ from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import SimulationSettings
 
-from .common import Progress, SettleMonitor, check_materials, experiment_config, parse_sections
-from .specimen import (ParticleSpec, PourRecording, PourSpec, SettleSpec,
-                       fill_cylinder, fit_time_step, random_velocities)
+from .common import check_materials, experiment_config, parse_sections
+from .specimen import (ParticleSpec, PourRecording, PourSpec, SettleSpec, fill_cylinder, fit_time_step,
+                       random_velocities, settle)
+from .virtual_test import VirtualTest, register
 
 #: inner diameter and height of the standard 100 cm^3 ring cutter [m]
 STANDARD_RING_DIAMETER_M = 0.05046
@@ -241,26 +242,9 @@ def _pour(test: DensityTest, mats: MaterialSet, seed: int, density: float, recor
     wall_start = time.perf_counter()
     p = test.particles
     sim, note = build(test, with_density(mats, p.material, density), seed)
-    run = test.run
-    every = max(1, int(round(run.check_interval_s / sim.settings.time_step_s)))
-    settle = SettleMonitor(run.settle_speed_m_s, run.settle_hold_s)
-    bar = Progress(run.max_time_s, label, progress)
-    recorder = _DensityRecording(record, sim, run.frame_interval_s) if record else None
-    state = {"ended_by": "max_time"}
-
-    def observe(s) -> bool:
-        done = settle.update(s)
-        bar.show(s.time_s, f"moving {settle.moving:6d}/{s.n}")
-        if recorder:
-            recorder.frame(s, settle)
-        if done:
-            state["ended_by"] = "settled"
-        return done
-
-    try:
-        sim.run(duration_s=run.max_time_s, callback=observe, every=every)
-    finally:
-        bar.done()
+    recorder = _DensityRecording(record, sim, test.run.frame_interval_s) if record else None
+    monitor = settle(sim, test.run, label=label, progress=progress, recorder=recorder)
+    ended_by = "settled" if monitor.settled(sim) else "max_time"
     act = sim.active()
     m = measure(sim.positions()[act], sim.radii()[act], sim.masses()[act], test.ring, density)
     kept = np.zeros(sim.n, bool)
@@ -270,13 +254,13 @@ def _pour(test: DensityTest, mats: MaterialSet, seed: int, density: float, recor
     m.update({
         "particles_poured": sim.n,
         "particles_lost": int((~act).sum()),
-        "ended_by": state["ended_by"],
+        "ended_by": ended_by,
         "simulated_s": sim.time_s,
         "wall_s": time.perf_counter() - wall_start,
         "time_step_s": sim.settings.time_step_s,
         "rayleigh_time_step_s": sim.rayleigh_time_step_s,
         "time_step_note": note,
-        "kinetic_energy_j": settle.kinetic_energy_j,
+        "kinetic_energy_j": monitor.kinetic_energy_j,
         "engine": sim.stats(),
     })
     return m
@@ -390,3 +374,45 @@ class _DensityRecording(PourRecording):
                                np.full_like(phi, ring.height_m)])
         self.rec.log_lines("world/rim", [rim], color=(255, 40, 40))
         self.rec.close()
+
+
+# ---- command line and registry --------------------------------------------------------------
+
+def _add_arguments(p) -> None:
+    p.add_argument("--target-bulk-density-kg-m3", type=float, default=None, metavar="RHO",
+                   help="find the particle density giving this bulk density "
+                        "(= --set inverse.target_bulk_density_kg_m3=RHO; default: no inverse)")
+
+
+def _overrides_from(args) -> list[str]:
+    if getattr(args, "target_bulk_density_kg_m3", None) is None:
+        return []
+    return [f"inverse.target_bulk_density_kg_m3={args.target_bulk_density_kg_m3!r}"]
+
+
+def _report(result: dict) -> str:
+    line = (f"bulk density {result['bulk_density_kg_m3']:.1f} kg/m3  packing fraction "
+            f"{result['packing_fraction']:.4f}  particles {result['particles']} (of "
+            f"{result['particles_poured']} poured)  particle density "
+            f"{result['particle_density_kg_m3']:.1f} kg/m3 ({result['mode']})")
+    if result["inverse"]:
+        inv = result["inverse"]
+        line += (f"  target {inv['target_bulk_density_kg_m3']:.1f} kg/m3: "
+                 f"{'converged' if inv['converged'] else 'NOT converged'} "
+                 f"({100 * inv['relative_error']:+.2f} %, {len(inv['iterations'])} runs)")
+    return f"{line}  {result['fill_status']}, {result['total_wall_s']:.0f} s"
+
+
+TEST = register(VirtualTest(
+    name="density", help="virtual ring-cutter density test",
+    description="Pour particles into a ring cutter, let them settle, strike off at the rim "
+                "and report bulk density, packing fraction and particle count.  With "
+                "--target-bulk-density-kg-m3, find the particle density that gives that bulk "
+                "density (EDEM users often enter the measured bulk density, e.g. 1622.5 kg/m3 "
+                "for the saline soil, as the particle density).",
+    responses=("bulk_density_kg_m3",), default_config=default_config, parse=parse, run=run_density,
+    fidelity_help="quick: a 50 cm^3 ring; paper: the standard 100 cm^3 ring cutter",
+    set_example="ring.diameter_m=0.0618 or soil-soil.surface_energy_j_m2=0",
+    record_help="write a rerun .rrd recording (of the last pour) to this file",
+    add_arguments=_add_arguments, overrides_from=_overrides_from, report=_report,
+    extra_columns=("packing_fraction", "particles", "fill_status")))

@@ -120,6 +120,7 @@ __all__ = [
     "write_profile_csv",
     "write_measurement_json",
     "plot_heap",
+    "cone_radius_height",
     "STATUS_HEAP",
     "STATUS_FLAT",
     "STATUS_NO_HEAP",
@@ -742,6 +743,14 @@ def _cone_fit(profiles: list[SectorProfile], floor: float, plate_top: float,
     return {"angle_deg": _angle_z_of_r(fit["b"]), "r2": fit["r2"],
             "apex_height_m": fit["a"] - plate_top, "n_points": fit["n"],
             "method": FIT_Z_OF_R}
+
+
+def cone_radius_height(volume_m3: float, angle_deg: float) -> tuple[float, float]:
+    """Base radius and height of a cone of ``volume_m3`` whose flank rises at ``angle_deg``
+    (the heap a charge of that bulk volume forms at that angle of repose)."""
+    tan = math.tan(math.radians(angle_deg))
+    radius = (3.0 * volume_m3 / (math.pi * tan)) ** (1.0 / 3.0)
+    return radius, radius * tan
 
 
 # -- output ----------------------------------------------------------------------------

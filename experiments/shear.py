@@ -72,7 +72,8 @@ from .common import (BondTracker, Progress, SettleMonitor, check_materials, chec
                      experiment_config, parse_sections)
 from .plotting import figure, save_png
 from .specimen import (InsertionSpec, ParticleSpec, PourRecording, SettleSpec, fill_cylinder,
-                       fit_time_step, random_velocities)
+                       fit_time_step, random_velocities, settle)
+from .virtual_test import VirtualTest, register
 
 DATA_DIR = Path(__file__).parent / "data"
 LAB_TABLE = DATA_DIR / "paper_table1_direct_shear.csv"
@@ -486,22 +487,11 @@ def fill(test: ShearTest, mats: MaterialSet, seed: int, progress: bool = True, r
     """Pour and settle the specimen under gravity (platen parked), then seat it under the
     seating stress; returns (sim, info).  ``record``: a rerun recording of the pour."""
     sim, info = build(test, mats, seed)
-    run = test.fill
-    every = max(1, int(round(run.check_interval_s / sim.settings.time_step_s)))
-    settle = SettleMonitor(run.settle_speed_m_s, run.settle_hold_s)
-    bar = Progress(run.max_time_s, f"shear box fill ({sim.n} particles)", progress)
-    recorder = PourRecording(record, sim, run.frame_interval_s) if record else None
-
-    def observe(s) -> bool:
-        done = settle.update(s)
-        bar.show(s.time_s, f"moving {settle.moving:6d}/{s.n}")
-        if recorder:
-            recorder.frame(s, settle)
-        return done
-
+    recorder = PourRecording(record, sim, test.fill.frame_interval_s) if record else None
+    bar = Progress(math.inf, f"shear box seating ({sim.n} particles)", progress)
     try:
-        sim.run(duration_s=run.max_time_s, callback=observe, every=every)
-        settled = settle.settled(sim)
+        settled = settle(sim, test.fill, label=f"shear box fill ({sim.n} particles)", progress=progress,
+                         recorder=recorder).settled(sim)
         seat_kpa = test.consolidation.seating_fraction * min(test.consolidation.stresses_kpa)
 
         def on_check(s, phase, stress):
@@ -1096,3 +1086,66 @@ class _ShearRecording:
         if success:
             self.next_t = -1.0
         self.rec.close(success=success)
+
+
+# ---- command line and registry --------------------------------------------------------------
+
+def parse_stresses(text: str) -> list[float]:
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"--stresses {text!r}: expected comma-separated numbers in kPa") from None
+    if not values:
+        raise ValueError("--stresses: give at least one stress")
+    return values
+
+
+def _add_arguments(p) -> None:
+    p.add_argument("--stresses", metavar="KPA,KPA,...",
+                   help="vertical stresses in kPa (default 100,200,300,400)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="run the stresses in this many parallel processes (default 1)")
+
+
+def _overrides_from(args) -> list[str]:
+    if getattr(args, "workers", 1) < 1:
+        raise ValueError(f"--workers {args.workers}: must be >= 1")
+    if not getattr(args, "stresses", None):
+        return []
+    return [f"consolidation.stresses_kpa={parse_stresses(args.stresses)!r}"]
+
+
+def _run_options(args) -> dict:
+    return {"workers": args.workers}
+
+
+def _report(result: dict) -> str:
+    lines = [f"{s['target_normal_stress_kpa']:7.1f} kPa: measured normal {s['normal_stress_kpa']:7.1f} "
+             f"kPa  peak shear {s['peak_shear_kpa']:7.2f} kPa at {s['peak_displacement_mm']:.2f} mm"
+             f"  I = {s['inertial_number']:.1e}  overlap mean {100 * s['overlap_ratio']['mean']:.1f} %"
+             for s in result["stresses"]]
+    if result["cohesion_kpa"] is not None:
+        text = (f"Mohr-Coulomb: c = {result['cohesion_kpa']:.2f} kPa, phi = "
+                f"{result['friction_angle_deg']:.2f} deg")
+        if result["lab"]:
+            lab = result["lab"]["mohr_coulomb"]
+            text += f"  (lab: c = {lab['cohesion_kpa']:.2f} kPa, phi = {lab['friction_angle_deg']:.2f} deg)"
+    else:
+        text = "Mohr-Coulomb: needs at least two distinct stresses"
+    return "\n".join(lines + [f"{text}  {result['wall_s']:.0f} s"])
+
+
+TEST = register(VirtualTest(
+    name="shear", help="virtual direct-shear test (Mohr-Coulomb c and phi)",
+    description="Fill a split cylindrical shear box, consolidate it under a servo-controlled "
+                "platen to each vertical stress, shear it quasi-statically and fit "
+                "Mohr-Coulomb c and phi to the peak strengths; compared with the lab points "
+                "(the paper's Table 1).",
+    responses=("cohesion_kpa", "friction_angle_deg"), default_config=default_config, parse=parse,
+    run=run_shear,
+    fidelity_help="quick: a 40 mm x 16 mm box, 4 mm of shear; paper: the ZJ 61.8 mm x 20 mm box, 6 mm",
+    set_example="soil.shear_modulus_pa=3.76e7, shear.max_displacement_m=0.004 or bonds.enabled=true "
+                "(a bonded specimen)",
+    record_help="rerun recordings, one per stress: FILE_<stress>kpa.rrd",
+    add_arguments=_add_arguments, overrides_from=_overrides_from, run_options=_run_options,
+    report=_report))

@@ -1,10 +1,12 @@
 """Specimen-making pieces shared by the virtual tests: particles, insertion on a jittered
-lattice with seeded random velocities, a settling run, the time step, a recording of a pour."""
+lattice with seeded random velocities, a settling run (:func:`settle`), the time step, a
+recording of a pour."""
 from __future__ import annotations
 
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -12,7 +14,7 @@ from soil_dem.materials import MaterialSet, rayleigh_time_step
 from soil_dem.particles import CylinderRegion, SizeDistribution, fill_region
 from soil_dem.settings import SimulationSettings
 
-from .common import check_number
+from .common import Progress, SettleMonitor, check_number
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,20 @@ class ParticleSpec:
     def distribution(self) -> SizeDistribution:
         return SizeDistribution(tuple(self.radii_m), tuple(self.mass_fractions))
 
+    @property
+    def largest_diameter_m(self) -> float:
+        return 2.0 * max(self.radii_m)
+
+    @property
+    def mean_radius_m(self) -> float:
+        """Mass-weighted mean radius (the sieve's mean size): the 'mean grain'."""
+        return float(np.dot(self.mass_fractions, self.radii_m))
+
+    def bulk_volume_m3(self, count: int, packing_fraction: float) -> float:
+        """Bulk volume of ``count`` particles (number fractions of the distribution) packed
+        at ``packing_fraction``."""
+        return count * self.distribution.mean_particle_mass(1.0) / packing_fraction
+
     def count_for_volume(self, volume_m3: float, packing_fraction: float) -> int:
         """Particles whose solid volume fills ``volume_m3`` at ``packing_fraction``."""
         if self.count:
@@ -85,6 +101,37 @@ class PourSpec(InsertionSpec):
                              "must be in [0.05, 0.74]")
         if not 0 <= self.surplus_fraction <= 5:
             raise ValueError(f"pour.surplus_fraction = {self.surplus_fraction} must be in [0, 5]")
+
+
+def steps_of(sim, interval_s: float) -> int:
+    """Whole time steps in ``interval_s`` of simulated time (at least one)."""
+    return max(1, int(round(interval_s / sim.settings.time_step_s)))
+
+
+def settle(sim, spec: SettleSpec, *, label: str, progress: bool = True, recorder=None,
+           status: Callable | None = None) -> SettleMonitor:
+    """Run ``sim`` until its packing has settled (:class:`SettleMonitor` with ``spec``'s speed
+    and hold time) or for ``spec.max_time_s``, checking every ``spec.check_interval_s``.
+
+    Each check shows a progress line (``status(sim)``: the text after the time, default the
+    count of moving particles) and hands the state to ``recorder.frame(sim, monitor)``.
+    Returns the monitor: ``monitor.settled(sim)`` says whether the criterion held."""
+    monitor = SettleMonitor(spec.settle_speed_m_s, spec.settle_hold_s)
+    t0 = sim.time_s
+    bar = Progress(spec.max_time_s, label, progress)
+
+    def observe(s) -> bool:
+        done = monitor.update(s)
+        bar.show(s.time_s - t0, status(s) if status else f"moving {monitor.moving:6d}/{s.n}")
+        if recorder is not None:
+            recorder.frame(s, monitor)
+        return done
+
+    try:
+        sim.run(duration_s=spec.max_time_s, callback=observe, every=steps_of(sim, spec.check_interval_s))
+    finally:
+        bar.done()
+    return monitor
 
 
 def fit_time_step(settings: SimulationSettings, mats: MaterialSet, material: str,
@@ -135,9 +182,33 @@ def fill_cylinder(radius_m: float, bottom_z_m: float, count: int, dist: SizeDist
     raise ValueError(f"could not place {count} particles in a cylinder of radius {radius_m} m")
 
 
+class WallDrawing:
+    """Draws a simulation's walls into a recording as they move (a wall is logged again when
+    its state row changed since it was last drawn) and clears a wall once switched off."""
+
+    def __init__(self):
+        self.drawn: dict[str, np.ndarray] = {}
+
+    def update(self, rec, sim) -> None:
+        rows = sim.wall_state()
+        meshes = None
+        for k, wall in enumerate(sim.walls):
+            entity = f"world/walls/{wall.name or f'wall{k}'}"
+            if not sim.wall_enabled(k):
+                if entity in self.drawn:  # switched off since the last frame
+                    rec.clear(entity, sim.time_s)
+                    del self.drawn[entity]
+                continue
+            last = self.drawn.get(entity)
+            if last is None or not np.array_equal(last, rows[k]):
+                meshes = meshes or sim.wall_meshes()
+                rec.log_mesh(entity, *meshes[k], static=False, t_s=sim.time_s)
+                self.drawn[entity] = rows[k].copy()
+
+
 class PourRecording:
-    """Rerun recording of a pour: the walls, the particles (by size) every ``frame_interval_s``,
-    the kinetic energy and the moving-particle count."""
+    """Rerun recording of a pour: the walls (as they move), the particles (by size) every
+    ``frame_interval_s``, the kinetic energy and the moving-particle count."""
 
     def __init__(self, path, sim, frame_interval_s: float):
         from soil_dem.recording import RerunRecorder, size_colors
@@ -147,14 +218,14 @@ class PourRecording:
         radii = sim.radii()
         self.classes = sorted(set(radii.tolist()))
         self.colors = size_colors(radii, classes=self.classes)
-        for wall, (verts, tris) in zip(sim.walls, sim.wall_meshes()):
-            self.rec.log_mesh(f"world/walls/{wall.name or 'wall'}", verts, tris)
+        self.walls = WallDrawing()
         self.frame(sim, None)
 
     def frame(self, sim, settle) -> None:
         if sim.time_s + 1e-12 < self.next_t:
             return
         self.next_t = sim.time_s + self.interval
+        self.walls.update(self.rec, sim)
         act = sim.active()
         self.rec.log_particles(sim.time_s, sim.positions()[act], sim.radii()[act], self.colors[act])
         if settle is not None:

@@ -2,7 +2,6 @@
 resume, parallel batches, missing responses, several responses, the registry and the CLI."""
 import csv
 import dataclasses
-import importlib.util
 import json
 import sys
 import textwrap
@@ -10,10 +9,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from experiments import bayes
-from experiments.bayes import (SYNTHETIC_FACTORS, TESTS, ResponseTarget, bayes_calibrate, parse_responses,
-                               synthetic_angle, synthetic_bayes_runs, synthetic_ccd_runs, synthetic_cohesion,
-                               synthetic_density)
+from experiments import synthetic, virtual_test
+from experiments.bayes import ResponseTarget, bayes_calibrate, parse_responses
+from experiments.synthetic import (SYNTHETIC_FACTORS, synthetic_angle, synthetic_bayes_runs, synthetic_ccd_runs,
+                                   synthetic_cohesion, synthetic_density)
 
 ANGLE = [ResponseTarget("synthetic_angle_deg", 36.6, 0.5)]
 
@@ -60,8 +59,8 @@ def test_campaign_resumes_after_a_kill_without_redoing_runs(tmp_path, monkeypatc
     header = (out / "runs.csv").read_text().splitlines()
     (out / "runs.csv").write_text("\n".join(header[:-2]) + "\n")
     calls = []
-    original = bayes.synthetic_funnel
-    monkeypatch.setattr(bayes, "synthetic_funnel", lambda config, progress=False: calls.append(1) or original(config))
+    original = synthetic.synthetic_funnel
+    monkeypatch.setattr(synthetic, "synthetic_funnel", lambda config: calls.append(1) or original(config))
     again = bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=out, seed=4,
                             budget=15, workers=1, progress=False)
     assert len(calls) == 2
@@ -142,38 +141,42 @@ def test_several_responses_narrow_the_consistent_set(tmp_path):
     assert "narrows the set" in text and "Pareto front" in text
 
 
-def test_density_and_shear_entries_are_guarded_and_plug_in_once_present(tmp_path, monkeypatch):
-    assert bayes.RESPONSES["bulk_density_kg_m3"] == "density"
-    assert bayes.RESPONSES["cohesion_kpa"] == bayes.RESPONSES["friction_angle_deg"] == "shear"
-    assert bayes.RESPONSES["angle_of_repose_deg"] == "funnel"
-    monkeypatch.setitem(TESTS, "density", dataclasses.replace(TESTS["density"], module="experiments._not_written_yet"))
-    with pytest.raises(ValueError, match="not installed"):
-        bayes_calibrate(responses="bulk_density_kg_m3=1600:20", factors=SYNTHETIC_FACTORS, out=tmp_path / "x")
-    if importlib.util.find_spec("experiments.shear") is None:
-        with pytest.raises(ValueError, match="shear test"):
-            bayes_calibrate(responses="cohesion_kpa=5:1", factors=SYNTHETIC_FACTORS, out=tmp_path / "y")
-    monkeypatch.undo()
-    if all(importlib.util.find_spec(f"experiments.{m}") for m in ("density", "shear")):
-        # the real modules: every paper factor is a key of all three tests (checked before running)
-        with pytest.raises(ValueError, match="need 30 runs with 3 test"):
-            bayes_calibrate(responses="angle_of_repose_deg=36.6:0.5,bulk_density_kg_m3=1622.5:20,"
-                                      "cohesion_kpa=5:1,friction_angle_deg=30:1", budget=1, out=tmp_path / "z")
-    # a module with the documented interface plugs in through the generic worker
+def test_responses_come_from_the_registry_and_a_new_test_plugs_in(tmp_path, monkeypatch):
+    known = virtual_test.responses()
+    assert known["bulk_density_kg_m3"] == "density"
+    assert known["cohesion_kpa"] == known["friction_angle_deg"] == "shear"
+    assert known["angle_of_repose_deg"] == "repose"
+    # the real tests: every paper factor is a key of all three tests (checked before running)
+    with pytest.raises(ValueError, match="need 30 runs with 3 test"):
+        bayes_calibrate(responses="angle_of_repose_deg=36.6:0.5,bulk_density_kg_m3=1622.5:20,"
+                                  "cohesion_kpa=5:1,friction_angle_deg=30:1", budget=1, out=tmp_path / "z")
+    # a module that registers a VirtualTest is reached through the generic worker
     (tmp_path / "fake_density_test.py").write_text(textwrap.dedent("""
-        from experiments.bayes import synthetic_config, synthetic_density_test
-        def default_config(fidelity, preset_name, overrides, seed):
-            return synthetic_config(fidelity, preset_name, overrides, seed)
-        def run_density(config, progress=False):
+        from experiments.synthetic import synthetic_config, synthetic_density_test
+        from experiments.virtual_test import VirtualTest, register
+
+        def run(config, out_dir=None, record=None, progress=False):
             out = synthetic_density_test(config)
-            return {"bulk_density_kg_m3": out["synthetic_density_kg_m3"], "status": "ok", "wall_s": 0.0}
+            return {"fake_density_kg_m3": out["synthetic_density_kg_m3"], "status": "ok", "wall_s": 0.0}
+
+        TEST = register(VirtualTest(name="fake-density", help="a plug-in", responses=("fake_density_kg_m3",),
+                                    default_config=synthetic_config, parse=lambda config: None, run=run,
+                                    command=False))
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setitem(TESTS, "density", dataclasses.replace(TESTS["density"], module="fake_density_test", validate=None))
-    report = bayes_calibrate(responses="bulk_density_kg_m3=1560:6", factors=SYNTHETIC_FACTORS, out=tmp_path / "d",
-                             budget=15, workers=1, progress=False)
-    assert report["runs"] <= 15 and report["observed"]["bulk_density_kg_m3"]["valid"] == report["runs"]
-    assert "consistent_set" in report
-    sys.modules.pop("fake_density_test", None)
+    import fake_density_test  # noqa: F401  (registers the test)
+    try:
+        report = bayes_calibrate(responses="fake_density_kg_m3=1560:6", factors=SYNTHETIC_FACTORS,
+                                 out=tmp_path / "d", budget=15, workers=1, progress=False)
+        assert report["runs"] <= 15 and report["observed"]["fake_density_kg_m3"]["valid"] == report["runs"]
+        assert "consistent_set" in report
+        assert {r["test"] for r in _rows(tmp_path / "d")} == {"fake-density"}
+    finally:
+        virtual_test.unregister("fake-density")
+        sys.modules.pop("fake_density_test", None)
+    with pytest.raises(ValueError, match="already belongs to the repose test"):
+        virtual_test.register(dataclasses.replace(virtual_test.get("synthetic-funnel"), name="x",
+                                                  responses=("angle_of_repose_deg",)))
 
 
 def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
@@ -199,7 +202,7 @@ def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
                         budget=5, progress=False)
 
 
-TINY = ["particles.count=300", "particles.radii_m=[0.001]", "particles.mass_fractions=[1.0]",
+TINY = ["repose.apparatus=funnel", "particles.count=300", "particles.radii_m=[0.001]", "particles.mass_fractions=[1.0]",
         "funnel.top_diameter_m=0.04", "funnel.outlet_diameter_m=0.016", "funnel.height_m=0.02",
         "funnel.outlet_height_m=0.03", "plate.diameter_m=0.1", "run.max_time_s=0.6",
         "run.settle_hold_s=0.1", "soil-soil.surface_energy_j_m2=0", "soil-steel.static_friction=0.8",
@@ -212,9 +215,9 @@ def test_real_funnel_response_is_wired(tmp_path):
                              target=25.0, tolerance=2.0, workers=1, out=out, overrides=TINY, budget=3, initial=2,
                              initial_replicates=0, verification_seeds=1, progress=False)
     rows = _rows(out)
-    assert len(rows) == 3 and {r["test"] for r in rows} == {"funnel"}
-    assert {"heap_status", "ended_by", "angle_of_repose_deg", "soil-soil.static_friction"} <= set(rows[0])
-    assert all(r["heap_status"] for r in rows)
+    assert len(rows) == 3 and {r["test"] for r in rows} == {"repose"}
+    assert {"test_status", "ended_by", "angle_of_repose_deg", "bond_number", "soil-soil.static_friction"} <= set(rows[0])
+    assert all(r["test_status"] for r in rows)
     assert "message" in report and report["runs"] == 3
     assert (out / "report.md").exists() and (out / "verification.csv").exists()
 

@@ -7,12 +7,11 @@ import pytest
 from experiments.calibrate import calibrate, parse_factors
 from experiments.campaign import RunLog, RunSpec, execute
 
-TINY = ["particles.count=500", "particles.radii_m=[0.001]", "particles.mass_fractions=[1.0]",
-        "funnel.top_diameter_m=0.045", "funnel.outlet_diameter_m=0.02", "funnel.height_m=0.02",
-        "funnel.outlet_height_m=0.03", "plate.diameter_m=0.1", "run.max_time_s=1.0",
+TINY = ["repose.apparatus=cylinder", "particles.count=500", "particles.radii_m=[0.001]",
+        "particles.mass_fractions=[1.0]", "fill.settle_hold_s=0.05", "run.max_time_s=1.0",
         "run.settle_hold_s=0.1", "soil-soil.surface_energy_j_m2=0", "soil-steel.static_friction=0.8",
         "simulation.time_step_s=2e-5"]
-FACTORS = "soil-soil.static_friction=0.2:0.6,soil-soil.rolling_friction=0.05:0.3"
+FACTORS = "soil-soil.static_friction=0.3:0.9,soil-soil.rolling_friction=0.2:0.6"
 
 
 def square(spec, offset):

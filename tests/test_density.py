@@ -1,12 +1,11 @@
 """The virtual ring-cutter density test: a small cohesionless pour, the inverse, bad input."""
-import argparse
 import json
 import math
 
 import numpy as np
 import pytest
 
-from experiments import density_command
+from experiments.cli import main as cli_main
 from experiments.density import (default_config, measure, next_particle_density, parse,
                                  run_density, slab_volumes, RingSpec)
 
@@ -103,9 +102,8 @@ def test_next_particle_density_fixed_point_then_secant():
 
 
 def _command(argv):
-    parser = argparse.ArgumentParser()
-    density_command.add_command(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(argv)
+    from experiments.cli import build_parser
+    args = build_parser().parse_args(argv)
     return args.func(args)
 
 
@@ -143,8 +141,5 @@ def test_unknown_section_refused():
 
 
 def test_registered_in_cli_returns_error_code(tmp_path, capsys):
-    from experiments import cli
-    if "experiments.density_command" not in cli.COMMAND_MODULES:
-        pytest.skip("density command not registered in experiments.cli yet")
-    assert cli.main(["density", "--out", str(tmp_path), "--set", "ring.height_m=0"]) == 2
+    assert cli_main(["density", "--out", str(tmp_path), "--set", "ring.height_m=0"]) == 2
     assert "ring.height_m" in capsys.readouterr().err

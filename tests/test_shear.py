@@ -1,11 +1,10 @@
 """The virtual direct-shear test: servo, a cohesionless Mohr-Coulomb series, checks, bad input."""
-import argparse
 import json
 import math
 
 import pytest
 
-from experiments import shear_command
+from experiments.cli import main as cli_main
 from experiments.shear import (contact_estimate, default_config, jkr_overlap, mohr_coulomb, parse,
                                preflight, run_shear)
 from soil_dem.recording import read_recording
@@ -118,9 +117,8 @@ def test_contact_overlap_formulas():
 
 
 def _command(argv):
-    parser = argparse.ArgumentParser()
-    shear_command.add_command(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(argv)
+    from experiments.cli import build_parser
+    args = build_parser().parse_args(argv)
     return args.func(args)
 
 
@@ -187,8 +185,5 @@ def test_print_config_and_stresses(tmp_path, capsys):
 
 
 def test_registered_in_cli_returns_error_code(tmp_path, capsys):
-    from experiments import cli
-    if "experiments.shear_command" not in cli.COMMAND_MODULES:
-        pytest.skip("shear command not registered in experiments.cli yet")
-    assert cli.main(["shear", "--out", str(tmp_path), "--set", "box.height_m=-1"]) == 2
+    assert cli_main(["shear", "--out", str(tmp_path), "--set", "box.height_m=-1"]) == 2
     assert "box.height_m" in capsys.readouterr().err

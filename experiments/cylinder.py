@@ -1,0 +1,154 @@
+"""The lifting-cylinder apparatus of the angle-of-repose test.
+
+A hollow glass cylinder standing on the steel plate is filled with soil; the soil settles;
+the cylinder is lifted at a constant speed and the soil runs out under its rim and forms a
+heap, which settles and is measured like the funnel's.  Unlike a funnel it cannot clog: a
+cohesive soil either slumps into a heap or stands as a plug, and the measurement tells which.
+Published virtual tests of cohesive materials use it for that reason (cylinders of 20-40
+grain diameters, lifted at a few mm/s to a few cm/s).
+
+Dimensions (a 0 in the configuration means "derive it"):
+
+* diameter: the charge at the nominal packing fraction fills the cylinder ``fill_aspect``
+  (1.5) diameters high, so a larger charge is a proportionally larger test;
+* height of the wall: the top of the inserted column of grains (they are inserted on a
+  loose lattice inside it with seeded random speeds up to ``fill_speed_m_s``, which break
+  the lattice's stacks, and fall into place), so no grain starts outside it;
+* lift: at ``lift_speed_m_s`` until the rim is ``clearance_grain_diameters`` largest grains
+  above the highest grain; the cylinder is then taken away (its wall switched off).
+
+Refused before anything runs: a lift speed <= 0, a cylinder narrower than 3 largest grains,
+a wall lower than the inserted charge, and a cylinder taller than the simulation domain.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .specimen import fill_cylinder, random_velocities, settle, steps_of
+
+MIN_GRAIN_DIAMETERS = 3.0
+LIFT_CHECK_S = 0.005  # simulated time between checks of the rim during the lift
+
+
+@dataclass(frozen=True)
+class CylinderGeometry:
+    """Lifting-cylinder dimensions; 0 derives a dimension from the grains and the charge."""
+
+    diameter_m: float = 0.0  # 0: the charge fills fill_aspect x the diameter
+    fill_aspect: float = 1.5  # nominal fill height / diameter
+    height_m: float = 0.0  # wall height; 0: the top of the inserted column
+    lift_speed_m_s: float = 0.05
+    clearance_grain_diameters: float = 1.0  # the rim ends this far above the highest grain
+    fill_speed_m_s: float = 0.3  # seeded random initial speeds of the inserted charge
+    material: str = "glass"
+
+    def __post_init__(self):
+        for key in ("diameter_m", "height_m"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"cylinder.{key} = {value!r} must be >= 0 (0: from the grains)")
+        for key, low, high in (("fill_aspect", 0.1, 20.0), ("lift_speed_m_s", 0.0, 10.0),
+                               ("clearance_grain_diameters", 0.0, 100.0)):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and low < value <= high):
+                raise ValueError(f"cylinder.{key} = {value!r} must be > {low} and <= {high}")
+        if not (isinstance(self.fill_speed_m_s, (int, float)) and 0 <= self.fill_speed_m_s <= 10):
+            raise ValueError(f"cylinder.fill_speed_m_s = {self.fill_speed_m_s!r} must be in [0, 10]")
+
+    def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "CylinderGeometry":
+        """The concrete diameter for grains of ``largest_diameter_m`` and a charge of
+        ``bulk_volume_m3`` (the wall height follows from the insertion, see :func:`insert`)."""
+        diameter = self.diameter_m or (4.0 * bulk_volume_m3 / (math.pi * self.fill_aspect)) ** (1.0 / 3.0)
+        if diameter < MIN_GRAIN_DIAMETERS * largest_diameter_m:
+            raise ValueError(f"cylinder.diameter_m = {diameter:.4g} m is narrower than "
+                             f"{MIN_GRAIN_DIAMETERS:g} largest grains ({largest_diameter_m:.4g} m each)")
+        return dataclasses.replace(self, diameter_m=float(diameter))
+
+    @property
+    def opening_m(self) -> float:
+        return self.diameter_m
+
+
+def insert(geometry: CylinderGeometry, particles, seed: int):
+    """The charge on a jittered lattice inside the cylinder, its initial velocities, and the
+    geometry with its wall height."""
+    packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, particles.count, particles.distribution, seed)
+    highest = float(np.max(packing.positions_m[:, 2] + packing.radii_m))
+    height = geometry.height_m or top
+    if height < highest:
+        raise ValueError(f"cylinder.height_m = {height:.4g} m is lower than the inserted charge "
+                         f"({highest:.4g} m high); give at least that, or 0 (from the charge)")
+    velocities = random_velocities(particles.count, geometry.fill_speed_m_s, seed)
+    return packing, velocities, dataclasses.replace(geometry, height_m=float(height))
+
+
+def walls(geometry: CylinderGeometry) -> list:
+    from soil_dem.walls import Cylinder
+    return [Cylinder(geometry.material, origin_m=(0, 0, 0), radius_m=geometry.diameter_m / 2,
+                     height_m=geometry.height_m, name="cylinder")]
+
+
+WALL = 0  # the cylinder is the first wall of the simulation
+
+
+def form_heap(sim, test, geometry: CylinderGeometry, *, label: str, progress: bool, recorder) -> dict:
+    """Fill (settle inside the cylinder), lift the cylinder clear, let the heap settle."""
+    d_max = test.particles.largest_diameter_m
+    filled = settle(sim, test.fill, label=f"{label} fill", progress=progress, recorder=recorder)
+    fill_top = _highest_top(sim)
+    fill_end_s = sim.time_s
+    sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, geometry.lift_speed_m_s))
+    clear_at = geometry.clearance_grain_diameters * d_max
+    curve = []
+
+    def lift(s) -> bool:
+        rim, top = float(s.wall_state()[WALL, 2]), _highest_top(s)
+        curve.append((s.time_s, rim, top, float(s.wall_forces()[WALL, 2])))
+        if recorder is not None:
+            recorder.frame(s, None)
+        return rim > top + clear_at or rim > geometry.height_m
+
+    sim.run(duration_s=(geometry.height_m + clear_at) / geometry.lift_speed_m_s,
+            callback=lift, every=steps_of(sim, LIFT_CHECK_S))
+    sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, 0.0))
+    cleared = curve[-1][1] > _highest_top(sim) + clear_at if curve else False
+    sim.set_wall_enabled(WALL, False)  # taken away
+    lift_end_s = sim.time_s
+    monitor = settle(sim, test.run, label=f"{label} heap", progress=progress, recorder=recorder)
+    ended_by = "settled" if monitor.settled(sim) else "max_time"
+    if not cleared:
+        ended_by = "not_cleared"
+    t, rim, top, force = (np.array(c) for c in zip(*curve)) if curve else (np.zeros(0),) * 4
+    return {"ended_by": ended_by, "particles_in_apparatus": 0, "monitor": monitor,
+            "fill_settled": filled.settled(sim), "fill_end_s": fill_end_s, "fill_height_m": fill_top,
+            "fill_packing_fraction": _packing_fraction(sim, geometry, fill_top),
+            "lift_end_s": lift_end_s, "lift_s": lift_end_s - fill_end_s,
+            "lift_curve": {"time_s": t.tolist(), "rim_height_m": rim.tolist(), "soil_top_m": top.tolist(),
+                           "wall_force_z_n": force.tolist()},
+            "clog_message": ""}
+
+
+def heap_mask(sim, geometry: CylinderGeometry) -> np.ndarray:
+    return sim.active()
+
+
+def stood(geometry: CylinderGeometry, base_radius_m, largest_diameter_m: float) -> bool:
+    """The soil stood as a column after the lift: the heap's base is no wider than the
+    cylinder plus two grains (a cohesive plug, not an angle of repose)."""
+    return base_radius_m is not None and base_radius_m < geometry.diameter_m / 2 + 2 * largest_diameter_m
+
+
+def _highest_top(sim) -> float:
+    act = sim.active()
+    return float(np.max(sim.positions()[act][:, 2] + sim.radii()[act])) if act.any() else 0.0
+
+
+def _packing_fraction(sim, geometry: CylinderGeometry, height_m: float) -> float:
+    """Solid fraction of the settled fill (grains over the cylinder volume up to their top)."""
+    act = sim.active()
+    solid = float(np.sum(4.0 / 3.0 * math.pi * sim.radii()[act] ** 3))
+    return solid / (math.pi * (geometry.diameter_m / 2) ** 2 * height_m) if height_m > 0 else math.nan
