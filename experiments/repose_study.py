@@ -1,0 +1,291 @@
+"""Studies of the angle-of-repose apparatus, run as resumable campaigns (``soil-dem repose-study``).
+
+* ``clog-map``: a scan of the soil-soil surface energy (log-scaled) at the preset's other
+  parameters, for each apparatus variant (``funnel:10`` = a funnel whose outlet is 10 largest
+  grain diameters, ``cylinder``): status, angle, Bond number per point.  It maps where each
+  apparatus gives an angle, where the funnel clogs and where the soil stands as a plug.
+* ``convergence``: the angle (mean and sd over seeds) against the size of the test (the
+  particle count; the apparatus is sized from the charge) at a few parameter points, for each
+  apparatus variant, with the wall and CPU time of every run.  From it the quick and the
+  reference (``paper``) fidelities are chosen.
+
+Every run is a row of ``DIR/runs.csv`` (:mod:`experiments.campaign`): a study killed part-way
+resumes where it stopped, and a larger one (more sizes, more seeds) reuses the runs it shares.
+``DIR/summary.md`` and ``DIR/<study>.png`` are rewritten from the runs at the end.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from soil_dem.io_utils import atomic_write_text
+
+from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
+from .plotting import figure, save_png
+
+ENERGY_KEY = "soil-soil.surface_energy_j_m2"
+CLOG_MAP_ENERGIES = (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0)
+CLOG_MAP_VARIANTS = ("funnel:5", "funnel:10", "cylinder")
+CONVERGENCE_COUNTS = (2500, 5000, 10000, 20000)
+CONVERGENCE_POINTS = {"no-cohesion": 0.0, "weak-cohesion": 0.0094}  # Bo ~ 0.3 for the paper's grains
+COLUMNS = ["variant", "count", "point", "angle_of_repose_deg", "angle_sd_deg", "cpu_s",
+           "heap_radius_over_mean_diameter", "opening_over_largest_diameter"]
+
+
+def variant_overrides(variant: str) -> dict:
+    """``funnel:K`` -> a funnel whose outlet is K largest grain diameters; ``cylinder``."""
+    name, _, outlet = variant.partition(":")
+    if name == "cylinder" and not outlet:
+        return {"repose.apparatus": "cylinder"}
+    if name == "funnel":
+        try:
+            k = float(outlet) if outlet else 10.0
+        except ValueError:
+            raise ValueError(f"apparatus variant {variant!r}: expected funnel:OUTLET_GRAIN_DIAMETERS") from None
+        return {"repose.apparatus": "funnel", "funnel.outlet_grain_diameters": k}
+    raise ValueError(f"apparatus variant {variant!r}: allowed funnel:K (K largest grain diameters) or cylinder")
+
+
+def _label(value: float) -> str:
+    return f"{value:g}"
+
+
+def clog_map_specs(variants, energies, seed: int) -> list[RunSpec]:
+    specs = []
+    for variant in variants:
+        for energy in energies:
+            point = {**variant_overrides(variant), ENERGY_KEY: float(energy), TEST_KEY: "repose",
+                     "_variant": variant, "_point": _label(energy)}
+            specs.append(RunSpec(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
+    return specs
+
+
+def seeds_for(count: int, seeds: int, large_seeds: int, large_from: int) -> int:
+    return large_seeds if count >= large_from else seeds
+
+
+def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3, large_seeds: int = 2,
+                      large_from: int = 20000) -> list[RunSpec]:
+    specs = []
+    for variant in variants:
+        for name, energy in points.items():
+            for count in counts:
+                for k in range(seeds_for(count, seeds, large_seeds, large_from)):
+                    point = {**variant_overrides(variant), ENERGY_KEY: float(energy), "particles.count": int(count),
+                             TEST_KEY: "repose", "_variant": variant, "_point": name}
+                    specs.append(RunSpec(f"conv-{variant}-{name}-n{count}-s{seed + k}", "convergence",
+                                         seed + k, point))
+    return specs
+
+
+def _strip(spec: RunSpec) -> RunSpec:
+    """The run as the worker sees it: study labels are not configuration keys."""
+    return RunSpec(spec.run_id, spec.kind, spec.seed, {k: v for k, v in spec.point.items() if not k.startswith("_")})
+
+
+def _worker(spec: RunSpec, plan: dict) -> dict:
+    outcome = test_worker(_strip(spec), plan)
+    outcome["variant"], outcome["point"] = spec.point["_variant"], spec.point["_point"]
+    outcome["count"] = spec.point.get("particles.count", plan["repose"][1]["particles"]["count"])
+    return outcome
+
+
+def run_study(study: str, out: str | Path, *, variants=None, energies=None, counts=None, points=None,
+              seeds: int = 3, large_seeds: int = 2, large_from: int = 20000, fidelity: str = "quick",
+              preset: str = "saline-soil", overrides=None, seed: int = 1, workers: int | None = None,
+              progress: bool = True) -> dict:
+    """Run (or resume) a study; returns the summary rows and writes summary.md and the PNG."""
+    out = Path(out)
+    if study == "clog-map":
+        specs = clog_map_specs(variants or CLOG_MAP_VARIANTS, energies or CLOG_MAP_ENERGIES, seed)
+    elif study == "convergence":
+        specs = convergence_specs(variants or ("funnel:10", "cylinder"), counts or CONVERGENCE_COUNTS,
+                                  points or CONVERGENCE_POINTS, seed, seeds, large_seeds, large_from)
+    else:
+        raise ValueError(f"study {study!r}: allowed clog-map, convergence")
+    keys = sorted({k for s in specs for k in s.point if not k.startswith("_") and k != TEST_KEY})
+    factors = []
+    plan = plan_tests(["angle_of_repose_deg"], factors, fidelity=fidelity, preset=preset, overrides=overrides,
+                      seed=seed)
+    test, base, _ = plan["repose"]
+    from soil_dem.config import apply_overrides
+    for s in specs:  # every run's configuration is valid before any runs
+        test.parse(apply_overrides(base, _strip(s).point | {TEST_KEY: None} if False else
+                                   {k: v for k, v in _strip(s).point.items() if k != TEST_KEY}))
+    out.mkdir(parents=True, exist_ok=True)
+    log = RunLog.open(out / "runs.csv", keys, ["test", "test_status", *test.extra_columns, *COLUMNS])
+    execute(specs, _worker, (plan,), log, workers=workers or default_workers(), progress=progress,
+            label=f"{study} runs")
+    rows = log.of_kind(study)
+    summary = summarise(study, rows)
+    write_summary(study, summary, out)
+    return {"study": study, "runs": len(rows), "summary": summary}
+
+
+def summarise(study: str, rows: list) -> list[dict]:
+    """One row per (variant, point, count): statuses, angle mean and sd over the seeds that gave
+    one, heap size, Bond number, mean wall and CPU time."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["variant"], r["point"], int(number(r["count"]))), []).append(r)
+    out = []
+    for (variant, point, count), members in groups.items():
+        angles = np.array([number(r["angle_of_repose_deg"]) for r in members if r["status"] == "ok"])
+        angles = angles[np.isfinite(angles)]
+        statuses: dict = {}
+        for r in members:
+            key = r["test_status"] or r["status"]
+            statuses[key] = statuses.get(key, 0) + 1
+        out.append({
+            "variant": variant, "point": point, "count": count, "runs": len(members),
+            "statuses": statuses, "n_angles": int(angles.size),
+            "angle_mean_deg": float(angles.mean()) if angles.size else None,
+            "angle_sd_deg": float(angles.std(ddof=1)) if angles.size > 1 else None,
+            "bond_number": _mean(members, "bond_number"),
+            "heap_radius_over_mean_diameter": _mean(members, "heap_radius_over_mean_diameter"),
+            "opening_over_largest_diameter": _mean(members, "opening_over_largest_diameter"),
+            "wall_s": _mean(members, "wall_s"), "cpu_s": _mean(members, "cpu_s"),
+        })
+    order = {"clog-map": lambda r: (r["variant"], float(r["point"]) if _is_number(r["point"]) else 0.0),
+             "convergence": lambda r: (r["variant"], r["point"], r["count"])}[study]
+    return sorted(out, key=order)
+
+
+def _is_number(text) -> bool:
+    return math.isfinite(number(text))
+
+
+def _mean(rows, key):
+    values = np.array([number(r.get(key)) for r in rows])
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else None
+
+
+def _fmt(value, spec=".1f", missing="-"):
+    return missing if value is None else format(value, spec)
+
+
+def write_summary(study: str, summary: list, out: Path) -> None:
+    if study == "clog-map":
+        head = ["apparatus", "surface energy (J/m^2)", "Bo", "status", "angle (deg)", "heap radius / d",
+                "wall (s)", "CPU (s)"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in summary:
+            lines.append("| " + " | ".join([
+                r["variant"], r["point"], _fmt(r["bond_number"], ".3g"),
+                ", ".join(f"{k}" + (f" x{v}" if v > 1 else "") for k, v in r["statuses"].items()),
+                _fmt(r["angle_mean_deg"]), _fmt(r["heap_radius_over_mean_diameter"]),
+                _fmt(r["wall_s"], ".0f"), _fmt(r["cpu_s"], ".0f")]) + " |")
+    else:
+        head = ["apparatus", "point", "particles", "seeds (angles)", "angle mean (deg)", "sd (deg)",
+                "heap radius / d", "opening / d_max", "wall per run (s)", "CPU per run (s)", "statuses"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in summary:
+            lines.append("| " + " | ".join([
+                r["variant"], r["point"], f"{r['count']:,}", f"{r['runs']} ({r['n_angles']})",
+                _fmt(r["angle_mean_deg"], ".2f"), _fmt(r["angle_sd_deg"], ".2f"),
+                _fmt(r["heap_radius_over_mean_diameter"]), _fmt(r["opening_over_largest_diameter"]),
+                _fmt(r["wall_s"], ".0f"), _fmt(r["cpu_s"], ".0f"),
+                ", ".join(f"{k} x{v}" for k, v in r["statuses"].items())]) + " |")
+    atomic_write_text(out / "summary.md", f"# {study}\n\n" + "\n".join(lines) + "\n")
+    plot(study, summary, out / f"{study}.png")
+
+
+def plot(study: str, summary: list, path: Path) -> None:
+    fig = figure((8.0, 4.8))
+    ax = fig.add_subplot(1, 1, 1)
+    groups: dict = {}
+    for r in summary:
+        key = r["variant"] if study == "clog-map" else f"{r['variant']}, {r['point']}"
+        groups.setdefault(key, []).append(r)
+    for key, rows in groups.items():
+        if study == "clog-map":
+            x = np.array([max(float(r["point"]), 3e-5) for r in rows])
+            ax.set_xscale("log")
+            ax.set_xlabel("soil-soil surface energy (J/m^2; 0 drawn at 3e-5)")
+        else:
+            x = np.array([r["count"] for r in rows], float)
+            ax.set_xscale("log")
+            ax.set_xlabel("particles")
+        y = np.array([r["angle_mean_deg"] if r["angle_mean_deg"] is not None else np.nan for r in rows])
+        sd = np.array([r["angle_sd_deg"] if r["angle_sd_deg"] is not None else 0.0 for r in rows])
+        line = ax.errorbar(x, y, yerr=sd, marker="o", capsize=3, label=key)
+        if study == "clog-map":
+            for xi, r in zip(x, rows):
+                if r["angle_mean_deg"] is None:
+                    ax.annotate(next(iter(r["statuses"])), (xi, 2.0), rotation=90, fontsize=7,
+                                color=line[0].get_color())
+    ax.axhline(36.6, color="0.5", ls="--", lw=0.8, label="real soil 36.6 deg")
+    ax.set_ylabel("angle of repose (deg)")
+    ax.set_ylim(bottom=0.0)
+    ax.legend(fontsize=7)
+    ax.set_title(f"angle-of-repose apparatus: {study}")
+    save_png(fig, path, dpi=110)
+
+
+# ---- command line -----------------------------------------------------------------------------
+
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{option} {text!r}: expected comma-separated numbers") from None
+
+
+def _points(text: str) -> dict:
+    out = {}
+    for item in [t for t in text.split(",") if t.strip()]:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--points {item!r}: expected NAME=SURFACE_ENERGY")
+        out[name.strip()] = _floats(value, "--points")[0]
+    return out
+
+
+def add_command(subparsers) -> None:
+    import argparse
+    p = subparsers.add_parser(
+        "repose-study", help="clog map and size convergence of the angle-of-repose apparatus",
+        description=__doc__.split("\n\n")[1], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("study", choices=("clog-map", "convergence"), help="which study")
+    p.add_argument("--out", required=True, help="study folder (resumed if it exists)")
+    p.add_argument("--variants", default=None,
+                   help="apparatus variants, e.g. funnel:10,cylinder (default: clog-map "
+                        f"{','.join(CLOG_MAP_VARIANTS)}; convergence funnel:10,cylinder)")
+    p.add_argument("--energies", default=None, help="clog-map surface energies in J/m^2 (default "
+                                                    f"{','.join(map(_label, CLOG_MAP_ENERGIES))})")
+    p.add_argument("--counts", default=None, help="convergence particle counts (default "
+                                                  f"{','.join(map(str, CONVERGENCE_COUNTS))})")
+    p.add_argument("--points", default=None, help="convergence points NAME=SURFACE_ENERGY,... (default "
+                                                  + ",".join(f"{k}={v:g}" for k, v in CONVERGENCE_POINTS.items()) + ")")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per convergence size")
+    p.add_argument("--large-seeds", type=int, default=2, help="seeds at the sizes from --large-from on")
+    p.add_argument("--large-from", type=int, default=20000, help="particle count from which --large-seeds apply")
+    p.add_argument("--preset", default="saline-soil", help="material preset")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="configuration override for every run (repeatable)")
+    p.add_argument("--seed", type=int, default=1, help="first seed")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: must be >= 1")
+    for name in ("seeds", "large_seeds"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
+    result = run_study(
+        args.study, args.out,
+        variants=[v.strip() for v in args.variants.split(",") if v.strip()] if args.variants else None,
+        energies=_floats(args.energies, "--energies") if args.energies else None,
+        counts=[int(c) for c in _floats(args.counts, "--counts")] if args.counts else None,
+        points=_points(args.points) if args.points else None, seeds=args.seeds, large_seeds=args.large_seeds,
+        large_from=args.large_from, preset=args.preset, overrides=args.overrides, seed=args.seed,
+        workers=args.workers, progress=not args.quiet)
+    print((Path(args.out) / "summary.md").read_text())
+    print(f"{result['runs']} runs -> {args.out}/runs.csv, summary.md, {args.study}.png")
+    return 0
