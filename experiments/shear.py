@@ -63,6 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
+from soil_dem.contact.jkr import jkr_overlap_of_force
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet, effective_youngs_modulus
 from soil_dem.settings import BondSettings, SimulationSettings
@@ -340,22 +341,7 @@ def shear_plan(test: ShearTest, mats: MaterialSet, sigma_kpa: float) -> dict:
                 "shear.velocity_m_s" if test.shear.velocity_m_s > 0 else "shear.target_inertial_number"}
 
 
-def jkr_overlap(force_n: float, r_eff: float, e_eff: float, gamma: float) -> float:
-    """Overlap at which a Hertz (gamma = 0) or JKR contact carries ``force_n`` (stable branch)."""
-    if gamma <= 0:
-        return (3.0 * force_n / (4.0 * e_eff * math.sqrt(r_eff))) ** (2.0 / 3.0)
-    from scipy.optimize import brentq
-    c = 4.0 * math.sqrt(math.pi * gamma * e_eff)
-
-    def excess(a):
-        return 4.0 * e_eff * a**3 / (3.0 * r_eff) - c * a**1.5 - force_n
-
-    a_min = (1.5 * r_eff * math.sqrt(math.pi * gamma * e_eff) / e_eff) ** (2.0 / 3.0)  # force minimum
-    a_hi = max(2 * a_min, (3.0 * force_n * r_eff / (4.0 * e_eff)) ** (1.0 / 3.0) * 2 + a_min)
-    while excess(a_hi) < 0:
-        a_hi *= 2
-    a = brentq(excess, a_min, a_hi, xtol=1e-15, rtol=1e-12)
-    return a * a / r_eff - math.sqrt(4.0 * math.pi * gamma * a / e_eff)
+jkr_overlap = jkr_overlap_of_force  # overlap carrying a force: the engine's host-side JKR law
 
 
 def contact_estimate(test: ShearTest, mats: MaterialSet, sigma_pa: float, phi: float = 0.6,

@@ -21,13 +21,12 @@ from typing import Callable
 import numpy as np
 
 from . import runtime
-from .contact import law
-from .contact.normal import jkr_break_overlap
+from .contact.pair_table import PairTable
 from .contact.rolling import MODELS as ROLLING_MODELS
-from .materials import (MaterialSet, damping_beta, effective_shear_modulus,
-                        effective_youngs_modulus, rayleigh_time_step)
+from .materials import MaterialSet, rayleigh_time_step
 from .settings import SimulationSettings
-from .walls import MESH, MODE_DISABLED, MODE_PRESCRIBED, MODE_SERVO, W_OMEGA, W_VEL, Wall
+from .walls import (MESH, MODE_DISABLED, MODE_PRESCRIBED, MODE_SERVO, W_FLOATS, W_INTS, W_OMEGA,
+                    W_VEL, Wall)
 
 PARALLEL_THRESHOLD = 20_000  # particles; below it one-thread multi-step launches are faster
 SERIAL_CHUNK = 2000  # steps per launch when no callback asks for less
@@ -94,31 +93,18 @@ class Simulation:
         fdt = runtime.numpy_float()
         n = self.n
         mats = list(self.materials.materials.values())
-        m = len(mats)
         dens = np.array([mats[i].density_kg_m3 for i in mat_ids])
         mass = dens * 4.0 / 3.0 * np.pi * r**3
         prop = np.column_stack([r, mass, 0.4 * mass * r**2])
-        # pair table
-        pair = np.zeros((m, m, law.PAIR_PARAMS))
-        reach = 0.0
-        r_eff_max = 0.5 * r.max()
-        for a, ma in enumerate(mats):
-            for b, mb in enumerate(mats):
-                try:
-                    inter = self.materials.interaction(ma.name, mb.name)
-                except ValueError:
-                    continue
-                e_eff = effective_youngs_modulus(ma, mb)
-                gamma = inter.surface_energy_j_m2
-                pair[a, b] = [e_eff, effective_shear_modulus(ma, mb), damping_beta(inter.restitution),
-                              inter.static_friction, inter.rolling_friction, gamma,
-                              jkr_break_overlap(1.0, e_eff, gamma), 0.0]
-                reach = max(reach, -jkr_break_overlap(max(r_eff_max, r.max()), e_eff, gamma))
+        self.pair_table = PairTable.from_materials(self.materials)
+        pair = self.pair_table.values
+        # walls see R* = r, the largest effective radius of any contact
+        reach = self.pair_table.contact_reach_m(r.max())
         # walls and triangles
         wall_rows = [w.rows(self.materials.index(w.material)) for w in self.walls]
         nw = len(self.walls)
-        wf = np.zeros((max(nw, 1), k.W_FLOATS if hasattr(k, "W_FLOATS") else 28))
-        wi = np.zeros((max(nw, 1), 4), np.int32)
+        wf = np.zeros((max(nw, 1), W_FLOATS))
+        wi = np.zeros((max(nw, 1), W_INTS), np.int32)
         tris, tinfo = [], []
         vbase = 0
         for idx, (wall, (rf, ri)) in enumerate(zip(self.walls, wall_rows)):
@@ -680,6 +666,7 @@ class Simulation:
         import taichi as ti
         sim._k = kernels
         sim.materials, sim.walls, sim.n = payload["materials"], payload["walls"], payload["n"]
+        sim.pair_table = PairTable.from_materials(sim.materials)
         sim.rayleigh_time_step_s = payload["rayleigh"]
         sim.initial_max_overlap_ratio = payload["overlap"]
         sim.domain_m, sim.capacity, sim.parallel = payload["domain"], payload["capacity"], payload["parallel"]

@@ -107,7 +107,7 @@ def _jkr_force_of_overlap(d, r_eff, e_eff, gamma):
 def test_jkr_quasi_static_separation():
     """Displacement-controlled separation: F(d) follows the stable branch, its extremum is
     the pull-off 3 pi gamma R*, and the contact releases at EDEM's cut-off d_c."""
-    from soil_dem.contact.normal import jkr_break_overlap
+    from soil_dem.contact.jkr import jkr_break_overlap
     gamma = 10.0
     sim, r_eff, e_eff = _jkr_pair(gamma)
     radius = 2 * r_eff

@@ -20,13 +20,18 @@ import taichi as ti
 
 from .damping import damping_coefficient
 from .normal import elastic_normal
+from .pair_table import column_index
 from .rolling import CONSTANT_TORQUE, epsd
 from .tangential import mindlin_tangential
 
-# layout of the pair-parameter array pair[mat_a, mat_b, :]
-P_E, P_G, P_BETA, P_MU_S, P_MU_R, P_GAMMA, P_DC = 0, 1, 2, 3, 4, 5, 6
-PAIR_PARAMS = 8
-
+# the columns of pair[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
+P_E = column_index("youngs_modulus_pa")
+P_G = column_index("shear_modulus_pa")
+P_BETA = column_index("damping_beta")
+P_MU_S = column_index("static_friction")
+P_MU_R = column_index("rolling_friction")
+P_GAMMA = column_index("surface_energy_j_m2")
+P_DC = column_index("jkr_break_overlap_m_per_cbrt_m")
 
 
 @ti.func

@@ -3,9 +3,10 @@
 JKR: F = 4 E* a^3 / (3 R*) - 4 sqrt(pi gamma E*) a^1.5 (positive = repulsive) with
 d = a^2 / R* - sqrt(4 pi gamma a / E*).  We follow the *stable* (large-a) branch, the one a
 quasi-static separation follows, and break the contact at EDEM's cut-off overlap
-d_c = d(a_c) < 0 (:func:`jkr_break_overlap`).  On that branch the force at d_c is
--1.832 pi gamma R*; the load-controlled pull-off (the force minimum) is -3 pi gamma R*.
-The inversion a(d) is closed-form (Ferrari's quartic solution), no iteration.
+d_c = d(a_c) < 0 (:func:`soil_dem.contact.jkr.jkr_break_overlap`: the same law on the host,
+in plain Python).  On that branch the force at d_c is -1.832 pi gamma R*; the load-controlled
+pull-off (the force minimum) is -3 pi gamma R*.  The inversion a(d) is closed-form (Ferrari's
+quartic solution), no iteration.
 """
 
 import math
@@ -57,26 +58,3 @@ def elastic_normal(d, r_eff, e_eff, gamma):
         a = ti.sqrt(r_eff * ti.max(d, 0.0))
         force = 4.0 * e_eff * a * a * a / (3.0 * r_eff)
     return force, a
-
-
-def jkr_length_scale(r_eff: float, e_eff: float, gamma: float) -> float:
-    """(R* gamma^2 / E*^2)^(1/3): the unit in which the JKR facts are quoted."""
-    return (r_eff * gamma**2 / e_eff**2) ** (1.0 / 3.0)
-
-
-def jkr_cutoff_radius(r_eff: float, e_eff: float, gamma: float) -> float:
-    """EDEM's a_c = [9 pi gamma R*^2 / (2 E*) (3/4 - 1/sqrt 2)]^(1/3)."""
-    return (9.0 * PI * gamma * r_eff**2 / (2.0 * e_eff) * (0.75 - 1.0 / math.sqrt(2.0))) ** (1.0 / 3.0)
-
-
-def jkr_break_overlap(r_eff: float, e_eff: float, gamma: float) -> float:
-    """d_c = d(a_c) (<= 0): a JKR contact stays attached down to this overlap."""
-    if gamma <= 0.0:
-        return 0.0
-    a_c = jkr_cutoff_radius(r_eff, e_eff, gamma)
-    return a_c**2 / r_eff - math.sqrt(4.0 * PI * gamma * a_c / e_eff)
-
-
-def jkr_pull_off_force(r_eff: float, gamma: float) -> float:
-    """Load-controlled pull-off 3 pi gamma R* (the minimum of the force law)."""
-    return 3.0 * PI * gamma * r_eff

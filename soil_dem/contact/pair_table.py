@@ -1,0 +1,112 @@
+"""The pair-parameter table: one row of contact parameters per pair of materials.
+
+:data:`COLUMNS` is the one definition of the table: each column's name (with its unit), what
+it holds and how it is computed from the two materials and their interaction.  The engine
+packs the table with :meth:`PairTable.from_materials` into ``pair[a, b, column]``, the kernels
+read a column through :func:`column_index` (see :mod:`soil_dem.contact.law`), and host-side
+estimates read :meth:`PairTable.row`.  Adding a pair parameter is one :class:`PairColumn`
+here plus the law that uses it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..materials import (Interaction, Material, MaterialSet, damping_beta, effective_shear_modulus,
+                         effective_youngs_modulus)
+from .jkr import jkr_break_overlap
+
+
+@dataclass(frozen=True)
+class PairColumn:
+    """One column: ``value(material_a, material_b, interaction, row)`` where ``row`` holds
+    the columns before it (by name)."""
+
+    name: str
+    unit: str
+    holds: str
+    value: Callable[[Material, Material, Interaction, dict], float]
+
+
+COLUMNS = (
+    PairColumn("youngs_modulus_pa", "Pa", "effective Young's modulus E* (eq. 9)",
+               lambda a, b, inter, row: effective_youngs_modulus(a, b)),
+    PairColumn("shear_modulus_pa", "Pa", "Mindlin's effective shear modulus G*",
+               lambda a, b, inter, row: effective_shear_modulus(a, b)),
+    PairColumn("damping_beta", "1", "EDEM's beta = ln e / sqrt(ln^2 e + pi^2) (<= 0)",
+               lambda a, b, inter, row: damping_beta(inter.restitution)),
+    PairColumn("static_friction", "1", "Coulomb coefficient mu_s",
+               lambda a, b, inter, row: inter.static_friction),
+    PairColumn("rolling_friction", "1", "rolling-friction coefficient mu_r",
+               lambda a, b, inter, row: inter.rolling_friction),
+    PairColumn("surface_energy_j_m2", "J/m^2", "JKR surface energy gamma (0: Hertz)",
+               lambda a, b, inter, row: inter.surface_energy_j_m2),
+    PairColumn("jkr_break_overlap_m_per_cbrt_m", "m^(2/3)",
+               "JKR release overlap d_c / R*^(1/3) (<= 0): a contact of effective radius R* "
+               "is released below d_c = this x R*^(1/3)",
+               lambda a, b, inter, row: jkr_break_overlap(1.0, row["youngs_modulus_pa"],
+                                                          row["surface_energy_j_m2"])),
+)
+WIDTH = len(COLUMNS)
+_INDEX = {column.name: k for k, column in enumerate(COLUMNS)}
+
+
+def column_index(name: str) -> int:
+    """Position of column ``name`` in a row of the table."""
+    try:
+        return _INDEX[name]
+    except KeyError:
+        raise ValueError(f"unknown pair column {name!r}; columns: {', '.join(_INDEX)}") from None
+
+
+@dataclass(frozen=True)
+class PairTable:
+    """``values[a, b, :]`` for materials a, b in the :class:`MaterialSet`'s order;
+    ``defined[a, b]`` is False (and the row zero) where the pair has no interaction."""
+
+    materials: tuple[str, ...]
+    values: np.ndarray
+    defined: np.ndarray
+
+    @classmethod
+    def from_materials(cls, materials: MaterialSet) -> "PairTable":
+        mats = list(materials.materials.values())
+        values = np.zeros((len(mats), len(mats), WIDTH))
+        defined = np.zeros((len(mats), len(mats)), bool)
+        for a, ma in enumerate(mats):
+            for b, mb in enumerate(mats):
+                try:
+                    inter = materials.interaction(ma.name, mb.name)
+                except ValueError:
+                    continue
+                row: dict[str, float] = {}
+                for column in COLUMNS:
+                    row[column.name] = float(column.value(ma, mb, inter, row))
+                values[a, b] = [row[column.name] for column in COLUMNS]
+                defined[a, b] = True
+        return cls(tuple(m.name for m in mats), values, defined)
+
+    def row(self, material_a: str, material_b: str) -> dict[str, float]:
+        """The pair's parameters by column name."""
+        a, b = (self._material_index(name) for name in (material_a, material_b))
+        if not self.defined[a, b]:
+            raise ValueError(f"no interaction defined for the material pair {material_a}-{material_b}")
+        return {column.name: float(self.values[a, b, k]) for k, column in enumerate(COLUMNS)}
+
+    def contact_reach_m(self, radius_m: float) -> float:
+        """How far apart (m, >= 0) two surfaces may be while a contact of effective radius up
+        to ``radius_m`` still holds (the deepest JKR release overlap over all pairs)."""
+        reach = 0.0
+        e_eff, gamma = (self.values[..., column_index(name)]
+                        for name in ("youngs_modulus_pa", "surface_energy_j_m2"))
+        for a, b in zip(*np.nonzero(self.defined)):
+            reach = max(reach, -jkr_break_overlap(radius_m, float(e_eff[a, b]), float(gamma[a, b])))
+        return reach
+
+    def _material_index(self, name: str) -> int:
+        try:
+            return self.materials.index(name)
+        except ValueError:
+            raise ValueError(f"unknown material {name!r}; known: {sorted(self.materials)}") from None
