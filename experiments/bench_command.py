@@ -284,7 +284,7 @@ def _rss_bytes() -> int | None:
 
 
 def _array_bytes(sim) -> int:
-    return int(sum(nd._get_nelement() * nd._get_element_size() for nd in sim.a.values()))
+    return sim.state.nbytes()
 
 
 def _start_taichi(threads: int):
@@ -319,10 +319,10 @@ def _calls_for(fn, budget_s: float, max_calls: int = 1000) -> int:
 
 
 def _kernel_calls(sim):
-    k = sim._k
-    a_args = sim._args(*sim._STEP_A)
-    r_args = sim._args(*sim._REBUILD)
-    b_args = sim._args(*sim._STEP_B)
+    k = sim._kernels
+    a_args = sim.state.args(k.step_a)
+    r_args = sim.state.args(k.rebuild)
+    b_args = sim.state.args(k.step_b)
     return {
         "rebuild": lambda: k.rebuild(*r_args),
         "forces": lambda: k.step_b(*b_args, 0, 0),
@@ -349,14 +349,14 @@ def _launch_overhead(tiny, budget_s: float) -> dict:
     out = {}
     for name, fn in _kernel_calls(tiny).items():
         out[name] = _best_per_call(fn, _calls_for(fn, 0.5 * budget_s, 500), 5)
-    gi = tiny.a["gi"]
-    i_step = tiny._k.I_STEP
-    out["host_read_gi"] = _best_per_call(lambda: gi[i_step], 200, 5)
+    from soil_dem.state import I_STEP
+    gi = tiny.state["gi"]
+    out["host_read_gi"] = _best_per_call(lambda: gi[I_STEP], 200, 5)
     return out
 
 
 def _contact_split(sim) -> dict:
-    hid = sim.a["hid"].to_numpy()
+    hid = sim.state.read("hid")
     counts = hid[:, 0]
     mask = np.arange(hid.shape[1] - 1)[None, :] < counts[:, None]
     partners = hid[:, 1:][mask]
@@ -392,19 +392,20 @@ def _one_thread_kernel(sim):
     import importlib.util
     import tempfile
 
-    k = sim._k
-    arrays = list(sim._SERIAL)
+    from soil_dem.state import SPECS, kernel_arrays
+    k = sim._kernels
+    arrays = list(kernel_arrays(k.run_serial))
     calls = {}
     for code, names in ONE_THREAD_PHASES.items():
         calls[code] = []
         for name in names:
             params = _parameters(getattr(k, name))
-            unknown = [p for p in params if p not in sim.a]
+            unknown = [p for p in params if p not in SPECS]
             if unknown:
                 raise ValueError(f"kernels.{name} takes {unknown}, not state arrays")
             arrays += [p for p in params if p not in arrays]
             calls[code].append(f"K.{name}({', '.join(params)})")
-    header = ", ".join(f"{a}: nd(ndim={len(sim.a[a].shape)})" for a in arrays)
+    header = ", ".join(f"{a}: nd(ndim={len(sim.state[a].shape)})" for a in arrays)
     body = []
     for code, lines in calls.items():
         body.append(f"        {'if' if code == 0 else 'elif'} phase == {code}:")
@@ -444,7 +445,7 @@ def _one_thread_time(sim, phase: str, budget_s: float) -> tuple[float, int]:
     """(seconds per repetition, repetitions) of one phase run inside a single launch."""
     import taichi as ti
     kernel, names = _one_thread_kernel(sim)
-    args = sim._args(*names)
+    args = [sim.state[name] for name in names]
     code = PHASE_CODES[phase]
     kernel(*args, code, 1)  # compiles (or loads from Taichi's cache)
     start = time.perf_counter()

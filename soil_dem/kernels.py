@@ -13,9 +13,10 @@ a kernel costs ~0.3 ms here, more than a step of a small heap), ``step_a``/``reb
 phase code serves both; in serial mode the result is bit-reproducible.
 
 State lives in ndarrays so that the kernels compile once per process (and are cached on
-disk), whatever the number of particles or walls.  Contact history (tangential spring,
-rolling spring) is stored per particle keyed by the partner's id, independent of the
-neighbour list, so it survives neighbour rebuilds untouched.
+disk), whatever the number of particles or walls; :mod:`soil_dem.state` lists them with
+their slot layouts (a kernel's parameters are named after the arrays it takes).  Contact
+history (tangential spring, rolling spring) is stored per particle keyed by the partner's id,
+independent of the neighbour list, so it survives neighbour rebuilds untouched.
 """
 
 import taichi as ti
@@ -27,25 +28,12 @@ from .walls import (MESH, W_RHO0, MODE_DISABLED, MODE_SERVO, W_CENTRE, W_DISP, W
                     W_SERVO_GAIN, W_SERVO_TARGET, W_SERVO_VMAX, W_VEL, W_OMEGA, W_ORIGIN,
                     W_AXIS, WI_KIND, WI_MAT, WI_MODE, analytic_closest, rotate,
                     triangle_closest, wall_velocity_at)
-
-# particle scalar properties prop[i, :]
-RADIUS, MASS, INERTIA = 0, 1, 2
-# particle integer properties pint[i, :]
-MAT, STATE = 0, 1
-INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, moves at its prescribed velocity
-
-# global floats gf[:]
-G_DT, G_GRAV, G_SKIN, G_CELL, G_LO, G_HI, G_TIME, G_VMAX, G_ROLL_DAMP = 0, 1, 4, 5, 6, 9, 12, 13, 14
-G_DIAG_SPEED, G_DIAG_OVERLAP, G_REACH = 15, 16, 17
-G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU = 18, 19, 20, 21
-G_SIZE = 24
-# global ints gi[:]
-I_N, I_DIMS, I_STEP, I_ROLL_MODEL, I_NWALL, I_NTRI = 0, 1, 4, 5, 6, 7
-I_OVF_NBR, I_OVF_HIST, I_LOST, I_REBUILDS, I_HALT, I_BAD, I_CHECK_EVERY = 8, 9, 10, 11, 12, 13, 14
-I_NEED_REBUILD, I_KN, I_KC, I_WCAP, I_OVF_TRI = 15, 16, 17, 18, 19
-I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21
-I_SIZE = 24
-HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
+from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, G_CELL, G_DT,
+                    G_GRAV, G_HI, G_LO, G_REACH, G_ROLL_DAMP, G_SKIN, G_TIME, G_VMAX, HALT_NONE,
+                    HALT_NONFINITE, HALT_OVERFLOW, HALT_SPEED, I_BAD, I_BROKEN_NORMAL,
+                    I_BROKEN_SHEAR, I_CHECK_EVERY, I_DIMS, I_HALT, I_KC, I_KN, I_LOST, I_N,
+                    I_NEED_REBUILD, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS,
+                    I_ROLL_MODEL, I_STEP, I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE)
 
 TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh contacts
 

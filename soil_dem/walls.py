@@ -9,7 +9,7 @@ walls use the particle radius as R* (wall curvature is neglected, as in EDEM).
 """
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import taichi as ti
@@ -255,6 +255,70 @@ class TriangleMesh(Wall):
 
     def draw_mesh(self, row=None):
         return self.vertices_m, self.triangles
+
+
+def pack_walls(walls: list[Wall], material_index) -> dict[str, np.ndarray]:
+    """The walls' rows of the engine state: ``wf`` / ``wi`` (one row per wall, at least one)
+    and the mesh triangles ``tv`` (corners) / ``tinfo`` (wall, vertex ids; at least one row).
+    ``material_index(name)`` gives a material's index."""
+    rows = max(len(walls), 1)
+    wf, wi = np.zeros((rows, W_FLOATS)), np.zeros((rows, W_INTS), np.int32)
+    corners, ids = [], []
+    vertex_base = 0
+    for k, wall in enumerate(walls):
+        wf[k], wi[k] = wall.rows(material_index(wall.material))
+        if wall.kind == MESH:
+            corners.append(wall.vertices_m[wall.triangles])
+            ids.append(np.column_stack([np.full(len(wall.triangles), k), wall.triangles + vertex_base]))
+            vertex_base += len(wall.vertices_m)
+    return {"wf": wf, "wi": wi,
+            "tv": np.concatenate(corners) if corners else np.zeros((1, 3, 3)),
+            "tinfo": np.concatenate(ids).astype(np.int32) if ids else np.zeros((1, 4), np.int32)}
+
+
+def triangle_count(walls: list[Wall]) -> int:
+    return sum(len(wall.triangles) for wall in walls if wall.kind == MESH)
+
+
+WALL_TYPES = {cls.__name__: cls for cls in (Plane, Disk, Cylinder, ConeFrustum, TriangleMesh)}
+
+
+def wall_to_dict(wall: Wall) -> dict:
+    """Plain (JSON-able) form of a wall: its type and every field; :func:`wall_from_dict`
+    rebuilds it."""
+    if type(wall).__name__ not in WALL_TYPES:
+        raise ValueError(f"cannot serialise a wall of type {type(wall).__name__}; "
+                         f"known: {', '.join(WALL_TYPES)}")
+    out = {"type": type(wall).__name__}
+    for f in fields(wall):
+        value = getattr(wall, f.name)
+        out[f.name] = _plain({g.name: getattr(value, g.name) for g in fields(value)}
+                             if isinstance(value, Servo) else value)
+    return out
+
+
+def wall_from_dict(data: dict, path: str = "wall") -> Wall:
+    """The wall :func:`wall_to_dict` describes; errors name ``path`` and the key."""
+    from .config import from_dict
+    kind = data.get("type") if isinstance(data, dict) else None
+    if kind not in WALL_TYPES:
+        raise ValueError(f"{path}.type = {kind!r}: allowed {', '.join(WALL_TYPES)}")
+    data = {key: value for key, value in data.items() if key != "type"}
+    if isinstance(data.get("servo"), dict):
+        data["servo"] = from_dict(Servo, data["servo"], f"{path}.servo")
+    return from_dict(WALL_TYPES[kind], data, path)
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 def _basis(n):

@@ -1,0 +1,252 @@
+"""Engine state: the one table of the arrays the kernels work on, and their layouts.
+
+:data:`ARRAYS` lists every array: its kernel-side name (the kernels' parameter, the key of
+:class:`EngineState` and the checkpoint member), a readable name, the element type, the
+shape in terms of :class:`Sizes` and what it holds.  Allocation (:func:`zeros`), the transfer
+to the device (:meth:`EngineState.from_host`), checkpoints and restarts all go through this
+table, and the arguments of a kernel are looked up by its parameter names
+(:meth:`EngineState.args`).  The slot layouts of the small arrays (``prop``, ``pint``, ``gf``,
+``gi``) are the constants below; the wall rows' layout is in :mod:`soil_dem.walls`
+(``W_*``, ``WI_*``), the pair rows' in :mod:`soil_dem.contact.pair_table`.
+"""
+from __future__ import annotations
+
+import functools
+import inspect
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import runtime
+from .contact import pair_table
+from .walls import W_FLOATS, W_INTS
+
+# particle scalar properties prop[i, :]
+RADIUS, MASS, INERTIA = 0, 1, 2  # m, kg, kg m^2
+# particle integer properties pint[i, :]: material index, state
+MAT, STATE = 0, 1
+INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, moves at its prescribed velocity
+
+# global floats gf[:]
+G_DT = 0  # time step (s); 0 while the forces of the initial state are evaluated
+G_GRAV = 1  # gravity, 3 slots (m/s^2)
+G_SKIN = 4  # Verlet skin (m): lists are rebuilt when anything moved more than half of it
+G_CELL = 5  # grid cell size (m)
+G_LO, G_HI = 6, 9  # domain corners, 3 slots each (m); a particle outside is lost
+G_TIME = 12  # simulated time (s)
+G_VMAX = 13  # a free particle faster than this (m/s) is a blow-up
+G_ROLL_DAMP = 14  # EPSD rolling dashpot ratio
+G_REACH = 17  # largest JKR release distance (m): contacts are looked for this far beyond touching
+G_BOND_KN, G_BOND_KT = 18, 19  # bond stiffness per unit area, normal / shear (N/m^3)
+G_BOND_SIGMA, G_BOND_TAU = 20, 21  # critical bond stresses, normal / shear (Pa)
+G_SIZE = 24  # slots 15, 16, 22, 23 unused
+# global ints gi[:]
+I_N = 0  # particles
+I_DIMS = 1  # grid cells per axis, 3 slots
+I_STEP = 4  # steps taken
+I_ROLL_MODEL = 5  # contact.rolling.MODELS
+I_NWALL, I_NTRI = 6, 7  # walls, mesh triangles
+I_OVF_NBR, I_OVF_HIST = 8, 9  # neighbour-list / contact-history overflows (a blow-up)
+I_LOST = 10  # particles that left the domain
+I_REBUILDS = 11  # neighbour-list builds
+I_HALT, I_BAD = 12, 13  # HALT_* reason, first offending particle
+I_CHECK_EVERY = 14  # steps between health checks
+I_NEED_REBUILD = 15  # 1: rebuild the lists before the next force evaluation
+I_KN, I_KC = 16, 17  # neighbour-list and contact-history capacity per particle
+I_WCAP = 18  # wall rows: triangle t has the contact code -1 - I_WCAP - t
+I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
+I_SIZE = 24  # slots 19, 22, 23 unused
+HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
+
+REAL, INT = "real", "int32"  # element types: the run's precision (f64 or f32), 32-bit integers
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """The dimensions the array shapes are written in."""
+
+    particles: int
+    neighbours: int  # neighbour-list capacity per particle
+    contacts: int  # contact-history capacity per particle
+    bonds: int  # bond slots per particle (>= 1)
+    cells: int  # grid cells
+    materials: int
+    wall_rows: int  # max(walls, 1)
+    triangle_rows: int  # max(mesh triangles, 1)
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    name: str  # kernel-side name
+    title: str  # readable name
+    dtype: str  # REAL or INT
+    shape: tuple  # Sizes field names (optionally "+1") or ints
+    vec3: bool  # elements are 3-vectors (a trailing axis of 3 on the host)
+    holds: str
+
+
+ARRAYS = (
+    ArraySpec("x", "position_m", REAL, ("particles",), True, "particle centres (m)"),
+    ArraySpec("v", "velocity_m_s", REAL, ("particles",), True, "velocities (m/s)"),
+    ArraySpec("w", "angular_velocity_rad_s", REAL, ("particles",), True, "spins (rad/s)"),
+    ArraySpec("f", "force_n", REAL, ("particles",), True, "total force of the last step (N)"),
+    ArraySpec("tq", "torque_n_m", REAL, ("particles",), True, "total torque of the last step (N m)"),
+    ArraySpec("roll", "rolling_resistance_n_m", REAL, ("particles",), False,
+              "type A rolling resistance: sum of mu_r F R_i over the contacts (N m), applied "
+              "in the kicks as a spin deceleration"),
+    ArraySpec("xb", "position_at_build_m", REAL, ("particles",), True,
+              "positions the neighbour lists were built from (m)"),
+    ArraySpec("bid", "bond_partners", INT, ("particles", "bonds+1"), False,
+              "[bond count, partner ids]: each bond stored once, by its lower-id particle"),
+    ArraySpec("bst", "bond_state", INT, ("particles", "bonds"), False,
+              "contact.bond INTACT / BROKEN_NORMAL / BROKEN_SHEAR"),
+    ArraySpec("bvec", "bond_loads", REAL, ("particles", "bonds", 4), True,
+              "normal force, shear force (N), twisting, bending moment (N m) on the lower-id particle"),
+    ArraySpec("brad", "bond_radius_m", REAL, ("particles", "bonds"), False, "bond radii (m)"),
+    ArraySpec("prop", "particle_properties", REAL, ("particles", 3), False,
+              "radius (m), mass (kg), moment of inertia (kg m^2): slots RADIUS, MASS, INERTIA"),
+    ArraySpec("pint", "particle_ids", INT, ("particles", 2), False,
+              "material index, state (INACTIVE / ACTIVE / LOST / FIXED): slots MAT, STATE"),
+    ArraySpec("nbr", "neighbours", INT, ("particles", "neighbours+1"), False,
+              "[count, ids]: Verlet list of the particles j > i and triangle codes near i"),
+    ArraySpec("hid", "contact_partners", INT, ("particles", "contacts+1"), False,
+              "[count, partner codes]: particle id >= 0, wall k -1 - k, triangle t -1 - wall rows - t"),
+    ArraySpec("hflag", "contact_touched", INT, ("particles", "contacts"), False,
+              "1 for a contact resolved in this step; the others are dropped"),
+    ArraySpec("hvec", "contact_history", REAL, ("particles", "contacts", 3), True,
+              "tangential spring (m), EPSD rolling spring (N m), last contact force on i (N)"),
+    ArraySpec("cell_count", "cell_end", INT, ("cells",), False,
+              "end of each cell's range in cell_idx (a fill pointer while the grid is built)"),
+    ArraySpec("cell_start", "cell_start", INT, ("cells",), False, "start of each cell's range in cell_idx"),
+    ArraySpec("cell_idx", "particles_by_cell", INT, ("particles",), False,
+              "particle ids sorted by cell, ascending inside a cell"),
+    ArraySpec("pair", "pair_parameters", REAL, ("materials", "materials", pair_table.WIDTH), False,
+              "contact parameters of each material pair: contact.pair_table.COLUMNS"),
+    ArraySpec("wf", "wall_parameters", REAL, ("wall_rows", W_FLOATS), False,
+              "geometry, motion and servo of each wall: walls.W_*"),
+    ArraySpec("wi", "wall_ids", INT, ("wall_rows", W_INTS), False, "kind, material, mode: walls.WI_*"),
+    ArraySpec("wout", "wall_loads", REAL, ("wall_rows", 6), False,
+              "force (N) and torque about the wall's reference point (N m) from the particles"),
+    ArraySpec("tv", "triangle_vertices_m", REAL, ("triangle_rows", 3), True,
+              "current corners of every mesh triangle (m)"),
+    ArraySpec("tinfo", "triangle_ids", INT, ("triangle_rows", 4), False,
+              "wall index and the three vertex ids (shared edges and vertices count once)"),
+    ArraySpec("gf", "global_floats", REAL, (G_SIZE,), False, "slots G_*: time step, clock, grid, bonds"),
+    ArraySpec("gi", "global_ints", INT, (I_SIZE,), False, "slots I_*: counts, grid, flags, diagnostics"),
+)
+SPECS = {spec.name: spec for spec in ARRAYS}
+
+
+def host_dtype(spec: ArraySpec):
+    return runtime.numpy_float() if spec.dtype == REAL else np.int32
+
+
+def host_shape(spec: ArraySpec, sizes: Sizes) -> tuple[int, ...]:
+    dims = []
+    for dim in spec.shape:
+        if isinstance(dim, str):
+            field, _, extra = dim.partition("+")
+            dim = getattr(sizes, field) + int(extra or 0)
+        dims.append(dim)
+    return (*dims, 3) if spec.vec3 else tuple(dims)
+
+
+def zeros(sizes: Sizes) -> dict[str, np.ndarray]:
+    """Every array of the table, zero, on the host."""
+    return {spec.name: np.zeros(host_shape(spec, sizes), host_dtype(spec)) for spec in ARRAYS}
+
+
+def sizes_of(host: dict[str, np.ndarray]) -> Sizes:
+    """The sizes of a set of host arrays, after checking it against the table (names, element
+    types, shapes); ValueError naming the first array that does not fit."""
+    missing = [name for name in SPECS if name not in host]
+    unknown = [name for name in host if name not in SPECS]
+    if missing or unknown:
+        raise ValueError("engine arrays: " + "; ".join(
+            f"{what} {', '.join(names)}" for what, names in (("missing", missing), ("unknown", unknown))
+            if names))
+    found: dict[str, int] = {}
+    for spec in ARRAYS:
+        arr = np.asarray(host[spec.name])
+        kind = "f" if spec.dtype == REAL else "i"
+        if arr.dtype.kind != kind or arr.ndim != len(spec.shape) + spec.vec3:
+            raise ValueError(f"engine array {spec.name} ({spec.title}) is {arr.dtype} with shape "
+                             f"{arr.shape}; expected {spec.dtype} with axes {_axes(spec)}")
+        for dim, length in zip(spec.shape, arr.shape):
+            if isinstance(dim, str):
+                field, _, extra = dim.partition("+")
+                found.setdefault(field, length - int(extra or 0))
+    if any(value < 0 for value in found.values()):
+        raise ValueError(f"engine arrays with negative sizes: {found}")
+    sizes = Sizes(**found)
+    for spec in ARRAYS:
+        shape = np.shape(host[spec.name])
+        if shape != host_shape(spec, sizes):
+            raise ValueError(f"engine array {spec.name} ({spec.title}) has shape {shape}; expected "
+                             f"{host_shape(spec, sizes)} (axes {_axes(spec)})")
+    return sizes
+
+
+def _axes(spec: ArraySpec) -> str:
+    return " x ".join(map(str, spec.shape + ((3,) if spec.vec3 else ())))
+
+
+@functools.cache
+def kernel_arrays(kernel) -> tuple[str, ...]:
+    """Names of the state arrays a kernel takes: its leading parameters."""
+    names = []
+    for param in inspect.signature(kernel.__wrapped__).parameters:
+        if param not in SPECS:
+            break
+        names.append(param)
+    return tuple(names)
+
+
+class EngineState:
+    """The arrays of :data:`ARRAYS` on the device (Taichi ndarrays), by kernel-side name."""
+
+    def __init__(self, arrays: dict):
+        self._arrays = arrays
+
+    @classmethod
+    def from_host(cls, host: dict[str, np.ndarray]) -> "EngineState":
+        sizes_of(host)
+        return cls({spec.name: _to_device(spec, host[spec.name]) for spec in ARRAYS})
+
+    def to_host(self) -> dict[str, np.ndarray]:
+        return {name: nd.to_numpy() for name, nd in self._arrays.items()}
+
+    def __getitem__(self, name: str):
+        return self._arrays[name]
+
+    def read(self, name: str) -> np.ndarray:
+        return self._arrays[name].to_numpy()
+
+    def write(self, name: str, values) -> None:
+        """Overwrite an array (same shape) from host values."""
+        spec = SPECS[name]
+        self._arrays[name].from_numpy(np.ascontiguousarray(np.asarray(values).astype(host_dtype(spec))))
+
+    def replace(self, name: str, values: np.ndarray) -> None:
+        """Swap an array for one of another shape (e.g. more bond slots)."""
+        self._arrays[name] = _to_device(SPECS[name], values)
+
+    def args(self, kernel) -> list:
+        """The arrays ``kernel`` takes, in its parameter order."""
+        return [self._arrays[name] for name in kernel_arrays(kernel)]
+
+    def nbytes(self) -> int:
+        return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self._arrays.values()))
+
+
+def _to_device(spec: ArraySpec, values: np.ndarray):
+    import taichi as ti
+    arr = np.ascontiguousarray(np.asarray(values).astype(host_dtype(spec)))
+    if spec.vec3:
+        nd = ti.ndarray(ti.math.vec3, arr.shape[:-1])
+    elif spec.dtype == REAL:
+        nd = ti.ndarray(ti.f64 if arr.dtype == np.float64 else ti.f32, arr.shape)
+    else:
+        nd = ti.ndarray(ti.i32, arr.shape)
+    nd.from_numpy(arr)
+    return nd
