@@ -137,3 +137,23 @@ class MaterialSet:
             return self.interactions[frozenset((a, b))]
         except KeyError:
             raise ValueError(f"no interaction defined for the material pair {a}-{b}") from None
+
+    def to_dict(self) -> dict:
+        """Plain (JSON-able) form: the materials in index order and the interactions."""
+        from .config import to_dict
+        return {"materials": [to_dict(m) for m in self.materials.values()],
+                "interactions": [to_dict(i) for i in self.interactions.values()]}
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str = "materials") -> "MaterialSet":
+        """The set :meth:`to_dict` describes (same material order); errors name ``path``."""
+        from .config import from_dict
+        if not isinstance(data, dict) or not all(
+                isinstance(data.get(key), list) for key in ("materials", "interactions")):
+            raise ValueError(f"{path} must hold the lists 'materials' and 'interactions'")
+        mats = cls()
+        for k, table in enumerate(data["materials"]):
+            mats.add_material(from_dict(Material, table, f"{path}.materials[{k}]"))
+        for k, table in enumerate(data["interactions"]):
+            mats.add_interaction(from_dict(Interaction, table, f"{path}.interactions[{k}]"))
+        return mats

@@ -18,14 +18,11 @@ pieces, runs the drivers and reads the observables.
 from __future__ import annotations
 
 import os
-import pickle
-import tempfile
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from . import bonds, grid, runtime
+from . import bonds, checkpoint, grid, runtime
 from .contact.pair_table import PairTable
 from .contact.rolling import MODELS as ROLLING_MODELS
 from .materials import MaterialSet, rayleigh_time_step
@@ -416,37 +413,21 @@ class Simulation:
     # ------------------------------------------------------------------ checkpoints
 
     def checkpoint(self, path: str | os.PathLike) -> None:
-        """Write the complete state atomically; :meth:`restart` continues bit-identically."""
+        """Write the complete state atomically (:mod:`soil_dem.checkpoint`: a JSON header and
+        the arrays, no pickles); :meth:`restart` continues bit-identically."""
         self._start()
-        payload = {
-            "version": 1,
-            "materials": self.materials, "walls": self.walls, "settings": self.settings,
-            "scalars": self._scalars(), "arrays": self.state.to_host(),
-        }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                pickle.dump(payload, handle, protocol=pickle.HIGHEST_PROTOCOL)
-            os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        checkpoint.write(path, checkpoint.Saved(self.materials, self.walls, self.settings,
+                                                self._scalars(), self.state.to_host()))
 
     @classmethod
     def restart(cls, path: str | os.PathLike) -> "Simulation":
-        with open(path, "rb") as handle:
-            payload = pickle.load(handle)
-        if payload.get("version") != 1:
-            raise ValueError(f"{path}: not a soil_dem checkpoint")
-        settings = payload["settings"]
-        runtime.init(settings.arch, settings.precision)
+        """The simulation a :meth:`checkpoint` wrote; ValueError naming the file for an empty,
+        foreign, truncated, damaged or newer-format file."""
+        saved = checkpoint.read(path)
+        runtime.init(saved.settings.arch, saved.settings.precision)
         sim = cls.__new__(cls)
-        sim._assemble(payload["materials"], payload["walls"], settings,
-                      EngineState.from_host(payload["arrays"]), payload["scalars"])
+        sim._assemble(saved.materials, saved.walls, saved.settings,
+                      EngineState.from_host(saved.arrays), saved.scalars)
         return sim
 
 

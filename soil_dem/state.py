@@ -191,6 +191,55 @@ def _axes(spec: ArraySpec) -> str:
     return " x ".join(map(str, spec.shape + ((3,) if spec.vec3 else ())))
 
 
+def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
+    """Refuse host arrays whose counts and indices point outside the arrays (the kernels do
+    not check bounds): a restart must not trust a file.  ValueError naming the array."""
+    from .walls import MESH, MODE_DISABLED, WI_KIND, WI_MAT, WI_MODE
+    gi, n = host["gi"], sizes.particles
+
+    def within(name: str, values, low: int, high: int) -> None:
+        values = np.asarray(values)
+        if values.size and (values.min() < low or values.max() >= high):
+            raise ValueError(f"engine array {name} ({SPECS[name].title}) holds indices outside "
+                             f"[{low}, {high})")
+
+    expected = {I_N: n, I_KN: sizes.neighbours, I_KC: sizes.contacts, I_WCAP: sizes.wall_rows}
+    for slot, value in expected.items():
+        if gi[slot] != value:
+            raise ValueError(f"engine array gi slot {slot} = {gi[slot]}, the arrays need {value}")
+    n_walls, n_tri = int(gi[I_NWALL]), int(gi[I_NTRI])
+    within("gi", [n_walls], 0, sizes.wall_rows + 1)
+    within("gi", [n_tri], 0, sizes.triangle_rows + 1)
+    dims = gi[I_DIMS:I_DIMS + 3]
+    if dims.min() < 1 or int(np.prod(dims.astype(np.int64))) != sizes.cells or gi[I_CHECK_EVERY] < 1:
+        raise ValueError(f"engine array gi: grid {dims.tolist()} for {sizes.cells} cells")
+    gf = host["gf"]
+    if not (np.all(np.isfinite(gf)) and gf[G_CELL] > 0 and np.all(np.isfinite(host["xb"]))):
+        raise ValueError("engine arrays gf / xb: non-finite values or a grid cell <= 0")
+    within("pint", host["pint"][:, MAT], 0, sizes.materials)
+    within("pint", host["pint"][:, STATE], INACTIVE, FIXED + 1)
+    wi = host["wi"][:n_walls]
+    within("wi", wi[:, WI_KIND], 0, MESH + 1)
+    within("wi", wi[:, WI_MAT], 0, sizes.materials)
+    within("wi", wi[:, WI_MODE], 0, MODE_DISABLED + 1)
+    within("tinfo", host["tinfo"][:n_tri, 0], 0, max(n_walls, 1))
+    for name, capacity in (("nbr", sizes.neighbours), ("hid", sizes.contacts), ("bid", sizes.bonds)):
+        counts = host[name][:, 0]
+        within(name, counts, 0, capacity + 1)
+        used = host[name][:, 1:][np.arange(capacity)[None, :] < counts[:, None]]
+        if name == "bid":
+            within(name, used, 0, n)
+        else:  # particles >= 0, walls -1 .. -wall rows (contacts only), triangles below
+            low = -sizes.wall_rows - n_tri
+            within(name, used, low, n)
+            if name == "nbr":
+                within(name, used[(used < 0) & (used >= -sizes.wall_rows)], 0, 0)
+            within(name, -1 - used[(used < 0) & (used >= -sizes.wall_rows)], 0, max(n_walls, 1))
+    within("cell_start", host["cell_start"], 0, n + 1)
+    within("cell_count", host["cell_count"], 0, n + 1)
+    within("cell_idx", host["cell_idx"], 0, max(n, 1))
+
+
 @functools.cache
 def kernel_arrays(kernel) -> tuple[str, ...]:
     """Names of the state arrays a kernel takes: its leading parameters."""
