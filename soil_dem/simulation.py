@@ -57,18 +57,19 @@ class Simulation:
         r_min, r_max = float(r.min()), float(r.max())
         reach = pairs.contact_reach_m(r_max)  # the largest R* of any contact: a wall's, r
         skin = settings.skin_fraction * r_min
-        capacity = grid.capacities(r_min, r_max, skin, reach, len(walls), triangle_count(walls))
+        n_triangles = triangle_count(walls)
+        capacity = grid.capacities(r_min, r_max, skin, reach, len(walls), n_triangles)
         lo, hi = grid.domain(x, walls, r_max, domain_min_m, domain_max_m)
         cells = grid.grid(lo, hi, 2 * r_max + skin + reach)
         grid.check_inside(x, lo, hi)
         sizes = Sizes(particles=len(x), neighbours=capacity["neighbours"],
                       contacts=capacity["contacts"], bonds=1, cells=cells.cells,
                       materials=len(materials.materials), wall_rows=max(len(walls), 1),
-                      triangle_rows=max(triangle_count(walls), 1))
+                      triangle_rows=max(n_triangles, 1))
         host = zeros(sizes)
         host.update(pack_walls(walls, materials.index), pair=pairs.values)
         _set_particles(host, x, r, mat_ids, materials, velocities_m_s, angular_velocities_rad_s)
-        _set_globals(host, settings, cells, skin, reach, capacity, len(walls), triangle_count(walls))
+        _set_globals(host, settings, cells, skin, reach, capacity, len(walls), n_triangles)
         n = len(x)
         self._assemble(materials, walls, settings, EngineState.from_host(host), {
             "n": n, "started": False, "rayleigh_time_step_s": rayleigh,

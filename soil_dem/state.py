@@ -19,7 +19,7 @@ import numpy as np
 
 from . import runtime
 from .contact import pair_table
-from .walls import W_FLOATS, W_INTS
+from .walls import MESH, MODE_DISABLED, W_FLOATS, W_INTS, WI_KIND, WI_MAT, WI_MODE
 
 # particle scalar properties prop[i, :]
 RADIUS, MASS, INERTIA = 0, 1, 2  # m, kg, kg m^2
@@ -194,7 +194,6 @@ def _axes(spec: ArraySpec) -> str:
 def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
     """Refuse host arrays whose counts and indices point outside the arrays (the kernels do
     not check bounds): a restart must not trust a file.  ValueError naming the array."""
-    from .walls import MESH, MODE_DISABLED, WI_KIND, WI_MAT, WI_MODE
     gi, n = host["gi"], sizes.particles
 
     def within(name: str, values, low: int, high: int) -> None:
@@ -222,19 +221,18 @@ def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
     within("wi", wi[:, WI_KIND], 0, MESH + 1)
     within("wi", wi[:, WI_MAT], 0, sizes.materials)
     within("wi", wi[:, WI_MODE], 0, MODE_DISABLED + 1)
-    within("tinfo", host["tinfo"][:n_tri, 0], 0, max(n_walls, 1))
+    within("tinfo", host["tinfo"][:n_tri, 0], 0, n_walls)
     for name, capacity in (("nbr", sizes.neighbours), ("hid", sizes.contacts), ("bid", sizes.bonds)):
         counts = host[name][:, 0]
         within(name, counts, 0, capacity + 1)
-        used = host[name][:, 1:][np.arange(capacity)[None, :] < counts[:, None]]
-        if name == "bid":
-            within(name, used, 0, n)
-        else:  # particles >= 0, walls -1 .. -wall rows (contacts only), triangles below
-            low = -sizes.wall_rows - n_tri
-            within(name, used, low, n)
-            if name == "nbr":
-                within(name, used[(used < 0) & (used >= -sizes.wall_rows)], 0, 0)
-            within(name, -1 - used[(used < 0) & (used >= -sizes.wall_rows)], 0, max(n_walls, 1))
+        codes = host[name][:, 1:][np.arange(capacity)[None, :] < counts[:, None]]
+        if name == "bid":  # partner ids
+            within(name, codes, 0, n)
+            continue
+        # particle ids >= 0, wall k as -1 - k (contacts only), triangle t as -1 - wall rows - t
+        within(name, codes, -sizes.wall_rows - n_tri, n)
+        walls = -1 - codes[(codes < 0) & (codes >= -sizes.wall_rows)]
+        within(name, walls, 0, n_walls if name == "hid" else 0)
     within("cell_start", host["cell_start"], 0, n + 1)
     within("cell_count", host["cell_count"], 0, n + 1)
     within("cell_idx", host["cell_idx"], 0, max(n, 1))
