@@ -13,7 +13,7 @@ import numpy as np
 
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT
 from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, MASS, MAT,
-                    RADIUS, STATE)
+                    RADIUS, STATE, used_slots)
 
 BOND_ARRAYS = ("bid", "bst", "bvec", "brad")
 
@@ -115,9 +115,7 @@ def bond_counts(state) -> dict:
 def bond_table(state) -> dict:
     """Every bond: ``i``, ``j``, ``state`` and its loads on i (see :meth:`Simulation.bonds`)."""
     bid, bst, bvec = state.read("bid"), state.read("bst"), state.read("bvec")
-    counts = bid[:, 0]
-    rows = np.repeat(np.arange(len(bid)), counts)
-    slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
+    rows, slots = used_slots(bid[:, 0])
     vec = bvec[rows, slots].astype(float)
     return {"i": rows, "j": bid[rows, 1 + slots], "state": bst[rows, slots],
             "normal_force_n": vec[:, 0], "shear_force_n": vec[:, 1],

@@ -31,7 +31,8 @@ from .state import (ACTIVE, FIXED, G_CELL, G_DT, G_GRAV, G_HI, G_LO, G_REACH, G_
                     G_TIME, G_VMAX, HALT_NONE, HALT_NONFINITE, HALT_OVERFLOW, I_BAD,
                     I_CHECK_EVERY, I_DIMS, I_HALT, I_KC, I_KN, I_LOST, I_N, I_NEED_REBUILD,
                     I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS, I_ROLL_MODEL, I_STEP,
-                    I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE, EngineState, Sizes, zeros)
+                    I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE, EngineState, Sizes, used_slots,
+                    zeros)
 from .walls import (MESH, MODE_DISABLED, MODE_PRESCRIBED, MODE_SERVO, W_CENTRE, W_OMEGA, W_ORIGIN,
                     W_SERVO_TARGET, W_VEL, WI_MODE, Wall, pack_walls, triangle_count)
 
@@ -389,9 +390,7 @@ class Simulation:
         or a triangle code), ``is_wall`` and the ``force_n`` (3-vector on particle i)."""
         hid = self.state.read("hid")
         hvec = self.state.read("hvec")
-        counts = hid[:, 0]
-        rows = np.repeat(np.arange(self.n), counts)
-        slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
+        rows, slots = used_slots(hid[:, 0])
         partner = hid[rows, 1 + slots]
         wcap = int(self.state["gi"][I_WCAP])
         wall_of = np.where(partner >= -wcap, -1 - partner, -1)

@@ -238,6 +238,14 @@ def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
     within("cell_idx", host["cell_idx"], 0, max(n, 1))
 
 
+def used_slots(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, slot) of every used entry of a per-particle list whose counts are ``counts``
+    (the first column of ``nbr``, ``hid``, ``bid``), in row order."""
+    rows = np.repeat(np.arange(len(counts)), counts)
+    slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
+    return rows, slots
+
+
 @functools.cache
 def kernel_arrays(kernel) -> tuple[str, ...]:
     """Names of the state arrays a kernel takes: its leading parameters."""
