@@ -58,7 +58,9 @@ import numpy as np
 from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
-from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
+from .calibrate import check_target, check_workers
+from .campaign import (TEST_KEY, CampaignFolder, RunLog, RunSpec, check_output_folder, execute, number, plan_tests,
+                       test_worker)
 
 DEFAULT_BUDGET_PER_TEST = 15
 MIN_LAST_VERIFY = 0.01  # below this P(verified), the last runs search rather than verify
@@ -144,8 +146,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
         responses = parse_responses(responses)
     targets = list(responses) if responses else [ResponseTarget(response, float(target), float(tolerance))]
     for t in targets:
-        if not t.tolerance > 0:
-            raise ValueError(f"tolerance of {t.name} must be > 0")
+        check_target(t.target, t.tolerance, t.name if responses else "")
     if acquisition not in ("ei", "pwt"):
         raise ValueError(f"--acquisition {acquisition!r}: allowed ei, pwt")
     if verification_seeds < 1:
@@ -166,62 +167,66 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
         raise ValueError(f"--budget {budget} is too small: the start ({initial} points + {initial_replicates} "
                          f"replicates) and one verification ({verification_seeds} seeds) need {need} runs "
                          f"with {len(tests)} test(s)")
-    workers = workers or default_workers()
+    workers = check_workers(workers)
+    out = check_output_folder(out)
     batch = int(batch) if batch else max(int(workers), 1)
     box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
     p = _Plan(specs, box, targets, tests, plan, budget, initial, initial_replicates, verification_seeds,
               batch, acquisition, float(verify_probability), int(seed), [s.key for s in specs])
+    identity = {"strategy": "bayes", "factors": [s.__dict__ for s in specs],
+                "responses": [t.as_dict() for t in targets], "seed": seed, "budget": budget, "initial": initial,
+                "initial_replicates": initial_replicates, "verification_seeds": verification_seeds,
+                "acquisition": acquisition, "verify_probability": verify_probability,
+                "configs": {n: plan[n][1] for n in tests}}
+    folder = CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "tests": tests,
+                                            "batch": batch})
+    with folder:
+        extra = ["test"] + [t.name for t in targets]
+        for name in tests:
+            extra += [c for c in ("test_status",) + plan[name][0].extra_columns if c not in extra]
+        log = folder.run_log(p.keys, extra)
+        proposals_path = out / "proposals.json"
+        proposals = json.loads(proposals_path.read_text())["batches"] if proposals_path.exists() else []
 
-    out.mkdir(parents=True, exist_ok=True)
-    _check_folder(out)
-    atomic_write_json(out / "campaign.json", {
-        "strategy": "bayes", "preset": preset, "factors": [s.__dict__ for s in specs],
-        "responses": [t.as_dict() for t in targets], "tests": tests, "fidelity": fidelity, "seed": seed,
-        "budget": budget, "initial": initial, "initial_replicates": initial_replicates,
-        "verification_seeds": verification_seeds, "batch": batch, "acquisition": acquisition,
-        "verify_probability": verify_probability, "config": {n: plan[n][1] for n in tests}})
-    extra = ["test"] + [t.name for t in targets]
-    for name in tests:
-        extra += [c for c in ("test_status",) + plan[name][0].extra_columns if c not in extra]
-    log = RunLog.open(out / "runs.csv", p.keys, extra)
-    proposals_path = out / "proposals.json"
-    proposals = json.loads(proposals_path.read_text())["batches"] if proposals_path.exists() else []
+        def status() -> str:
+            return f"{len(log.rows)}/{budget} simulations of the budget" + _best_text(p, log)
 
-    success = None
-    index = 0
-    while True:
-        if index < len(proposals):
-            batch_record = proposals[index]
-        else:
-            if _runs_used(proposals) >= budget:
-                break
-            batch_record = _decide(p, log, proposals, index)
-            if batch_record is None:
-                break
-            proposals.append(batch_record)
-            atomic_write_json(proposals_path, {"batches": proposals})
-        run_specs = [RunSpec(s["run_id"], s["kind"], int(s["seed"]), dict(s["point"])) for s in batch_record["runs"]]
-        execute(run_specs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
-                progress=progress, label=f"runs of batch {index} ({batch_record['kind']})")
-        index += 1
-        if batch_record.get("verification_round") is not None:
-            verdict = _verification(p, log, batch_record)
-            if verdict["within_tolerance"]:
-                success = verdict
-                break
-    report = _final_report(p, log, proposals, success, out, preset, fidelity, start_wall)
+        success = None
+        index = 0
+        while True:
+            if index < len(proposals):
+                batch_record = proposals[index]
+            else:
+                if _runs_used(proposals) >= budget:
+                    break
+                batch_record = _decide(p, log, proposals, index)
+                if batch_record is None:
+                    break
+                proposals.append(batch_record)
+                atomic_write_json(proposals_path, {"batches": proposals})
+            run_specs = [RunSpec(s["run_id"], s["kind"], int(s["seed"]), dict(s["point"]))
+                         for s in batch_record["runs"]]
+            execute(run_specs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
+                    progress=progress, label=f"runs of batch {index} ({batch_record['kind']})", status=status)
+            index += 1
+            if batch_record.get("verification_round") is not None:
+                verdict = _verification(p, log, batch_record)
+                if verdict["within_tolerance"]:
+                    success = verdict
+                    break
+        report = _final_report(p, log, proposals, success, out, preset, fidelity, start_wall)
     return report
 
 
-def _check_folder(out: Path) -> None:
-    campaign = out / "campaign.json"
-    if (out / "runs.csv").exists() and campaign.exists():
-        try:
-            strategy = json.loads(campaign.read_text()).get("strategy", "ccd")
-        except json.JSONDecodeError:
-            strategy = "unknown"
-        if strategy != "bayes":
-            raise ValueError(f"{out} holds a {strategy} campaign; use another --out for --strategy bayes")
+def _best_text(p: _Plan, log: RunLog) -> str:
+    """', best <response> <value> (target ...)' over the runs so far (first target)."""
+    t = p.targets[0]
+    values = [number(r.get(t.name)) for r in log.rows if r["status"] == "ok"]
+    values = [v for v in values if math.isfinite(v)]
+    if not values:
+        return ""
+    best = min(values, key=lambda v: abs(v - t.target))
+    return f", closest {t.name} {best:.4g} (target {t.target:g})"
 
 
 def _runs_used(proposals) -> int:

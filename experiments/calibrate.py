@@ -32,7 +32,8 @@ from soil_dem.stats import (Factor, box_behnken, central_composite, evaluate_poi
                             interaction_terms, linear_terms, plackett_burman, quadratic_terms,
                             rotatable_alpha, two_level_factorial)
 
-from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
+from .campaign import (TEST_KEY, CampaignFolder, RunSpec, check_output_folder, default_workers, execute, number,
+                       plan_tests, test_worker)
 from .plotting import figure, save_png
 
 PAPER_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
@@ -110,10 +111,11 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
               out: str | Path = "calibration", seed: int = 1, scheduler: str | None = None,
               overrides: list | None = None, verification_seeds: int = 3, n_centre: int = 3,
               alpha: float = 0.05, progress: bool = True) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if replicates < 1 or verification_seeds < 0:
         raise ValueError("--replicates must be >= 1 and --verification-seeds >= 0")
+    check_target(target, tolerance)
+    workers = check_workers(workers)
+    out = check_output_folder(out)
     specs = parse_factors(factors)
     plan = plan_tests([response], specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
     (name, (test, base, _)), = plan.items()
@@ -123,31 +125,43 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
     keys = [s.key for s in specs]
     runs = [RunSpec(f"d{p:03d}r{r}", "design", seed + r, dict(zip(keys, map(float, real[p])), **{TEST_KEY: name}))
             for r in range(replicates) for p in range(len(real))]
-    log = RunLog.open(out / "runs.csv", keys, ["test", "test_status", *test.extra_columns])
-    workers = workers or default_workers()
-    previous = out / "campaign.json"
-    if previous.exists():
-        import json
-        strategy = json.loads(previous.read_text()).get("strategy", "ccd")
-        if strategy != "ccd":
-            raise ValueError(f"{out} holds a {strategy} campaign; use another --out for a CCD campaign")
-    atomic_write_json(out / "campaign.json", {
-        "strategy": "ccd", "preset": preset, "design": design, "factors": [s.__dict__ for s in specs],
-        "response": response, "test": name, "target": target, "tolerance": tolerance,
-        "replicates": replicates, "fidelity": fidelity, "seed": seed, "n_centre": n_centre, "config": base})
-    execute(runs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
-            progress=progress, label="design runs")
-    report = analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base)
-    optimum = report.get("optimum_x")
-    if optimum is not None and verification_seeds:
-        vruns = [RunSpec(f"v{k:02d}", "verification", seed + 1000 + k,
-                         {**{key: float(optimum[s.name]) for key, s in zip(keys, specs)}, TEST_KEY: name})
-                 for k in range(verification_seeds)]
-        execute(vruns, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
-                progress=progress, label="verification runs")
-        report["verification"] = summarise_verification(log, keys, target, tolerance, out)
-    write_report(out, report, specs, design, replicates, fidelity, preset)
+    identity = {"strategy": "ccd", "design": design, "factors": [s.__dict__ for s in specs],
+                "response": response, "target": target, "tolerance": tolerance, "replicates": replicates,
+                "n_centre": n_centre, "seed": seed, "verification_seeds": verification_seeds, "alpha": alpha,
+                "configs": {name: base}}
+    with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "test": name}) as folder:
+        log = folder.run_log(keys, ["test", "test_status", *test.extra_columns])
+        execute(runs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
+                progress=progress, label="design runs")
+        report = analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base)
+        optimum = report.get("optimum_x")
+        if optimum is not None and verification_seeds:
+            vruns = [RunSpec(f"v{k:02d}", "verification", seed + 1000 + k,
+                             {**{key: float(optimum[s.name]) for key, s in zip(keys, specs)}, TEST_KEY: name})
+                     for k in range(verification_seeds)]
+            execute(vruns, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
+                    progress=progress, label="verification runs")
+            report["verification"] = summarise_verification(log, keys, target, tolerance, out)
+        write_report(out, report, specs, design, replicates, fidelity, preset)
     return report
+
+
+def check_target(target: float, tolerance: float, what: str = "") -> None:
+    """A finite target and a finite tolerance > 0 (``what``: the response, for the message)."""
+    names = (f"--responses {what} target", f"--responses {what} tolerance") if what else ("--target", "--tolerance")
+    if not (isinstance(target, (int, float)) and math.isfinite(target)):
+        raise ValueError(f"{names[0]} {target!r}: must be a finite number")
+    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"{names[1]} {tolerance!r}: must be a finite number > 0")
+
+
+def check_workers(workers: int | None) -> int:
+    """The worker count (default: all cores); refuses 0 and negative counts."""
+    if workers is None:
+        return default_workers()
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"--workers {workers!r}: must be an integer >= 1")
+    return workers
 
 
 def analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base) -> dict:

@@ -1,30 +1,56 @@
-"""Running many virtual tests: a resumable run log and local / dask executors.
+"""Running many virtual tests: a campaign folder, a crash-safe run log, local / dask executors.
 
-Every finished run is recorded in ``runs.csv`` at once (the file is rewritten atomically,
-so a kill never leaves half a row); a campaign started again with the same folder skips the
-runs already recorded, finished or failed.  A failing simulation is recorded with its error
-and does not stop the others.
+* **Folder** (:class:`CampaignFolder`): ``campaign.json`` holds the campaign's *identity*, a
+  fingerprint of everything that changes a run (strategy, factors and ranges, responses and
+  targets, the resolved configuration of every test -- preset materials, fidelity and ``--set``
+  values included --, replicates, design, the package version).  Opening a folder with the same
+  identity resumes it; any other identity is refused, naming what differs.  A lock
+  (``.lock``, released when the process ends, however it ends) keeps a second process out.
+* **Run log** (:class:`RunLog`): ``runs.jsonl`` gets one line per finished attempt, written and
+  fsynced at once, each with a CRC32 of its record; a line cut by a crash (or damaged) fails
+  its check and is ignored, so that run is redone.  ``runs.csv`` is the same table for people
+  (the latest attempt of every run), rewritten atomically.  Failed runs are retried on resume
+  and within a campaign up to ``MAX_ATTEMPTS`` attempts, then kept as failed with their error.
+* **Execution** (:func:`execute`): in this process, in a pool of worker processes, or on a
+  dask.distributed cluster.  Workers report their progress (phase and simulated time), shown
+  with the runs done, the caller's status (e.g. the best point so far) and an ETA.  Ctrl-C,
+  SIGINT or SIGTERM stop the campaign within seconds: finished runs are kept, the workers are
+  ended and :class:`Interrupted` says how to resume.  A worker that dies (killed, out of memory)
+  costs only its own run, which is recorded as failed and retried; workers end when the main
+  process dies.  (A pool whose worker dies ends its other workers too: their runs in flight are
+  recorded as failed attempts as well and retried.)
 """
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import zlib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Callable
 
 from soil_dem.config import apply_overrides
-from soil_dem.io_utils import atomic_write_text
+from soil_dem.io_utils import atomic_write_json, atomic_write_text, json_default
 
 BASE_COLUMNS = ["run_id", "kind", "seed", "status", "response", "wall_s", "error"]
 TEST_KEY = "_test"  # key of RunSpec.point naming the virtual test (not a configuration key)
+MAX_ATTEMPTS = 3  # a failed run is tried this often in all (resumes included)
+POLL_S = 1.0  # how often the main process looks at its workers
+
+
+class Interrupted(KeyboardInterrupt):
+    """The campaign was stopped (Ctrl-C, SIGINT, SIGTERM); the message says how to resume."""
 
 
 @dataclass(frozen=True)
@@ -35,67 +61,244 @@ class RunSpec:
     point: dict  # configuration key -> value
 
 
+# ---- the folder ----------------------------------------------------------------------------------
+
+def check_output_folder(path: str | Path, option: str = "--out") -> Path:
+    """Refuse an output folder that is a file or lies under one (before any work is done)."""
+    path = Path(path)
+    for part in (path, *path.parents):
+        if part.exists() and not part.is_dir():
+            where = "is a file" if part == path else f"lies under the file {part}"
+            raise ValueError(f"{option} {path} {where}; give a folder")
+    return path
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("soil-dem")
+    except Exception:  # not installed (a checkout on sys.path)
+        return "unknown"
+
+
+def _canonical(value):
+    return json.loads(json.dumps(value, sort_keys=True, default=json_default))
+
+
+def _differences(old, new, path: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new)):
+            where = f"{path}.{key}" if path else str(key)
+            if key not in old:
+                out.append(f"{where} (new)")
+            elif key not in new:
+                out.append(f"{where} (no longer given)")
+            else:
+                out += _differences(old[key], new[key], where)
+        return out
+    if old != new:
+        return [f"{path}: {json.dumps(old, default=json_default)[:60]} -> "
+                f"{json.dumps(new, default=json_default)[:60]}"]
+    return []
+
+
+class CampaignFolder:
+    """The output folder of one campaign: identity check, lock, run log."""
+
+    def __init__(self, path: str | Path, identity: dict, description: dict | None = None):
+        self.path = check_output_folder(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._lock = self._take_lock()
+        try:
+            self.identity = _canonical(dict(identity, soil_dem_version=_version()))
+            self.fingerprint = f"{zlib.crc32(json.dumps(self.identity, sort_keys=True).encode()):08x}"
+            self._check_identity()
+            atomic_write_json(self.path / "campaign.json", {
+                "identity": self.identity, "fingerprint": self.fingerprint, **(description or {})})
+        except BaseException:
+            self.close()
+            raise
+
+    def _take_lock(self):
+        import fcntl
+        handle = open(self.path / ".lock", "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            handle.close()
+            raise ValueError(f"{self.path} is in use by another campaign ({holder}); wait for it to "
+                             "finish or give another --out") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()}\n")
+        handle.flush()
+        return handle
+
+    def _check_identity(self) -> None:
+        previous = self.path / "campaign.json"
+        has_runs = (self.path / "runs.jsonl").exists() or (self.path / "runs.csv").exists()
+        if not previous.exists():
+            if has_runs:
+                raise ValueError(f"{self.path} holds runs without a campaign identity (made by another "
+                                 "version of soil_dem or by hand); give another --out")
+            return
+        try:
+            old = json.loads(previous.read_text()).get("identity")
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            old = None
+        if old is None:
+            if has_runs:
+                raise ValueError(f"{previous} has no readable campaign identity; give another --out")
+            return
+        if old != self.identity:
+            diff = _differences(old, self.identity)
+            shown = "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else "")
+            raise ValueError(f"{self.path} holds another campaign (it differs in: {shown}); rerun with the "
+                             f"same settings to resume it, or give another --out to start afresh")
+
+    def run_log(self, factor_keys: list, extra_keys: list) -> "RunLog":
+        return RunLog.open(self.path, factor_keys, extra_keys)
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()  # closing the file releases the lock
+            self._lock = None
+
+    def __enter__(self) -> "CampaignFolder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---- the run log ---------------------------------------------------------------------------------
+
+def _record_line(record: dict) -> str:
+    body = json.dumps(record, sort_keys=True, default=json_default, allow_nan=False)
+    return json.dumps({"crc32": zlib.crc32(body.encode()), "record": json.loads(body)}, sort_keys=True) + "\n"
+
+
+def _read_line(line: str) -> dict | None:
+    """The record of one run-log line, or None when the line is cut or damaged."""
+    if not line.endswith("\n"):
+        return None
+    try:
+        item = json.loads(line)
+        record = item["record"]
+        body = json.dumps(record, sort_keys=True, allow_nan=False)
+        return record if zlib.crc32(body.encode()) == item["crc32"] else None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        return None
+
+
 @dataclass
 class RunLog:
-    """``runs.csv``: one row per finished run (parameters, seed, response, wall time, status)."""
+    """Every finished attempt of every run (``runs.jsonl``) and the latest one per run as
+    :attr:`rows` (also ``runs.csv``).  A record holds the run's id, kind, seed, status, factor
+    values, response, wall time, error, the extra columns and its attempt number."""
 
-    path: Path
+    folder: Path
     factor_keys: list
     extra_keys: list = field(default_factory=list)
-    rows: list = field(default_factory=list)
+    records: list = field(default_factory=list)
+    damaged_lines: int = 0
 
     @classmethod
-    def open(cls, path: Path, factor_keys: list, extra_keys: list) -> "RunLog":
-        log = cls(Path(path), list(factor_keys), list(extra_keys))
+    def open(cls, folder: str | Path, factor_keys: list, extra_keys: list) -> "RunLog":
+        log = cls(Path(folder), list(factor_keys), list(dict.fromkeys(extra_keys)))
         if log.path.exists():
-            with log.path.open(newline="") as handle:
-                reader = csv.DictReader(handle)
-                missing = [k for k in BASE_COLUMNS + log.factor_keys if k not in (reader.fieldnames or [])]
-                if missing:
-                    raise ValueError(f"{path}: existing run log lacks columns {missing}; it belongs "
-                                     "to another campaign (use another --out)")
-                log.rows = list(reader)
+            with log.path.open(encoding="utf-8", errors="replace", newline="") as handle:
+                for line in handle:
+                    record = _read_line(line)
+                    if record is None:
+                        log.damaged_lines += 1
+                    else:
+                        log.records.append(record)
+            if log.damaged_lines and log.path.read_bytes()[-1:] not in (b"\n", b""):
+                with log.path.open("a") as handle:  # end the cut line: the next one starts clean
+                    handle.write("\n")
         return log
 
     @property
+    def path(self) -> Path:
+        return self.folder / "runs.jsonl"
+
+    @property
     def columns(self) -> list:
-        return BASE_COLUMNS[:4] + self.factor_keys + BASE_COLUMNS[4:] + self.extra_keys
+        return BASE_COLUMNS[:4] + self.factor_keys + BASE_COLUMNS[4:] + ["attempt"] + [
+            k for k in self.extra_keys if k not in BASE_COLUMNS and k not in self.factor_keys]
 
-    def done(self) -> set:
-        return {row["run_id"] for row in self.rows}
+    @property
+    def rows(self) -> list:
+        latest: dict = {}
+        for record in self.records:
+            latest[record["run_id"]] = record
+        return list(latest.values())
 
-    def append(self, spec: RunSpec, outcome: dict) -> None:
-        row = {"run_id": spec.run_id, "kind": spec.kind, "seed": spec.seed,
-               "status": outcome.get("status", "failed"), "response": _cell(outcome.get("response")),
-               "wall_s": _cell(outcome.get("wall_s")), "error": outcome.get("error", "")}
-        row.update({k: _cell(spec.point[k]) for k in self.factor_keys})
-        row.update({k: _cell(outcome.get(k)) for k in self.extra_keys})
-        self.rows.append(row)
+    def attempts(self, run_id: str) -> int:
+        return sum(1 for r in self.records if r["run_id"] == run_id)
+
+    def done(self, max_attempts: int = MAX_ATTEMPTS) -> set:
+        """Runs that need no more attempts: finished, or failed ``max_attempts`` times."""
+        out = set()
+        for row in self.rows:
+            if row["status"] != "failed" or self.attempts(row["run_id"]) >= max_attempts:
+                out.add(row["run_id"])
+        return out
+
+    def append(self, spec: RunSpec, outcome: dict) -> dict:
+        record = {"run_id": spec.run_id, "kind": spec.kind, "seed": spec.seed,
+                  "status": outcome.get("status", "failed"), "response": _cell(outcome.get("response")),
+                  "wall_s": _cell(outcome.get("wall_s")), "error": str(outcome.get("error") or ""),
+                  "attempt": self.attempts(spec.run_id) + 1}
+        record.update({k: _cell(spec.point.get(k)) for k in self.factor_keys})
+        record.update({k: _cell(outcome.get(k)) for k in self.extra_keys if k not in record})
+        line = _record_line(record)
+        with self.path.open("a", encoding="utf-8") as handle:
+            handle.write(line)
+            handle.flush()
+            os.fsync(handle.fileno())
+        self.records.append(_read_line(line))
+        self.write_table()
+        return record
+
+    def write_table(self) -> None:
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=self.columns, lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(self.rows)
-        atomic_write_text(self.path, buffer.getvalue())
+        writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in self.rows)
+        atomic_write_text(self.folder / "runs.csv", buffer.getvalue())
 
     def of_kind(self, kind: str) -> list:
         return [row for row in self.rows if row["kind"] == kind]
 
 
 def _cell(value):
+    """A value as the run log keeps it: numbers, strings, booleans; None for missing/non-finite."""
     if value is None:
-        return ""
-    if isinstance(value, float) and not math.isfinite(value):
-        return ""
-    return value
+        return None
+    if isinstance(value, bool) or isinstance(value, (int, str)):
+        return value
+    try:
+        number_ = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return number_ if math.isfinite(number_) else None
 
 
 def number(text) -> float:
-    """A runs.csv cell as a float (NaN when empty)."""
+    """A run-log cell as a float (NaN when empty or not a number)."""
     try:
-        return float(text)
+        value = float(text)
     except (TypeError, ValueError):
         return math.nan
+    return value
 
+
+# ---- which tests a campaign runs ---------------------------------------------------------------------
 
 def _split_overrides(overrides, tests) -> dict:
     """``--set KEY=VALUE`` for every test, ``--set TEST:KEY=VALUE`` for one."""
@@ -161,63 +364,233 @@ def guarded(worker: Callable, spec: RunSpec, *args) -> dict:
     return outcome
 
 
-def execute(specs: list, worker: Callable, args: tuple, log: RunLog, *, workers: int = 1,
-            scheduler: str | None = None, progress: bool = True, label: str = "runs") -> None:
-    """Run every spec not yet in ``log`` and record each as it finishes."""
-    pending = [s for s in specs if s.run_id not in log.done()]
-    total = len(specs)
-    done0 = total - len(pending)
-    bar = _Bar(total, done0, label, progress)
-    if not pending:
-        bar.finish()
-        return
-    if scheduler:
-        from distributed import Client, as_completed as dask_completed
-        with Client(scheduler) as client:
-            futures = {client.submit(guarded, worker, s, *args, pure=False): s for s in pending}
-            for future in dask_completed(futures):
-                log.append(futures[future], future.result())
-                bar.tick()
-    elif workers <= 1:
-        for spec in pending:
-            log.append(spec, guarded(worker, spec, *args))
-            bar.tick()
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(guarded, worker, s, *args): s for s in pending}
-            for future in as_completed(futures):
-                log.append(futures[future], future.result())
-                bar.tick()
-    bar.finish()
+# ---- execution -------------------------------------------------------------------------------------
+
+def _worker_start(parent_pid: int) -> None:
+    """In each worker process: Ctrl-C belongs to the main process, and the worker ends when
+    the main process is gone (killed with SIGKILL, say)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def tracked(status_dir: str, worker: Callable, spec: RunSpec, *args) -> dict:
+    """:func:`guarded` that leaves ``status_dir/<run_id>.json`` while it runs: the worker's pid
+    and its progress (see :func:`experiments.common.report_progress_to`)."""
+    from .common import report_progress_to
+    marker = Path(status_dir) / f"{spec.run_id}.json"
+    atomic_write_json(marker, {"pid": os.getpid(), "started": time.time()})
+    try:
+        with report_progress_to(marker):
+            return guarded(worker, spec, *args)
+    finally:
+        marker.unlink(missing_ok=True)
 
 
 class _Bar:
-    """``[#####-----] 12/84 runs, ETA 31 min`` on stderr."""
+    """``[#####-----] 12/84 runs, 2 running (fill 40 %, heap 12 %), <status>, ETA 31 min``."""
 
-    def __init__(self, total: int, done: int, label: str, enabled: bool):
-        self.total, self.done, self.label, self.enabled = total, done, label, enabled
+    def __init__(self, total: int, done: int, label: str, enabled: bool, status: Callable | None,
+                 stream=None):
+        self.total, self.done, self.label, self.enabled, self.status = total, done, label, enabled, status
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every = 1.0 if self.tty else 30.0
         self.start_done, self.start = done, time.perf_counter()
-        self.show()
+        self.last = -math.inf
+        self.running: list = []
+        self.show(force=True)
 
-    def show(self):
-        if not self.enabled:
+    def show(self, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < self.every and not force):
             return
+        self.last = now
         width = 30
-        filled = int(width * self.done / max(self.total, 1))
-        new = self.done - self.start_done
-        elapsed = time.perf_counter() - self.start
-        eta = elapsed / new * (self.total - self.done) if new else math.nan
-        eta_text = f"ETA {eta / 60:5.1f} min" if math.isfinite(eta) else "ETA   ?"
-        print(f"\r[{'#' * filled}{'-' * (width - filled)}] {self.done}/{self.total} {self.label}, "
-              f"{eta_text} ", end="", file=sys.stderr, flush=True)
+        fractions = [f for f, _ in self.running if f is not None]
+        progress = self.done + sum(fractions)
+        filled = int(width * progress / max(self.total, 1))
+        new = progress - self.start_done
+        elapsed = now - self.start
+        eta = elapsed / new * (self.total - progress) if new > 0.05 else math.nan
+        text = f"[{'#' * filled}{'-' * (width - filled)}] {self.done}/{self.total} {self.label}"
+        if self.running:
+            text += f", {len(self.running)} running (" + ", ".join(
+                phase if f is None else f"{phase} {100 * f:.0f} %" for f, phase in self.running) + ")"
+        if self.status is not None:
+            extra = self.status()
+            text += f", {extra}" if extra else ""
+        text += f", ETA {eta / 60:5.1f} min" if math.isfinite(eta) else ", ETA ?"
+        if self.tty:
+            print(f"\r{text} ", end="", file=self.stream, flush=True)
+        else:
+            print(text, file=self.stream, flush=True)
 
-    def tick(self):
+    def tick(self) -> None:
         self.done += 1
-        self.show()
+        self.show(force=True)
 
-    def finish(self):
-        if self.enabled:
-            print(file=sys.stderr)
+    def finish(self) -> None:
+        if self.enabled and self.tty:
+            print(file=self.stream)
+
+
+def _poll(status_dir: Path, run_ids) -> list:
+    """(fraction, phase) of every run in flight, from its status file."""
+    out = []
+    for run_id in run_ids:
+        try:
+            info = json.loads((status_dir / f"{run_id}.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        out.append((info.get("fraction"), str(info.get("phase", "starting"))[:24]))
+    return out
+
+
+class _Signals:
+    """SIGTERM (and SIGINT sent to the main process alone) stop the campaign like Ctrl-C."""
+
+    def __enter__(self):
+        self.saved = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.saved[sig] = signal.signal(sig, self._raise)
+        return self
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc):
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+
+def execute(specs: list, worker: Callable, args: tuple, log: RunLog, *, workers: int = 1,
+            scheduler: str | None = None, progress: bool = True, label: str = "runs",
+            status: Callable | None = None, max_attempts: int = MAX_ATTEMPTS) -> None:
+    """Run every spec that ``log`` does not hold as done, record each as it finishes, retry
+    failures up to ``max_attempts`` attempts in all.  ``status()`` adds the caller's text to the
+    progress line.  Raises :class:`Interrupted` when stopped by a signal."""
+    if workers < 1:
+        raise ValueError(f"--workers {workers}: must be >= 1")
+    done = log.done(max_attempts)
+    pending = [s for s in specs if s.run_id not in done]
+    bar = _Bar(len(specs), len(specs) - len(pending), label, progress, status)
+    try:
+        with _Signals():
+            if scheduler:
+                _run_dask(pending, worker, args, log, scheduler, bar, max_attempts)
+            elif workers <= 1:
+                _run_here(pending, worker, args, log, bar, max_attempts)
+            else:
+                _run_pool(pending, worker, args, log, workers, bar, max_attempts)
+    except KeyboardInterrupt:
+        bar.finish()
+        kept = len(log.done(max_attempts))
+        raise Interrupted(f"interrupted: the {kept} finished runs are kept in {log.folder}; run the same "
+                          "command again to resume") from None
+    bar.finish()
+
+
+def _retry(spec: RunSpec, outcome: dict, log: RunLog, max_attempts: int) -> bool:
+    return outcome.get("status") == "failed" and log.attempts(spec.run_id) < max_attempts
+
+
+def _run_here(pending, worker, args, log, bar, max_attempts) -> None:
+    for spec in pending:
+        while True:
+            outcome = guarded(worker, spec, *args)
+            log.append(spec, outcome)
+            if not _retry(spec, outcome, log, max_attempts):
+                break
+        bar.tick()
+
+
+def _run_pool(pending, worker, args, log, workers, bar, max_attempts) -> None:
+    status_dir = log.folder / ".running"
+    status_dir.mkdir(exist_ok=True)
+    for stale in status_dir.glob("*.json"):
+        stale.unlink(missing_ok=True)
+    queue = list(pending)
+    while queue:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=get_context("spawn"),
+                                   initializer=_worker_start, initargs=(os.getpid(),))
+        futures = {pool.submit(tracked, str(status_dir), worker, s, *args): s for s in queue}
+        queue = []
+        broken = False
+        try:
+            waiting = set(futures)
+            while waiting:
+                finished, waiting = wait(waiting, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    spec = futures[future]
+                    try:
+                        outcome = future.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        if not (status_dir / f"{spec.run_id}.json").exists():
+                            queue.append(spec)  # never started: not its fault
+                            continue
+                        (status_dir / f"{spec.run_id}.json").unlink(missing_ok=True)
+                        outcome = {"status": "failed", "error": "the worker process running it died "
+                                   "(killed, or out of memory), or was ended because another one died"}
+                    log.append(spec, outcome)
+                    if _retry(spec, outcome, log, max_attempts):
+                        queue.append(spec)
+                    else:
+                        bar.tick()
+                running = [futures[f].run_id for f in waiting if f.running()]
+                bar.running = _poll(status_dir, running)
+                bar.show()
+        except BaseException:
+            _stop_pool(pool)
+            raise
+        if broken:
+            _stop_pool(pool)
+        else:
+            pool.shutdown(wait=True)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """End the workers now (their runs in flight are lost; they were not recorded)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.join(timeout=5)
+        if process.is_alive():
+            process.kill()
+
+
+def _run_dask(pending, worker, args, log, scheduler, bar, max_attempts) -> None:
+    try:
+        from distributed import Client, as_completed as dask_completed
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ValueError(f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc})") from None
+    with client:
+        queue = list(pending)
+        while queue:
+            futures = {client.submit(guarded, worker, s, *args, pure=False): s for s in queue}
+            queue = []
+            for future in dask_completed(futures):
+                spec = futures[future]
+                outcome = future.result()
+                log.append(spec, outcome)
+                if _retry(spec, outcome, log, max_attempts):
+                    queue.append(spec)
+                else:
+                    bar.tick()
 
 
 def default_workers() -> int:

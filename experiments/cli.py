@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from . import virtual_test
 from .common import add_test_arguments, command_config
@@ -18,6 +20,7 @@ from .common import add_test_arguments, command_config
 # module (inside ``experiments``) -> the command(s) it provides besides the virtual tests
 COMMAND_MODULES = (
     "experiments.calibrate_command",
+    "experiments.repose_study",
     "experiments.rsm_command",
     "experiments.lab",
     "experiments.bench_command",
@@ -37,6 +40,8 @@ def add_test_command(subparsers, test: virtual_test.VirtualTest, name: str, fixe
 
 
 def run_test(args) -> int:
+    from .campaign import check_output_folder
+    check_output_folder(args.out)
     test = args.test
     extra = list(args.fixed) + (test.overrides_from(args) if test.overrides_from and not args.fixed else [])
     config = command_config(args, test, extra)
@@ -70,11 +75,26 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .campaign import Interrupted
+    previous = signal.signal(signal.SIGTERM, _stop) if threading.current_thread() is threading.main_thread() else None
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:  # configuration and input errors
         print(f"soil-dem {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except Interrupted as exc:  # a campaign: its finished runs are kept
+        print(f"soil-dem {args.command}: {exc}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print(f"soil-dem {args.command}: interrupted; this run's results were not written", file=sys.stderr)
+        return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _stop(signum, frame):
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -168,6 +169,40 @@ class BondTracker:
         return counts
 
 
+_PROGRESS_SINK: dict = {}
+
+
+class report_progress_to:
+    """While active (a ``with`` block), every :class:`Progress` in this process also writes its
+    phase and fraction done to the JSON file ``path`` (at most every 2 s of wall time), even
+    when it shows nothing: a campaign worker reports its run's progress this way."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __enter__(self):
+        _PROGRESS_SINK.update(path=self.path, last=-math.inf, base=json.loads(self.path.read_text())
+                              if self.path.exists() else {})
+        return self
+
+    def __exit__(self, *exc):
+        _PROGRESS_SINK.clear()
+
+
+def _report(label: str, sim_time_s: float, total_s: float, now: float) -> None:
+    if not _PROGRESS_SINK or now - _PROGRESS_SINK["last"] < 2.0:
+        return
+    _PROGRESS_SINK["last"] = now
+    fraction = min(sim_time_s / total_s, 1.0) if math.isfinite(total_s) and total_s > 0 else None
+    from soil_dem.io_utils import atomic_write_json
+    try:
+        atomic_write_json(_PROGRESS_SINK["path"], {**_PROGRESS_SINK["base"], "phase": label.split()[-1],
+                                                   "label": label, "sim_time_s": sim_time_s,
+                                                   "fraction": fraction})
+    except OSError:  # the campaign removed its status folder: nothing to report to
+        _PROGRESS_SINK.clear()
+
+
 class Progress:
     """A status line on stderr: simulated time of the phase (and its percent of ``total_s``
     when that is finite), ``extra``, wall time and an ETA from the simulation's own pace since
@@ -190,6 +225,7 @@ class Progress:
         now = time.perf_counter()
         if self.origin is None:
             self.origin = (now, sim_time_s)
+        _report(self.label, sim_time_s, self.total_s, now)
         if not self.enabled or (now - self.last < self.every and not force):
             return
         self.last = now

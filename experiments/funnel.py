@@ -112,7 +112,7 @@ def form_heap(sim, test, geometry: FunnelGeometry, *, label: str, progress: bool
     def in_funnel(s) -> int:
         return int(np.sum(s.positions()[s.active()][:, 2] > outlet_z))
 
-    monitor = settle(sim, test.run, label=label, progress=progress, recorder=recorder,
+    monitor = settle(sim, test.run, label=f"{label} pour", progress=progress, recorder=recorder,
                      status=lambda s: f"in funnel {in_funnel(s):6d}/{s.n}")
     retained = in_funnel(sim)
     ended_by = "max_time"

@@ -223,7 +223,7 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
     seed = int(config.get("seed", 1))
     name = test.repose.apparatus
     apparatus = APPARATUS[name]
-    wall_start = time.perf_counter()
+    wall_start, cpu_start = time.perf_counter(), time.process_time()
     sim, geometry, plate = build(test, mats, seed)
     recorder = _HeapRecording(record, sim, test.run.frame_interval_s) if record else None
     label = f"{name} ({config.get('fidelity', '?')}, seed {seed})"
@@ -276,6 +276,7 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         "particles_in_apparatus": int(formed.pop("particles_in_apparatus")),
         "simulated_s": sim.time_s,
         "wall_s": time.perf_counter() - wall_start,
+        "cpu_s": time.process_time() - cpu_start,
         "seed": seed,
         "fidelity": config.get("fidelity"),
         "kinetic_energy_j": monitor.kinetic_energy_j,
@@ -285,7 +286,8 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         "measurement": md,
         "config": copy.deepcopy(config),
     }
-    result["bond_number"] = result["dimensionless"]["bond_number"]
+    for key in ("bond_number", "opening_over_largest_diameter", "heap_radius_over_mean_diameter"):
+        result[key] = result["dimensionless"][key]
     result["wall_angle_deg"] = md.get("wall_angle_deg")
     if recorder:
         recorder.finish(sim, measurement)
@@ -360,4 +362,5 @@ TEST = register(VirtualTest(
     add_arguments=_add_arguments, overrides_from=_overrides_from, report=_report,
     aliases={"funnel": ("repose.apparatus=funnel",)},
     extra_columns=("apparatus", "ended_by", "angle_sd_deg", "wall_angle_deg", "bond_number",
-                   "particles_lost", "particles_in_apparatus", "simulated_s")))
+                   "opening_over_largest_diameter", "heap_radius_over_mean_diameter", "particles_lost",
+                   "particles_in_apparatus", "simulated_s", "cpu_s")))

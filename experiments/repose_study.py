@@ -20,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_text
 
-from .campaign import TEST_KEY, RunLog, RunSpec, default_workers, execute, number, plan_tests, test_worker
+from .calibrate import check_workers
+from .campaign import TEST_KEY, CampaignFolder, RunSpec, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
 ENERGY_KEY = "soil-soil.surface_energy_j_m2"
@@ -30,8 +32,7 @@ CLOG_MAP_ENERGIES = (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0)
 CLOG_MAP_VARIANTS = ("funnel:5", "funnel:10", "cylinder")
 CONVERGENCE_COUNTS = (2500, 5000, 10000, 20000)
 CONVERGENCE_POINTS = {"no-cohesion": 0.0, "weak-cohesion": 0.0094}  # Bo ~ 0.3 for the paper's grains
-COLUMNS = ["variant", "count", "point", "angle_of_repose_deg", "angle_sd_deg", "cpu_s",
-           "heap_radius_over_mean_diameter", "opening_over_largest_diameter"]
+LABELS = ("_variant", "_point", "particles.count")  # run-log columns that identify a run in a study
 
 
 def variant_overrides(variant: str) -> dict:
@@ -52,12 +53,12 @@ def _label(value: float) -> str:
     return f"{value:g}"
 
 
-def clog_map_specs(variants, energies, seed: int) -> list[RunSpec]:
+def clog_map_specs(variants, energies, seed: int, count: int) -> list[RunSpec]:
     specs = []
     for variant in variants:
         for energy in energies:
-            point = {**variant_overrides(variant), ENERGY_KEY: float(energy), TEST_KEY: "repose",
-                     "_variant": variant, "_point": _label(energy)}
+            point = {**variant_overrides(variant), ENERGY_KEY: float(energy), "particles.count": int(count),
+                     TEST_KEY: "repose", "_variant": variant, "_point": _label(energy)}
             specs.append(RunSpec(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
     return specs
 
@@ -81,15 +82,13 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
 
 
 def _strip(spec: RunSpec) -> RunSpec:
-    """The run as the worker sees it: study labels are not configuration keys."""
-    return RunSpec(spec.run_id, spec.kind, spec.seed, {k: v for k, v in spec.point.items() if not k.startswith("_")})
+    """The run as the worker sees it: the study's labels are not configuration keys."""
+    return RunSpec(spec.run_id, spec.kind, spec.seed,
+                   {k: v for k, v in spec.point.items() if k not in ("_variant", "_point")})
 
 
 def _worker(spec: RunSpec, plan: dict) -> dict:
-    outcome = test_worker(_strip(spec), plan)
-    outcome["variant"], outcome["point"] = spec.point["_variant"], spec.point["_point"]
-    outcome["count"] = spec.point.get("particles.count", plan["repose"][1]["particles"]["count"])
-    return outcome
+    return test_worker(_strip(spec), plan)
 
 
 def run_study(study: str, out: str | Path, *, variants=None, energies=None, counts=None, points=None,
@@ -97,30 +96,29 @@ def run_study(study: str, out: str | Path, *, variants=None, energies=None, coun
               preset: str = "saline-soil", overrides=None, seed: int = 1, workers: int | None = None,
               progress: bool = True) -> dict:
     """Run (or resume) a study; returns the summary rows and writes summary.md and the PNG."""
-    out = Path(out)
+    out = check_output_folder(out)
+    if study not in ("clog-map", "convergence"):
+        raise ValueError(f"study {study!r}: allowed clog-map, convergence")
+    plan = plan_tests(["angle_of_repose_deg"], [], fidelity=fidelity, preset=preset, overrides=overrides,
+                      seed=seed)
+    test, base, _ = plan["repose"]
     if study == "clog-map":
-        specs = clog_map_specs(variants or CLOG_MAP_VARIANTS, energies or CLOG_MAP_ENERGIES, seed)
+        specs = clog_map_specs(variants or CLOG_MAP_VARIANTS, energies or CLOG_MAP_ENERGIES, seed,
+                               base["particles"]["count"])
     elif study == "convergence":
         specs = convergence_specs(variants or ("funnel:10", "cylinder"), counts or CONVERGENCE_COUNTS,
                                   points or CONVERGENCE_POINTS, seed, seeds, large_seeds, large_from)
-    else:
-        raise ValueError(f"study {study!r}: allowed clog-map, convergence")
-    keys = sorted({k for s in specs for k in s.point if not k.startswith("_") and k != TEST_KEY})
-    factors = []
-    plan = plan_tests(["angle_of_repose_deg"], factors, fidelity=fidelity, preset=preset, overrides=overrides,
-                      seed=seed)
-    test, base, _ = plan["repose"]
-    from soil_dem.config import apply_overrides
-    for s in specs:  # every run's configuration is valid before any runs
-        test.parse(apply_overrides(base, _strip(s).point | {TEST_KEY: None} if False else
-                                   {k: v for k, v in _strip(s).point.items() if k != TEST_KEY}))
-    out.mkdir(parents=True, exist_ok=True)
-    log = RunLog.open(out / "runs.csv", keys, ["test", "test_status", *test.extra_columns, *COLUMNS])
-    execute(specs, _worker, (plan,), log, workers=workers or default_workers(), progress=progress,
-            label=f"{study} runs")
-    rows = log.of_kind(study)
-    summary = summarise(study, rows)
-    write_summary(study, summary, out)
+    keys = list(LABELS) + sorted({k for s in specs for k in s.point if k not in LABELS and k != TEST_KEY})
+    for s in specs:  # every run's configuration is valid before anything runs
+        test.parse(apply_overrides(base, {k: v for k, v in _strip(s).point.items() if k != TEST_KEY}))
+    extra = ["test", "test_status", "angle_of_repose_deg", *test.extra_columns]
+    with CampaignFolder(out, {"study": study, "configs": {"repose": base}}) as folder:
+        log = folder.run_log(keys, extra)
+        execute(specs, _worker, (plan,), log, workers=check_workers(workers), progress=progress,
+                label=f"{study} runs")
+        rows = [r for r in log.of_kind(study) if r["run_id"] in {s.run_id for s in specs}]
+        summary = summarise(study, rows)
+        write_summary(study, summary, out)
     return {"study": study, "runs": len(rows), "summary": summary}
 
 
@@ -129,7 +127,7 @@ def summarise(study: str, rows: list) -> list[dict]:
     one, heap size, Bond number, mean wall and CPU time."""
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["variant"], r["point"], int(number(r["count"]))), []).append(r)
+        groups.setdefault((r["_variant"], r["_point"], int(number(r["particles.count"]))), []).append(r)
     out = []
     for (variant, point, count), members in groups.items():
         angles = np.array([number(r["angle_of_repose_deg"]) for r in members if r["status"] == "ok"])

@@ -55,9 +55,9 @@ def test_campaign_resumes_after_a_kill_without_redoing_runs(tmp_path, monkeypatc
     proposals = (out / "proposals.json").read_text()
     assert len(rows) == first["runs"] <= 15
     assert {r["kind"] for r in rows} >= {"initial", "verification"}
-    # "killed" in the middle of the last batch: its last two runs never made it to runs.csv
-    header = (out / "runs.csv").read_text().splitlines()
-    (out / "runs.csv").write_text("\n".join(header[:-2]) + "\n")
+    # "killed" in the middle of the last batch: its last two runs never made it to the run log
+    lines = (out / "runs.jsonl").read_text().splitlines(keepends=True)
+    (out / "runs.jsonl").write_text("".join(lines[:-2]))
     calls = []
     original = synthetic.synthetic_funnel
     monkeypatch.setattr(synthetic, "synthetic_funnel", lambda config: calls.append(1) or original(config))
@@ -188,14 +188,14 @@ def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
     assert code == 0
     printed = capsys.readouterr().out
     assert "calibrated" in printed and "consistent set" in printed
-    assert json.loads((out / "campaign.json").read_text())["strategy"] == "bayes"
+    assert json.loads((out / "campaign.json").read_text())["identity"]["strategy"] == "bayes"
     # the CCD refuses bayes-only options, and a bayes campaign refuses a CCD folder
     assert main(["calibrate", "--budget", "10", "--out", str(tmp_path / "ccd")]) == 2
     ccd_dir = tmp_path / "ccd_folder"
     ccd_dir.mkdir()
     (ccd_dir / "runs.csv").write_text("run_id,kind,seed,status\n")
     (ccd_dir / "campaign.json").write_text(json.dumps({"design": "ccd"}))
-    with pytest.raises(ValueError, match="ccd campaign"):
+    with pytest.raises(ValueError, match="another --out"):
         bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=ccd_dir, progress=False)
     with pytest.raises(ValueError, match="budget"):
         bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=tmp_path / "b",

@@ -1,51 +1,16 @@
-"""Calibration campaigns: run log and resume, dask, and a tiny end-to-end CCD campaign."""
+"""CCD calibration campaigns: factor parsing, a tiny end-to-end campaign, an unreachable target."""
 import csv
 import json
 
 import pytest
 
 from experiments.calibrate import calibrate, parse_factors
-from experiments.campaign import RunLog, RunSpec, execute
 
 TINY = ["repose.apparatus=cylinder", "particles.count=500", "particles.radii_m=[0.001]",
         "particles.mass_fractions=[1.0]", "fill.settle_hold_s=0.05", "run.max_time_s=1.0",
         "run.settle_hold_s=0.1", "soil-soil.surface_energy_j_m2=0", "soil-steel.static_friction=0.8",
         "simulation.time_step_s=2e-5"]
 FACTORS = "soil-soil.static_friction=0.3:0.9,soil-soil.rolling_friction=0.2:0.6"
-
-
-def square(spec, offset):
-    if spec.point["x"] < 0:
-        raise RuntimeError("negative x is not allowed")
-    return {"status": "ok", "response": spec.point["x"] ** 2 + offset}
-
-
-def _specs():
-    return [RunSpec(f"r{k}", "design", k, {"x": float(k - 1)}) for k in range(5)]
-
-
-def test_run_log_resumes_without_redoing_and_records_failures(tmp_path):
-    log = RunLog.open(tmp_path / "runs.csv", ["x"], [])
-    execute(_specs()[:3], square, (0.5,), log, workers=1, progress=False)
-    rows = list(csv.DictReader((tmp_path / "runs.csv").open()))
-    assert [r["status"] for r in rows] == ["failed", "ok", "ok"]
-    assert "negative x" in rows[0]["error"] and rows[2]["response"] == "1.5"
-    # "killed" after three runs: a new campaign on the same folder runs only the other two
-    log = RunLog.open(tmp_path / "runs.csv", ["x"], [])
-    calls = []
-    execute(_specs(), lambda spec, off: calls.append(spec.run_id) or square(spec, off), (0.5,), log,
-            workers=1, progress=False)
-    assert calls == ["r3", "r4"]
-    assert len(list(csv.DictReader((tmp_path / "runs.csv").open()))) == 5
-
-
-def test_campaign_runs_on_a_local_dask_cluster(tmp_path):
-    from distributed import LocalCluster
-    log = RunLog.open(tmp_path / "runs.csv", ["x"], [])
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
-        execute(_specs(), square, (0.0,), log, scheduler=cluster.scheduler_address, progress=False)
-    got = {r["run_id"]: r["response"] for r in csv.DictReader((tmp_path / "runs.csv").open())}
-    assert got == {"r0": "", "r1": "0.0", "r2": "1.0", "r3": "4.0", "r4": "9.0"}
 
 
 def test_factor_parsing_refuses_bad_input():
@@ -87,11 +52,21 @@ def test_tiny_ccd_campaign_end_to_end(tiny_campaign):
     assert "Calibration report" in (out / "report.md").read_text()
 
 
-def test_unreachable_target_is_reported_not_calibrated(tiny_campaign):
+def test_unreachable_target_is_reported_not_calibrated(tiny_campaign, tmp_path):
     out, _ = tiny_campaign
-    report = calibrate(factors=FACTORS, design="ccd", target=80.0, tolerance=0.5, replicates=1,
-                       workers=1, out=out, overrides=TINY, verification_seeds=0, progress=False)
+    # the same folder with another target is another campaign: refused, nothing rerun
+    with pytest.raises(ValueError, match=r"holds another campaign \(it differs in: target: 25.0 -> 80.0"):
+        calibrate(factors=FACTORS, design="ccd", target=80.0, tolerance=0.5, replicates=1,
+                  workers=1, out=out, overrides=TINY, verification_seeds=0, progress=False)
+    # the analysis of its runs against that target
+    from experiments.calibrate import analyse_campaign, coded_design, factor_objects
+    from experiments.campaign import RunLog
+    specs = parse_factors(FACTORS)
+    _, extreme, terms = coded_design("ccd", 2, 3)
+    log = RunLog.open(out, [s.key for s in specs], [])
+    base = json.loads((out / "campaign.json").read_text())["identity"]["configs"]["repose"]
+    report = analyse_campaign(log, specs, factor_objects(specs, extreme), terms, "angle_of_repose_deg", 80.0,
+                              0.5, 0.05, tmp_path, base)
     assert report["calibrated"] is False
     assert "NOT calibrated" in report["message"]
     assert "bracket" in report["message"] or "edge" in report["message"]
-    assert "NOT calibrated" in (out / "report.md").read_text()
