@@ -120,6 +120,7 @@ class _Plan:
     verify_probability: float
     seed: int
     keys: list = field(default_factory=list)
+    prior: list = field(default_factory=list)  # runs made elsewhere (a screen): data, not budget
 
     @property
     def n_tests(self) -> int:
@@ -135,8 +136,15 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
                     out: str | Path = "calibration", seed: int = 1, scheduler: str | None = None,
                     overrides: list | None = None, verification_seeds: int = 3, budget: int | None = None,
                     initial: int | None = None, initial_replicates: int = 1, batch: int | None = None,
-                    acquisition: str = "ei", verify_probability: float = 0.5, progress: bool = True) -> dict:
-    """Run (or resume) a sequential calibration campaign; returns the report dict."""
+                    acquisition: str = "ei", verify_probability: float = 0.5, progress: bool = True,
+                    prior_runs: list | None = None, report_files: bool = True) -> dict:
+    """Run (or resume) a sequential calibration campaign; returns the report dict.
+
+    ``prior_runs``: run-log records made elsewhere (e.g. a screen of the box; same factor keys,
+    ``test``, ``status`` and response columns) that the surrogates and the classifier learn from;
+    they are not part of this campaign's budget, and with them ``initial`` may be 0 (no start
+    design).  ``report_files=False`` leaves report.md, optimum.json and verification.csv unwritten
+    (a caller that reports the whole calibration)."""
     from soil_dem.stats import Box
     from .calibrate import PAPER_FACTORS, parse_factors
     start_wall = time.perf_counter()
@@ -160,10 +168,11 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
     plan = plan_tests([t.name for t in targets], specs, fidelity=fidelity, preset=preset,
                       overrides=overrides, seed=seed)
     tests = list(plan)
-    initial = int(initial) if initial is not None else max(k + 2, 4)
+    prior = [dict(r) for r in (prior_runs or [])]
+    initial = int(initial) if initial is not None else (0 if prior else max(k + 2, 4))
     budget = int(budget) if budget is not None else DEFAULT_BUDGET_PER_TEST * len(tests)
     need = (initial + initial_replicates + verification_seeds) * len(tests)
-    if initial < 2 or budget < need:
+    if (initial < 2 and not (prior and initial == 0)) or budget < need:
         raise ValueError(f"--budget {budget} is too small: the start ({initial} points + {initial_replicates} "
                          f"replicates) and one verification ({verification_seeds} seeds) need {need} runs "
                          f"with {len(tests)} test(s)")
@@ -172,12 +181,13 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
     batch = int(batch) if batch else max(int(workers), 1)
     box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
     p = _Plan(specs, box, targets, tests, plan, budget, initial, initial_replicates, verification_seeds,
-              batch, acquisition, float(verify_probability), int(seed), [s.key for s in specs])
+              batch, acquisition, float(verify_probability), int(seed), [s.key for s in specs], prior)
     identity = {"strategy": "bayes", "factors": [s.__dict__ for s in specs],
                 "responses": [t.as_dict() for t in targets], "seed": seed, "budget": budget, "initial": initial,
                 "initial_replicates": initial_replicates, "verification_seeds": verification_seeds,
                 "acquisition": acquisition, "verify_probability": verify_probability,
-                "configs": {n: plan[n][1] for n in tests}}
+                "configs": {n: plan[n][1] for n in tests},
+                "prior_runs": sorted(str(r.get("run_id")) + ":" + str(r.get("status")) for r in prior)}
     folder = CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "tests": tests,
                                             "batch": batch})
     with folder:
@@ -214,7 +224,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
                 if verdict["within_tolerance"]:
                     success = verdict
                     break
-        report = _final_report(p, log, proposals, success, out, preset, fidelity, start_wall)
+        report = _final_report(p, log, proposals, success, out, preset, fidelity, start_wall, report_files)
     return report
 
 
@@ -252,7 +262,7 @@ def _exploration_count(proposals) -> int:
 
 def _data(p: _Plan, log: RunLog):
     """Per response (unit x, y), per test (unit x, ok), and the rows, from the run log."""
-    rows = [r for r in log.rows if r.get("test") in p.tests]
+    rows = [r for r in p.prior + log.rows if r.get("test") in p.tests]
     unit_of = {}
     for r in rows:
         real = np.array([number(r[k]) for k in p.keys])
@@ -335,7 +345,7 @@ def _decide(p: _Plan, log: RunLog, proposals: list, index: int):
         return None
     k = len(p.keys)
     n_explore = _exploration_count(proposals) // p.n_tests  # points run so far (search + start)
-    if index == 0:
+    if index == 0 and p.initial > 0:
         unit = space_filling(k, p.initial, p.seed)
         centre = int(np.argmin(np.linalg.norm(unit - 0.5, axis=1)))
         runs, n = [], 0
@@ -429,7 +439,7 @@ def _verification(p: _Plan, log: RunLog, batch_record: dict) -> dict:
 # ---- the report ----------------------------------------------------------------------------------
 
 def _final_report(p: _Plan, log: RunLog, proposals: list, success, out: Path, preset: str, fidelity: str,
-                  start_wall: float) -> dict:
+                  start_wall: float, report_files: bool = True) -> dict:
     from soil_dem.stats import diagnose_target
     from soil_dem.stats.gp import consistent_set, narrowing, pareto_front
     from .calibrate import factor_objects
@@ -447,7 +457,8 @@ def _final_report(p: _Plan, log: RunLog, proposals: list, success, out: Path, pr
                 if v["round"] == b["verification_round"]:
                     v["runs_used_at_end"] = used_at
     report = {"strategy": "bayes", "responses": [t.as_dict() for t in p.targets], "tests": p.tests,
-              "budget": p.budget, "runs": len(rows), "batches": len(proposals), "statuses": statuses,
+              "budget": p.budget, "runs": len(rows) - len(p.prior), "prior_runs": len(p.prior),
+              "batches": len(proposals), "statuses": statuses,
               "wall_s_total": float(np.nansum([number(r["wall_s"]) for r in rows])),
               "campaign_wall_s": time.perf_counter() - start_wall,
               "verification_rounds": rounds, "calibrated": bool(success)}
@@ -506,9 +517,10 @@ def _final_report(p: _Plan, log: RunLog, proposals: list, success, out: Path, pr
                         for j, n in enumerate(names)}) for i in order]
             report["pareto_front_size"] = int(front.size)
     report["message"] = _message(p, report, cset, statuses, len(rows))
-    _write_verification_csv(p, log, out)
-    atomic_write_json(out / "optimum.json", report)
-    _write_report(out, report, p, preset, fidelity)
+    if report_files:
+        _write_verification_csv(p, log, out)
+        atomic_write_json(out / "optimum.json", report)
+        _write_report(out, report, p, preset, fidelity)
     return report
 
 

@@ -1,64 +1,138 @@
-"""``soil-dem calibrate``: a calibration campaign of the virtual funnel test."""
+"""``soil-dem calibrate``: calibrate contact parameters against measured responses."""
 from __future__ import annotations
+
+import argparse
+
+from .pipeline import CORRECTION_BUDGET
 
 
 def add_command(subparsers) -> None:
     from .calibrate import DESIGNS, PAPER_FACTORS
+    from .pipeline import DEFAULT_FACTORS, SCREEN_MARGIN_DEG, SEARCH_BUDGET
+    from .virtual_test import responses
+    known = ", ".join(f"{n} ({t} test)" for n, t in responses().items() if not t.startswith("synthetic"))
     p = subparsers.add_parser(
         "calibrate", help="calibrate contact parameters against a measured response",
-        description="Design of experiments over contact parameters, virtual funnel tests at every "
-                    "point, quadratic response surface, ANOVA, bounded optimisation and "
-                    "verification. Defaults: the paper's four factors and Table 4 ranges, "
-                    "36.6 +- 0.45 deg, 3 replicates, quick fidelity. --strategy bayes: a "
-                    "sequential Gaussian-process search over the same box instead.")
-    p.add_argument("--preset", default="saline-soil")
-    p.add_argument("--design", choices=DESIGNS, default="ccd",
-                   help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
-    p.add_argument("--factors", default=PAPER_FACTORS,
-                   help="KEY=LOW:HIGH[:log],... (LOW/HIGH are the design's extreme levels)")
-    p.add_argument("--response", default="angle_of_repose_deg")
-    p.add_argument("--target", type=float, default=36.6)
-    p.add_argument("--tolerance", type=float, default=0.45)
-    p.add_argument("--replicates", type=int, default=3)
-    p.add_argument("--centre-points", type=int, default=3)
-    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick")
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Calibrate the soil-soil contact parameters so that a virtual test reproduces the "
+                    "measured response.  --strategy pipeline (the default, the main job): screen the "
+                    "factor box at the quick fidelity, search it with a Gaussian-process surrogate, "
+                    "then correct for and verify at the reference fidelity with fresh seeds; writes "
+                    "report.md, optimum.json, calibrated.toml and plots.  --strategy ccd: the paper's "
+                    "central composite design, response surface, ANOVA and optimisation.  --strategy "
+                    "bayes: the sequential Gaussian-process search alone, at one fidelity.  Every "
+                    "campaign resumes when run again with the same settings.")
+    p.add_argument("--out", required=True, help="campaign folder (resumed if it holds the same campaign)")
+    p.add_argument("--strategy", choices=("pipeline", "ccd", "bayes"), default="pipeline",
+                   help="pipeline: screen, search, reference verification; ccd: designed experiment + "
+                        "response surface; bayes: sequential search at one fidelity")
+    p.add_argument("--preset", default="saline-soil", help="material preset")
+    p.add_argument("--factors", default=None, metavar="KEY=LOW:HIGH[:log],...",
+                   help=f"factors and their ranges (default: pipeline {DEFAULT_FACTORS}; ccd and bayes the "
+                        f"paper's Table 4 box {PAPER_FACTORS}); for the ccd LOW/HIGH are the design's extreme "
+                        "levels")
+    p.add_argument("--response", default="angle_of_repose_deg", help=f"the measured response; known: {known}")
+    p.add_argument("--target", type=float, default=36.6, help="measured value of --response")
+    p.add_argument("--tolerance", type=float, default=0.45, help="accepted deviation from --target")
+    p.add_argument("--responses", default=None, metavar="NAME=TARGET:TOL[:WEIGHT],...",
+                   help="several responses at once (pipeline, bayes), e.g. angle_of_repose_deg=36.6:0.45,"
+                        "bulk_density_kg_m3=1622.5:20; replaces --response/--target/--tolerance")
+    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick",
+                   help="fidelity of the search (and of every ccd/bayes run)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="configuration override for every run, or TEST:KEY=VALUE for one test (repeatable)")
+    p.add_argument("--seed", type=int, default=1, help="first seed (see the strategy's documentation)")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--verification-seeds", type=int, default=3)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--out", required=True)
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--strategy", choices=("ccd", "bayes"), default="ccd",
-                   help="ccd: the designed campaign above (--design, --replicates, --centre-points); "
-                        "bayes: sequential Gaussian-process search, stops on a verified mean of "
-                        "--verification-seeds seeds within tolerance or at --budget")
-    g = p.add_argument_group("bayes strategy (--strategy bayes)")
-    g.add_argument("--responses", default=None, metavar="NAME=TARGET:TOL[:WEIGHT],...",
-                   help="several responses at once (e.g. angle_of_repose_deg=36.6:0.45,"
-                        "bulk_density_kg_m3=1622.5:20); default: --response/--target/--tolerance")
+    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address (runs on a cluster)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    g = p.add_argument_group("pipeline strategy")
+    g.add_argument("--reference-fidelity", choices=("quick", "paper"), default="paper",
+                   help="fidelity of the correction and the final verification")
+    g.add_argument("--screen-points", type=int, default=None, help="screen runs (default 2 x factors + 2)")
+    g.add_argument("--screen-margin", type=float, default=SCREEN_MARGIN_DEG,
+                   help="how far beyond the screened range a target may lie (the quick fidelity's bias)")
+    g.add_argument("--correction-budget", type=int, default=CORRECTION_BUDGET,
+                   help="quick runs of the search for the corrected target")
+    g.add_argument("--reference-seeds", type=int, default=3, help="seeds of each reference round")
+    g = p.add_argument_group("ccd strategy")
+    g.add_argument("--design", choices=DESIGNS, default="ccd",
+                   help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
+    g.add_argument("--replicates", type=int, default=3, help="replicates of every design point")
+    g.add_argument("--centre-points", type=int, default=3, help="centre points of the design")
+    g = p.add_argument_group("bayes strategy (and the pipeline's search)")
     g.add_argument("--budget", type=int, default=None,
-                   help="most simulations in all, replicates and verification included "
-                        "(default 15 per virtual test)")
-    g.add_argument("--initial", type=int, default=None,
-                   help="Latin-hypercube start points (default: number of factors + 2)")
+                   help=f"most simulations of the search, its verification included (default: pipeline "
+                        f"{SEARCH_BUDGET}; bayes 15 per virtual test)")
+    g.add_argument("--verification-seeds", type=int, default=3,
+                   help="seeds of a verification (ccd, bayes)")
+    g.add_argument("--initial", type=int, default=None, help="bayes: Latin-hypercube start points "
+                                                            "(default: number of factors + 2)")
     g.add_argument("--initial-replicates", type=int, default=1,
-                   help="extra seeds at the start point nearest the centre (noise estimate)")
-    g.add_argument("--batch", type=int, default=None, help="points per batch (default: --workers)")
+                   help="bayes: extra seeds at the start point nearest the centre (noise estimate)")
+    g.add_argument("--batch", type=int, default=None, help="bayes: points per batch (default: --workers)")
     g.add_argument("--acquisition", choices=("ei", "pwt"), default="ei",
-                   help="ei: expected improvement of |response - target|; pwt: P(within tolerance)")
+                   help="bayes: ei = expected improvement of |response - target|; pwt = P(within tolerance)")
     g.add_argument("--verify-probability", type=float, default=0.5,
-                   help="verify once P(verified mean within tolerance) reaches this")
+                   help="bayes: verify once P(verified mean within tolerance) reaches this")
     p.set_defaults(func=run)
 
 
-_BAYES_ONLY = {"responses": None, "budget": None, "initial": None, "initial_replicates": 1, "batch": None,
-               "acquisition": "ei", "verify_probability": 0.5}
+# options that only some strategies read: (default, strategies)
+_ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline", "bayes")),
+         "initial": (None, ("bayes",)), "initial_replicates": (1, ("bayes",)), "batch": (None, ("bayes",)),
+         "acquisition": ("ei", ("bayes",)), "verify_probability": (0.5, ("bayes",)),
+         "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
+         "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
+         "correction_budget": (CORRECTION_BUDGET, ("pipeline",)), "reference_seeds": (3, ("pipeline",))}
 
 
-def run_bayes(args) -> int:
+def run(args) -> int:
+    for key, (default, strategies) in _ONLY.items():
+        value = getattr(args, key, default)
+        if args.strategy not in strategies and value != default:
+            raise ValueError(f"--{key.replace('_', '-')} is an option of --strategy {' or '.join(strategies)}")
+    if args.strategy == "pipeline":
+        return _run_pipeline(args)
+    if args.strategy == "bayes":
+        return _run_bayes(args)
+    from .calibrate import PAPER_FACTORS, calibrate
+    report = calibrate(preset=args.preset, design=args.design, factors=args.factors or PAPER_FACTORS,
+                       response=args.response, target=args.target, tolerance=args.tolerance,
+                       replicates=args.replicates, fidelity=args.fidelity, workers=args.workers,
+                       out=args.out, seed=args.seed, scheduler=args.scheduler,
+                       overrides=args.overrides, verification_seeds=args.verification_seeds,
+                       n_centre=args.centre_points, progress=not args.quiet)
+    print(report["message"])
+    if report.get("verification"):
+        v = report["verification"]
+        print(f"verification: mean {v['mean']} sd {v['sd']} over {v['valid']}/{v['runs']} runs")
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _run_pipeline(args) -> int:
+    from .pipeline import DEFAULT_FACTORS, SEARCH_BUDGET, calibrate_pipeline
+    report = calibrate_pipeline(
+        preset=args.preset, factors=args.factors or DEFAULT_FACTORS, response=args.response, target=args.target,
+        tolerance=args.tolerance, responses=args.responses, fidelity=args.fidelity,
+        reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
+        scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
+        search_budget=args.budget or SEARCH_BUDGET, correction_budget=args.correction_budget,
+        reference_seeds=args.reference_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
+    print(report["message"])
+    cs = report.get("consistent_set")
+    if cs and cs.get("n_hits"):
+        print("consistent set: " + ", ".join(f"{n} {lo:.4g}..{hi:.4g}" for n, (lo, hi) in cs["ranges"].items()))
+    sims = report["simulations"]
+    print(f"simulations: {sims['total']} ({sims['quick_total']} quick, {sims['reference']} reference); "
+          f"{report['wall_s'] / 60:.1f} min; report: {args.out}/report.md")
+    return 0
+
+
+def _run_bayes(args) -> int:
     from .bayes import bayes_calibrate
-    report = bayes_calibrate(preset=args.preset, factors=args.factors, response=args.response,
+    from .calibrate import PAPER_FACTORS
+    report = bayes_calibrate(preset=args.preset, factors=args.factors or PAPER_FACTORS, response=args.response,
                              target=args.target, tolerance=args.tolerance, responses=args.responses,
                              fidelity=args.fidelity, workers=args.workers, out=args.out, seed=args.seed,
                              scheduler=args.scheduler, overrides=args.overrides,
@@ -72,25 +146,4 @@ def run_bayes(args) -> int:
         print(f"consistent set: {100 * cs['fraction_of_box']:.3g}% of the box; " + ", ".join(
             f"{n} {lo:.4g}..{hi:.4g}" for n, (lo, hi) in cs["ranges"].items()))
     print(f"runs: {report['runs']} of {report['budget']}; report: {args.out}/report.md")
-    return 0
-
-
-def run(args) -> int:
-    if getattr(args, "strategy", "ccd") == "bayes":
-        return run_bayes(args)
-    given = [k for k, default in _BAYES_ONLY.items() if getattr(args, k, default) != default]
-    if given:
-        raise ValueError(", ".join("--" + k.replace("_", "-") for k in given) + " need --strategy bayes")
-    from .calibrate import calibrate
-    report = calibrate(preset=args.preset, design=args.design, factors=args.factors,
-                       response=args.response, target=args.target, tolerance=args.tolerance,
-                       replicates=args.replicates, fidelity=args.fidelity, workers=args.workers,
-                       out=args.out, seed=args.seed, scheduler=args.scheduler,
-                       overrides=args.overrides, verification_seeds=args.verification_seeds,
-                       n_centre=args.centre_points, progress=not args.quiet)
-    print(report["message"])
-    if report.get("verification"):
-        v = report["verification"]
-        print(f"verification: mean {v['mean']} sd {v['sd']} over {v['valid']}/{v['runs']} runs")
-    print(f"report: {args.out}/report.md")
     return 0

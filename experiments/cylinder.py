@@ -15,7 +15,9 @@ Dimensions (a 0 in the configuration means "derive it"):
   loose lattice inside it with seeded random speeds up to ``fill_speed_m_s``, which break
   the lattice's stacks, and fall into place), so no grain starts outside it;
 * lift: at ``lift_speed_m_s`` until the rim is ``clearance_grain_diameters`` largest grains
-  above the highest grain; the cylinder is then taken away (its wall switched off).
+  above the highest grain; the cylinder is then taken away (its wall switched off).  A
+  cohesive soil that stands: once the rim is one diameter above the plate with the soil at
+  rest and no grain outside the wall, the lift ends there and the result is a ``plug``.
 
 Refused before anything runs: a lift speed <= 0, a cylinder narrower than 3 largest grains,
 a wall lower than the inserted charge, and a cylinder taller than the simulation domain.
@@ -28,10 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .common import SettleMonitor
 from .specimen import fill_cylinder, random_velocities, settle, steps_of
 
 MIN_GRAIN_DIAMETERS = 3.0
 LIFT_CHECK_S = 0.005  # simulated time between checks of the rim during the lift
+STANDING_RIM_DIAMETERS = 1.0  # lifted this many diameters with nothing run out and at rest: it stands
 
 
 @dataclass(frozen=True)
@@ -104,18 +108,23 @@ def form_heap(sim, test, geometry: CylinderGeometry, *, label: str, progress: bo
     sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, geometry.lift_speed_m_s))
     clear_at = geometry.clearance_grain_diameters * d_max
     curve = []
+    standing = {"at_rim_m": None}
+    still = SettleMonitor(test.fill.settle_speed_m_s, 0.0)
 
     def lift(s) -> bool:
         rim, top = float(s.wall_state()[WALL, 2]), _highest_top(s)
         curve.append((s.time_s, rim, top, float(s.wall_forces()[WALL, 2])))
         if recorder is not None:
             recorder.frame(s, None)
+        if rim > STANDING_RIM_DIAMETERS * geometry.diameter_m and still.update(s) and not _ran_out(s, geometry, d_max):
+            standing["at_rim_m"] = rim  # lifted a diameter and more, and nothing ran out: it stands
+            return True
         return rim > top + clear_at or rim > geometry.height_m
 
     sim.run(duration_s=(geometry.height_m + clear_at) / geometry.lift_speed_m_s,
             callback=lift, every=steps_of(sim, LIFT_CHECK_S))
     sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, 0.0))
-    cleared = curve[-1][1] > _highest_top(sim) + clear_at if curve else False
+    cleared = standing["at_rim_m"] is not None or (curve[-1][1] > _highest_top(sim) + clear_at if curve else False)
     sim.set_wall_enabled(WALL, False)  # taken away
     lift_end_s = sim.time_s
     monitor = settle(sim, test.run, label=f"{label} heap", progress=progress, recorder=recorder)
@@ -127,9 +136,16 @@ def form_heap(sim, test, geometry: CylinderGeometry, *, label: str, progress: bo
             "fill_settled": filled.settled(sim), "fill_end_s": fill_end_s, "fill_height_m": fill_top,
             "fill_packing_fraction": _packing_fraction(sim, geometry, fill_top),
             "lift_end_s": lift_end_s, "lift_s": lift_end_s - fill_end_s,
+            "stood_at_rim_height_m": standing["at_rim_m"],
             "lift_curve": {"time_s": t.tolist(), "rim_height_m": rim.tolist(), "soil_top_m": top.tolist(),
                            "wall_force_z_n": force.tolist()},
             "clog_message": ""}
+
+
+def _ran_out(sim, geometry: CylinderGeometry, largest_diameter_m: float) -> bool:
+    """Some grain lies outside the cylinder's wall (by more than a grain diameter)."""
+    x = sim.positions()[sim.active()]
+    return bool(np.any(np.hypot(x[:, 0], x[:, 1]) > geometry.diameter_m / 2 + largest_diameter_m))
 
 
 def heap_mask(sim, geometry: CylinderGeometry) -> np.ndarray:

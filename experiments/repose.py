@@ -253,6 +253,11 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
     elif formed["ended_by"] == "not_cleared":
         status, angle = "not_cleared", None
         message = f"the cylinder was lifted by its whole height without clearing the soil; {md['message']}"
+    elif apparatus is cylinder and formed.get("stood_at_rim_height_m") is not None:
+        status, angle = "plug", None
+        message = (f"the soil stood as a column: with the cylinder lifted {1e3 * formed['stood_at_rim_height_m']:.0f} mm "
+                   f"(more than its diameter) it was at rest and none had run out; a cohesive plug, not an "
+                   f"angle of repose")
     elif (apparatus is cylinder and status == "heap"
           and cylinder.stood(geometry, md.get("base_radius_m"), test.particles.largest_diameter_m)):
         status, angle = "plug", None

@@ -23,10 +23,13 @@ SYNTHETIC_FACTORS = ",".join(f"synthetic.{k}={lo}:{hi}" for k, (lo, hi) in SYNTH
 
 def synthetic_config(fidelity: str = "quick", preset_name: str = "synthetic", overrides=None, seed: int = 1,
                      config_file=None) -> dict:
-    """Configuration of the synthetic tests: the four paper factors, a noise scale and an
-    optional plug region (``synthetic.plug = true``)."""
+    """Configuration of the synthetic tests: the four paper factors, a noise scale, an optional
+    plug region (``synthetic.plug = true``) and how much lower the quick fidelity reads than the
+    reference one (``synthetic.quick_offset_deg``, applied to the angle at fidelity ``quick``);
+    ``synthetic.run_time_s`` makes each run take that long (to test interrupts)."""
     base = {"synthetic": {"restitution": 0.26, "static_friction": 0.15, "rolling_friction": 0.2,
-                          "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False},
+                          "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False, "quick_offset_deg": 0.0,
+                          "run_time_s": 0.0},
             "seed": seed, "fidelity": fidelity, "preset": preset_name}
     return apply_overrides(base, overrides or [])
 
@@ -76,7 +79,16 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
     if config["synthetic"].get("plug") and u[3] > 0.75 and u[1] + u[2] > 1.0:
         return {"status": "plug", "synthetic_angle_deg": None, "message": "synthetic cohesive plug", "wall_s": 0.0}
     y = synthetic_angle(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_angle_deg"] * _synthetic_rng(config, "a").normal()
+    if config.get("fidelity") == "quick":
+        y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)))[0]
     return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0}
+
+
+def quick_offset(u, offset_deg: float):
+    """How much lower the quick synthetic funnel reads than the reference one at ``u``: the
+    nominal offset, 20 % larger at the highest static friction than at the lowest."""
+    u = np.atleast_2d(u)
+    return offset_deg * (0.9 + 0.2 * u[:, 1])
 
 
 def synthetic_density_test(config: dict, progress: bool = False) -> dict:
@@ -100,6 +112,8 @@ def _no_check(config: dict) -> None:
 
 
 def run_synthetic_funnel(config, out_dir=None, record=None, progress=False):
+    import time
+    time.sleep(float(config["synthetic"].get("run_time_s", 0.0)))
     return synthetic_funnel(config)
 
 

@@ -1,0 +1,646 @@
+"""The main job: calibrate contact parameters against measured responses in one command.
+
+``soil-dem calibrate --out DIR`` (strategy ``pipeline``, the default) runs four stages, each a
+resumable campaign in ``DIR``:
+
+1. **Screen** (quick fidelity, ``DIR/runs.jsonl``, kind ``screen``): a Latin hypercube of the
+   factor box (log10 axis for ``:log`` factors) plus the two corners expected to give the lowest
+   and the highest angle.  It maps where the test gives a response (``heap``) and where it
+   clogs, stands as a plug or runs flat, and the range of responses reachable.  If the target
+   lies outside that range (widened by ``screen_margin`` for the quick fidelity's bias) the job
+   stops and says so, with the range; otherwise the search box is the screened box with every
+   log-scaled factor's upper bound cut to one half-decade beyond the highest value that still
+   gave a response (where plugs take over), so the target stays bracketed.
+2. **Search** (quick fidelity, ``DIR/search``): the sequential Bayesian calibration
+   (:mod:`experiments.bayes`) inside the search box, learning from the screen runs as well,
+   in batches that keep every worker busy, verified at the quick fidelity with fresh seeds.
+3. **Correct and verify** (reference fidelity, kind ``reference`` / ``verification``): the
+   reference fidelity at the quick optimum with ``reference_seeds`` seeds not used before.  The
+   quick-to-reference offset is estimated there as an additive correction,
+   ``offset = mean(reference) - mean(quick)``, with its standard error from both sets of seeds.
+   If the reference mean is within tolerance, that is the verification.  Otherwise the search
+   is resumed for the corrected quick target ``target - offset`` (``DIR/search2``), and the
+   reference fidelity verifies the new point with another ``reference_seeds`` fresh seeds.
+4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
+   means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
+   effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``,
+   the preset with the calibrated values, which ``soil-dem repose --config`` and
+   ``soil_dem.material_set(soil_dem.load_toml(...))`` load.
+
+Seeds: screen point i uses ``seed + i``; the search uses :mod:`experiments.bayes`'s seeds from
+``seed + 100``; reference round r seed j uses ``seed + 2000 + 100 r + j``.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from soil_dem.config import get_value
+from soil_dem.io_utils import atomic_write_json, atomic_write_text
+
+from .bayes import ResponseTarget, bayes_calibrate, parse_responses
+from .calibrate import FactorSpec, check_target, check_workers, parse_factors
+from .campaign import TEST_KEY, CampaignFolder, RunSpec, check_output_folder, execute, number, plan_tests, test_worker
+from .plotting import figure, save_png
+
+DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
+                   "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=1e-4:1:log")
+SCREEN_MARGIN_DEG = 1.0  # the quick fidelity reads within this of the converged angle (README)
+SEARCH_BUDGET = 12  # quick runs of the search, its quick verification included
+CORRECTION_BUDGET = 6  # quick runs of the corrected search
+LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
+STAGES = ("screen", "search", "reference", "report")
+
+
+@dataclass
+class _Job:
+    specs: list
+    targets: list
+    plan: dict  # quick fidelity
+    reference_plan: dict
+    box: object
+    seed: int
+    workers: int
+    scheduler: str | None
+    progress: bool
+    out: Path
+    overrides: list
+
+    def key_of(self, name: str) -> str:
+        """The configuration key of the factor named ``name``."""
+        return next(s.key for s in self.specs if s.name == name)
+
+
+def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FACTORS, response: str = "angle_of_repose_deg",
+                       target: float = 36.6, tolerance: float = 0.45, responses=None, fidelity: str = "quick",
+                       reference: str = "paper", workers: int | None = None, out: str | Path = "calibration",
+                       seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
+                       screen_points: int | None = None, search_budget: int = SEARCH_BUDGET,
+                       correction_budget: int = CORRECTION_BUDGET, reference_seeds: int = 3,
+                       screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
+    """Screen, search, correct and verify (module docstring); returns the report dict."""
+    from soil_dem.stats import Box
+    start = time.perf_counter()
+    if isinstance(responses, str):
+        responses = parse_responses(responses)
+    targets = list(responses) if responses else [ResponseTarget(response, float(target), float(tolerance))]
+    for t in targets:
+        check_target(t.target, t.tolerance, t.name if responses else "")
+    workers = check_workers(workers)
+    out = check_output_folder(out)
+    for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
+                             ("--correction-budget", correction_budget, 3)):
+        if not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
+    if not (isinstance(screen_margin, (int, float)) and math.isfinite(screen_margin) and screen_margin >= 0):
+        raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
+    if fidelity == reference:
+        raise ValueError(f"--reference-fidelity {reference} is the search fidelity; give another (e.g. paper)")
+    specs = parse_factors(factors)
+    names = [t.name for t in targets]
+    plan = plan_tests(names, specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
+    reference_plan = plan_tests(names, specs, fidelity=reference, preset=preset, overrides=overrides, seed=seed)
+    n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
+    if n_screen < len(specs) + 2:
+        raise ValueError(f"--screen-points {n_screen}: need at least {len(specs) + 2} for {len(specs)} factors")
+    box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
+    job = _Job(specs, targets, plan, reference_plan, box, int(seed), workers, scheduler, progress, out,
+               list(overrides or []))
+    identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
+                "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
+                "correction_budget": correction_budget, "reference_seeds": reference_seeds,
+                "screen_margin": screen_margin,
+                "configs": {n: b for n, (_, b, _) in plan.items()},
+                "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()}}
+    with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference}) as folder:
+        extra = ["test", "test_status", *names]
+        for test, _, _ in list(plan.values()) + list(reference_plan.values()):
+            extra += [c for c in test.extra_columns if c not in extra]
+        log = folder.run_log([s.key for s in specs], extra)
+        report = {"strategy": "pipeline", "preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
+                  "responses": [t.as_dict() for t in targets], "factors": [s.__dict__ for s in specs]}
+        screen = _screen(job, log, n_screen, screen_margin)
+        report["screen"] = screen
+        if screen["stop"]:
+            report.update(calibrated=False, message=screen["message"])
+        else:
+            _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, correction_budget,
+                               reference_seeds)
+        report["simulations"] = _simulation_counts(log, report)
+        report["wall_s"] = time.perf_counter() - start
+        _write_outputs(job, log, report, preset)
+    return report
+
+
+# ---- stage 1: screen -------------------------------------------------------------------------------
+
+def screen_units(k: int, n: int, seed: int) -> np.ndarray:
+    """The screen design on the unit cube: a Latin hypercube of ``n - 2`` points and the two
+    corners expected to give the lowest angle (restitution high, everything else low) and the
+    highest one without cohesion (restitution low, frictions high, cohesion low)."""
+    from soil_dem.stats.gp import space_filling
+    lhs = space_filling(k, n - 2, seed)
+    low, high = np.zeros(k), np.ones(k)
+    low[0], high[0] = 1.0, 0.0  # the first factor is restitution in the default box
+    high[-1] = 0.0  # the last is the surface energy
+    return np.vstack([lhs, low, high])
+
+
+def _point(job: _Job, unit) -> dict:
+    real = job.box.from_unit(np.clip(np.asarray(unit, float), 0, 1).reshape(1, -1))[0]
+    return {s.key: float(v) for s, v in zip(job.specs, real)}
+
+
+def _screen(job: _Job, log, n: int, margin: float) -> dict:
+    unit = screen_units(len(job.specs), n, job.seed)
+    runs = [RunSpec(f"screen{i:02d}" + ("" if len(job.plan) == 1 else f"-{name}"), "screen", job.seed + i,
+                    {**_point(job, u), TEST_KEY: name})
+            for i, u in enumerate(unit) for name in job.plan]
+    execute(runs, test_worker, (job.plan,), log, workers=job.workers, scheduler=job.scheduler,
+            progress=job.progress, label="screen runs (stage 1 of 3)")
+    rows = log.of_kind("screen")
+    first = job.targets[0]
+    test_name = next(n for n, (_, _, keys) in job.plan.items() if first.name in keys)
+    rows = [r for r in rows if r.get("test") == test_name]
+    statuses: dict = {}
+    for r in rows:
+        key = r.get("test_status") or r["status"]
+        statuses[key] = statuses.get(key, 0) + 1
+    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
+    y = np.array([number(r.get(first.name)) if r["status"] == "ok" else math.nan for r in rows])
+    ok = np.isfinite(y)
+    out = {"runs": len(rows), "statuses": statuses, "response": first.name, "stop": False,
+           "points": [{**{s.name: float(v) for s, v in zip(job.specs, xi)}, "status": r.get("test_status") or r["status"],
+                       first.name: (float(yi) if np.isfinite(yi) else None)} for xi, yi, r in zip(x, y, rows)]}
+    if not ok.any():
+        out.update(stop=True, reachable=None, message=(
+            f"NOT calibrated: target out of reach: none of the {len(rows)} screen runs gave {first.name} "
+            f"({', '.join(f'{k}: {v}' for k, v in statuses.items())}); the soil does not form a heap anywhere "
+            "in the factor box"))
+        return out
+    lo, hi = float(y[ok].min()), float(y[ok].max())
+    model_range = _model_range(job, x, y)
+    if model_range is not None:
+        lo, hi = min(lo, model_range[0]), max(hi, model_range[1])
+    out["reachable"] = [lo, hi]
+    out["observed"] = [float(y[ok].min()), float(y[ok].max())]
+    out["search_box"] = _search_box(job, x, ok)
+    reach_lo, reach_hi = lo - margin - first.tolerance, hi + margin + first.tolerance
+    if not reach_lo <= first.target <= reach_hi:
+        side = "above" if first.target > hi else "below"
+        out.update(stop=True, message=(
+            f"NOT calibrated: target out of reach: the screen's {int(ok.sum())} heaps span {first.name} "
+            f"{out['observed'][0]:.2f}..{out['observed'][1]:.2f} (the surrogate over the part of the box likely to "
+            f"give a heap {lo:.2f}..{hi:.2f}); the target {first.target:g} lies {side} that range even allowing "
+            f"{margin:g} for the quick fidelity and the tolerance {first.tolerance:g}; statuses: "
+            + ", ".join(f"{k}: {v}" for k, v in statuses.items())))
+    else:
+        out["message"] = (f"the screen brackets the target: {first.name} {lo:.2f}..{hi:.2f} reachable; search box "
+                          + ", ".join(f"{k} {a:.4g}..{b:.4g}" for k, (a, b) in out["search_box"].items()))
+    return out
+
+
+def _model_range(job: _Job, x: np.ndarray, y: np.ndarray):
+    """Range of a surrogate's mean over the part of the box likely to give a response."""
+    from scipy.stats import qmc
+    from soil_dem.stats.gp import Feasibility, Surrogate
+    ok = np.isfinite(y)
+    if ok.sum() < 4:
+        return None
+    unit = job.box.to_unit(x)
+    surrogate = Surrogate.fit(unit[ok], y[ok], seed=job.seed)
+    pool = qmc.Sobol(d=unit.shape[1], scramble=True, seed=job.seed).random(2048)
+    if not ok.all():
+        pool = pool[Feasibility(unit, ok, seed=job.seed).probability(pool) >= 0.5]
+    if not len(pool):
+        return None
+    mean, _ = surrogate.predict(pool)
+    return float(mean.min()), float(mean.max())
+
+
+def _search_box(job: _Job, x: np.ndarray, ok: np.ndarray) -> dict:
+    """The screened box: a log factor's upper bound cut to LOG_MARGIN_DECADES beyond the
+    largest value that gave a response, where larger values gave none."""
+    box = {}
+    for i, s in enumerate(job.specs):
+        low, high = s.low, s.high
+        if s.log_scale and (~ok).any():
+            seen = float(x[ok, i].max())
+            above = x[~ok, i][x[~ok, i] > seen]
+            if above.size:
+                high = min(high, max(seen * 10 ** LOG_MARGIN_DECADES, low * 10 ** 0.25))
+        box[s.key] = (float(low), float(high))
+    return box
+
+
+# ---- stages 2 and 3: search, correct, verify ---------------------------------------------------------
+
+def _factor_text(specs, box: dict) -> str:
+    return ",".join(f"{s.key}={box[s.key][0]!r}:{box[s.key][1]!r}" + (":log" if s.log_scale else "") for s in specs)
+
+
+def _inside(row: dict, specs, box: dict) -> bool:
+    return all(box[s.key][0] * (1 - 1e-9) <= number(row[s.key]) <= box[s.key][1] * (1 + 1e-9) for s in specs)
+
+
+def _search(job: _Job, log, box: dict, targets, folder: str, budget: int, preset: str, fidelity: str,
+            prior: list, label_seed: int) -> dict:
+    specs = job.specs
+    return bayes_calibrate(
+        preset=preset, factors=_factor_text(specs, box), responses=targets, fidelity=fidelity,
+        workers=job.workers, out=job.out / folder, seed=label_seed, scheduler=job.scheduler,
+        overrides=job.overrides, verification_seeds=3, budget=budget, initial=0 if prior else None,
+        initial_replicates=0 if prior else 1, progress=job.progress,
+        prior_runs=[r for r in prior if _inside(r, specs, box)])
+
+
+def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, fidelity: str,
+                       search_budget: int, correction_budget: int, reference_seeds: int) -> None:
+    box = screen["search_box"]
+    prior = [r for r in log.of_kind("screen")]
+    search = _search(job, log, box, job.targets, "search", search_budget, preset, fidelity, prior, job.seed + 100)
+    report["search"] = _search_summary(search)
+    point = _chosen_point(job, search)
+    if point is None:
+        report.update(calibrated=False, message=f"NOT calibrated: the quick search found no point to verify: {search['message']}")
+        return
+    rounds = []
+    quick = _quick_at(search)
+    ref = _reference_round(job, log, point, 0, reference_seeds)
+    offset = _offsets(job.targets, quick, ref)
+    rounds.append({"round": 0, "point": point, "quick": quick, "reference": ref, "offset": offset})
+    report["rounds"] = rounds
+    if not ref["within_tolerance"]:
+        corrected = [ResponseTarget(t.name, t.target - (offset[t.name]["mean"] or 0.0), t.tolerance, t.weight)
+                     for t in job.targets]
+        prior2 = prior + [dict(r, run_id=f"search:{r['run_id']}") for r in _search_rows(job)]
+        search2 = _search(job, log, box, corrected, "search2", correction_budget, preset, fidelity, prior2,
+                          job.seed + 500)
+        report["corrected_search"] = dict(_search_summary(search2), targets=[t.as_dict() for t in corrected])
+        point2 = _chosen_point(job, search2)
+        if point2 is not None:
+            ref2 = _reference_round(job, log, point2, 1, reference_seeds)
+            quick2 = _quick_at(search2)
+            rounds.append({"round": 1, "point": point2, "quick": quick2, "reference": ref2,
+                           "offset": _offsets(job.targets, quick2, ref2)})
+    final = next((r for r in rounds if r["reference"]["within_tolerance"]), rounds[-1])
+    report["verification"] = final
+    report["calibrated"] = bool(final["reference"]["within_tolerance"])
+    report["optimum"] = final["point"]
+    parts = "; ".join(f"{n} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; target {v['target']:g} +- "
+                      f"{v['tolerance']:g})" for n, v in final["reference"]["responses"].items() if v["mean"] is not None)
+    where = ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in final["point"].items())
+    if report["calibrated"]:
+        report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {reference_seeds} fresh seeds is "
+                             f"within tolerance: {parts}")
+    else:
+        report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
+                             f"fidelity, outside the tolerance after {len(rounds)} verification round(s)")
+
+
+def _search_rows(job: _Job) -> list:
+    from .campaign import RunLog
+    path = job.out / "search"
+    return RunLog.open(path, [s.key for s in job.specs], []).rows if (path / "runs.jsonl").exists() else []
+
+
+def _search_summary(search: dict) -> dict:
+    keep = ("calibrated", "message", "runs", "prior_runs", "budget", "statuses", "verification", "best_point",
+            "consistent_set", "surrogates", "surrogate_range", "feasible_fraction", "verification_rounds")
+    return {k: search.get(k) for k in keep if k in search}
+
+
+def _chosen_point(job: _Job, search: dict) -> dict | None:
+    """The quick-verified point, else the surrogate's best point (configuration key -> value)."""
+    if search.get("verification"):
+        named = search["verification"]["point"]
+    elif search.get("best_point"):
+        named = search["best_point"]["x"]
+    else:
+        return None
+    return {job.key_of(n): float(v) for n, v in named.items()}
+
+
+def _quick_at(search: dict) -> dict:
+    """The quick fidelity at the chosen point: the verification's values, else the surrogate's."""
+    if search.get("verification"):
+        return {n: {"mean": v["mean"], "sd": v["sd"], "n": v["valid"], "source": "runs"}
+                for n, v in search["verification"]["responses"].items()}
+    predicted = (search.get("best_point") or {}).get("predicted", {})
+    return {n: {"mean": v["mean"], "sd": v["sd"], "n": None, "source": "surrogate"} for n, v in predicted.items()}
+
+
+def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dict:
+    runs = [RunSpec(f"ref{index}s{j}" + ("" if len(job.reference_plan) == 1 else f"-{name}"),
+                    "reference" if index == 0 else "verification", job.seed + 2000 + 100 * index + j,
+                    {**point, TEST_KEY: name})
+            for j in range(seeds) for name in job.reference_plan]
+    execute(runs, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
+            progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1})")
+    ids = {r.run_id for r in runs}
+    rows = [r for r in log.rows if r["run_id"] in ids]
+    out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True}
+    for t in job.targets:
+        values = [number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows
+                  if t.name in job.reference_plan[r["test"]][2]]
+        ok = [v for v in values if math.isfinite(v)]
+        mean = float(np.mean(ok)) if ok else None
+        sd = float(np.std(ok, ddof=1)) if len(ok) > 1 else None
+        within = bool(len(ok) == seeds and mean is not None and abs(mean - t.target) <= t.tolerance)
+        out["responses"][t.name] = {"values": [v if math.isfinite(v) else None for v in values], "mean": mean,
+                                    "sd": sd, "valid": len(ok), "target": t.target, "tolerance": t.tolerance,
+                                    "within_tolerance": within}
+        out["within_tolerance"] = out["within_tolerance"] and within
+    return out
+
+
+def _offsets(targets, quick: dict, ref: dict) -> dict:
+    """Reference minus quick at one point, with the standard error of the difference."""
+    out = {}
+    for t in targets:
+        q, r = quick.get(t.name, {}), ref["responses"][t.name]
+        if q.get("mean") is None or r["mean"] is None:
+            out[t.name] = {"mean": None, "se": None}
+            continue
+        se2 = 0.0
+        for part, n in ((q, q.get("n")), (r, r["valid"])):
+            if part.get("sd") is not None:
+                se2 += part["sd"] ** 2 / (n or 1)
+        out[t.name] = {"mean": float(r["mean"] - q["mean"]), "se": math.sqrt(se2)}
+    return out
+
+
+# ---- stage 4: report ------------------------------------------------------------------------------
+
+def _f(value, spec=".3g"):
+    return "-" if value is None else format(value, spec)
+
+
+def _simulation_counts(log, report: dict) -> dict:
+    kinds: dict = {}
+    for r in log.rows:
+        kinds[r["kind"]] = kinds.get(r["kind"], 0) + 1
+    search = (report.get("search") or {}).get("runs") or 0
+    corrected = (report.get("corrected_search") or {}).get("runs") or 0
+    quick = kinds.get("screen", 0) + search + corrected
+    reference = kinds.get("reference", 0) + kinds.get("verification", 0)
+    wall = float(np.nansum([number(r.get("wall_s")) for r in log.rows]))
+    return {"screen": kinds.get("screen", 0), "search": search, "corrected_search": corrected,
+            "reference": reference, "quick_total": quick, "total": quick + reference,
+            "run_wall_s_this_folder": wall}
+
+
+def factor_effects(job: _Job, point: dict | None) -> dict:
+    """How much each factor moves the quick surrogate's mean: the range over the factor's
+    search interval with the others at the optimum, and the share of the variance over the box
+    each factor explains alone (first-order Sobol index, by binning 8,192 Sobol samples)."""
+    from scipy.stats import qmc
+    from soil_dem.stats.gp import Surrogate
+    rows = _search_rows(job) + job_rows_screen(job)
+    first = job.targets[0]
+    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows if r["status"] == "ok"])
+    y = np.array([number(r.get(first.name)) for r in rows if r["status"] == "ok"])
+    good = np.isfinite(y) & np.all(np.isfinite(x), axis=1) if len(y) else np.zeros(0, bool)
+    if good.sum() < 5:
+        return {}
+    unit = job.box.to_unit(x[good])
+    surrogate = Surrogate.fit(unit, y[good], seed=job.seed)
+    k = len(job.specs)
+    centre = job.box.to_unit(np.array([[point[s.key] for s in job.specs]]))[0] if point else np.full(k, 0.5)
+    sample = qmc.Sobol(d=k, scramble=True, seed=job.seed).random(8192)
+    mean, _ = surrogate.predict(sample)
+    variance = float(np.var(mean))
+    out = {}
+    for i, s in enumerate(job.specs):
+        line = np.tile(centre, (41, 1))
+        line[:, i] = np.linspace(0, 1, 41)
+        m, _ = surrogate.predict(line)
+        bins = np.minimum((sample[:, i] * 16).astype(int), 15)
+        cond = np.array([mean[bins == b].mean() for b in range(16)])
+        out[s.name] = {"range_at_optimum": float(m.max() - m.min()),
+                       "first_order_index": float(np.var(cond) / variance) if variance > 0 else 0.0,
+                       "length_scale_unit": float(surrogate.length_scales[i])}
+    return out
+
+
+def job_rows_screen(job: _Job) -> list:
+    from .campaign import RunLog
+    return RunLog.open(job.out, [s.key for s in job.specs], []).of_kind("screen")
+
+
+def _write_outputs(job: _Job, log, report: dict, preset: str) -> None:
+    out = job.out
+    point = report.get("optimum")
+    report["factor_effects"] = factor_effects(job, point)
+    cset = _consistent_set(job, report)
+    if cset is not None:
+        report["consistent_set"] = cset
+    plot_screen(job, report["screen"], out / "screen.png")
+    if point is not None and "materials" in next(iter(job.reference_plan.values()))[1]:
+        write_material_toml(job, point, out / "calibrated.toml", preset, report)
+    atomic_write_json(out / "optimum.json", report)
+    write_report(job, report, out / "report.md")
+
+
+def _consistent_set(job: _Job, report: dict) -> dict | None:
+    """Parameter sets whose *reference* response is within tolerance of the target: the quick
+    surrogate's consistent set for the target minus the measured offset."""
+    from soil_dem.stats import Box
+    from soil_dem.stats.gp import Feasibility, Surrogate, consistent_set
+    rows = _search_rows(job) + job_rows_screen(job)
+    if not rows:
+        return None
+    offset = {}
+    if report.get("verification"):
+        offset = {n: (v["mean"] or 0.0) for n, v in report["verification"]["offset"].items()}
+    box_spec = report["screen"].get("search_box") or {s.key: (s.low, s.high) for s in job.specs}
+    box = Box.from_bounds([box_spec[s.key] for s in job.specs], [s.name for s in job.specs],
+                          [s.log_scale for s in job.specs])
+    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
+    inside = np.all((x >= box.low * (1 - 1e-9)) & (x <= box.high * (1 + 1e-9)), axis=1)
+    unit = box.to_unit(x[inside])
+    rows = [r for r, keep in zip(rows, inside) if keep]
+    ok = np.array([r["status"] == "ok" for r in rows], bool)
+    surrogates, targets, tolerances = {}, {}, {}
+    for t in job.targets:
+        y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
+        good = np.isfinite(y)
+        if good.sum() < 4:
+            return None
+        surrogates[t.name] = Surrogate.fit(unit[good], y[good], seed=job.seed)
+        targets[t.name] = t.target - offset.get(t.name, 0.0)
+        tolerances[t.name] = t.tolerance
+    feasibility = [Feasibility(unit, ok, seed=job.seed)] if not ok.all() else []
+    cs = consistent_set(box, surrogates, targets, tolerances, feasibility, seed=job.seed)
+    result = cs.as_dict()
+    result["quick_targets"] = targets
+    samples = _consistent_samples(box, surrogates, targets, tolerances, feasibility, job.seed)
+    result["n_plotted"] = int(len(samples))
+    plot_corner(job, box, samples, report.get("optimum"), job.out / "consistent_set.png")
+    return result
+
+
+def _consistent_samples(box, surrogates, targets, tolerances, feasibility, seed: int) -> np.ndarray:
+    from scipy.stats import qmc
+    unit = qmc.Sobol(d=box.n_factors, scramble=True, seed=seed).random(8192)
+    keep = np.ones(len(unit), bool)
+    for n, s in surrogates.items():
+        m, _ = s.predict(unit)
+        keep &= np.abs(m - targets[n]) <= tolerances[n]
+    for f in feasibility:
+        keep &= f.probability(unit) >= 0.5
+    return box.from_unit(unit[keep])
+
+
+def plot_corner(job: _Job, box, samples: np.ndarray, point: dict | None, path: Path) -> None:
+    """Pairwise scatter of the consistent parameter sets (real units, log axes for log factors)."""
+    k = box.n_factors
+    fig = figure((2.2 * k, 2.2 * k))
+    for i in range(k):
+        for j in range(k):
+            ax = fig.add_subplot(k, k, i * k + j + 1)
+            if i == j:
+                if len(samples):
+                    values = np.log10(samples[:, i]) if box.log_scale[i] else samples[:, i]
+                    ax.hist(values, bins=20, color="tab:blue")
+                ax.set_yticks([])
+            elif len(samples):
+                ax.scatter(samples[:, j], samples[:, i], s=2, alpha=0.4, color="tab:blue")
+                if point is not None:
+                    ax.plot(point[job.specs[j].key], point[job.specs[i].key], "r*", ms=9)
+                if box.log_scale[j]:
+                    ax.set_xscale("log")
+                if box.log_scale[i]:
+                    ax.set_yscale("log")
+            if i == k - 1:
+                ax.set_xlabel(box.names[j] + (" (log10)" if i == j and box.log_scale[j] else ""), fontsize=7)
+            if j == 0 and i != j:
+                ax.set_ylabel(box.names[i], fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(f"parameter sets consistent with the target ({len(samples)} of 8192 samples; red: verified)",
+                 fontsize=9)
+    save_png(fig, path, dpi=90)
+
+
+def plot_screen(job: _Job, screen: dict, path: Path) -> None:
+    """The screen map: the response against each factor, markers by status."""
+    points = screen.get("points") or []
+    if not points:
+        return
+    k = len(job.specs)
+    response = screen["response"]
+    fig = figure((3.2 * k, 3.2))
+    markers = {"heap": ("o", "tab:blue"), "plug": ("s", "tab:red"), "clogged": ("x", "tab:purple"),
+               "flat": ("v", "tab:orange"), "not_cleared": ("D", "tab:brown")}
+    for i, s in enumerate(job.specs):
+        ax = fig.add_subplot(1, k, i + 1)
+        for status in sorted({p["status"] for p in points}):
+            sel = [p for p in points if p["status"] == status]
+            marker, colour = markers.get(status, ("+", "0.4"))
+            ax.scatter([p[s.name] for p in sel], [p[response] if p[response] is not None else 0.0 for p in sel],
+                       marker=marker, color=colour, label=status)
+        ax.axhline(job.targets[0].target, color="0.5", ls="--", lw=0.8)
+        if s.log_scale:
+            ax.set_xscale("log")
+        ax.set_xlabel(s.name, fontsize=8)
+        if i == 0:
+            ax.set_ylabel(f"{response} (0: no response)", fontsize=8)
+            ax.legend(fontsize=7)
+    fig.suptitle("screen: the quick test across the factor box", fontsize=9)
+    save_png(fig, path, dpi=90)
+
+
+def write_material_toml(job: _Job, point: dict, path: Path, preset: str, report: dict) -> None:
+    """The preset's materials and interactions with the calibrated values, as a TOML file."""
+    base = copy.deepcopy(next(iter(job.reference_plan.values()))[1])
+    from soil_dem.config import apply_overrides
+    config = apply_overrides(base, point)
+    lines = [f"# Calibrated by soil-dem calibrate ({preset}); verified: {report.get('calibrated')}",
+             f"# {report.get('message', '')}", ""]
+    for section in ("materials", "interactions"):
+        for name, table in config[section].items():
+            lines.append(f"[{section}.{name}]")
+            for key, value in table.items():
+                if value is None:
+                    continue
+                lines.append(f"{key} = {json.dumps(value)}")
+            lines.append("")
+    atomic_write_text(path, "\n".join(lines))
+
+
+def write_report(job: _Job, report: dict, path: Path) -> None:
+    lines = [f"# Calibration report ({report['preset']}, pipeline: screen, search, reference verification)", "",
+             "Targets: " + "; ".join(f"{t['name']} = {t['target']:g} +- {t['tolerance']:g}" for t in report["responses"])
+             + f"; quick fidelity `{report['fidelity']}`, reference fidelity `{report['reference_fidelity']}`.", "",
+             f"**{report['message']}**", ""]
+    if report.get("verification"):
+        v = report["verification"]
+        lines += ["## Verified parameters", "", "| factor | value |", "|---|---|"]
+        lines += [f"| {k} | {val:.5g} |" for k, val in v["point"].items()]
+        lines += ["", "| response | quick mean (sd, n) | reference mean (sd, seeds) | offset reference - quick (se) | within |",
+                  "|---|---|---|---|---|"]
+        for n, r in v["reference"]["responses"].items():
+            q = v["quick"].get(n, {})
+            o = v["offset"].get(n, {})
+            lines.append(f"| {n} | {_f(q.get('mean'), '.3f')} ({_f(q.get('sd'), '.2f')}, {q.get('n') or q.get('source')}) | "
+                         f"{_f(r['mean'], '.3f')} ({_f(r['sd'], '.2f')}, {r['valid']}) | {_f(o.get('mean'), '+.2f')} "
+                         f"({_f(o.get('se'), '.2f')}) | {'yes' if r['within_tolerance'] else 'no'} |")
+        for rnd in report.get("rounds", []):
+            vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"])
+                             for n, r in rnd["reference"]["responses"].items())
+            lines.append(f"\nReference round {rnd['round'] + 1} at " + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
+                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}).")
+        if (job.out / "calibrated.toml").exists():
+            lines += ["", "Material file of the calibrated soil: `calibrated.toml` (`soil-dem repose --config "
+                      "calibrated.toml`; in Python `soil_dem.material_set(soil_dem.load_toml('calibrated.toml'))`).", ""]
+    s = report["screen"]
+    lines += ["## Screen", "", f"{s['runs']} quick runs: " + ", ".join(f"{k}: {v}" for k, v in s["statuses"].items()) + ".",
+              f" {s.get('message', '')}", "", "![screen](screen.png)", "",
+              "| " + " | ".join([_spec_name(sp) for sp in report["factors"]] + ["status", s["response"]]) + " |",
+              "|" + "---|" * (len(report["factors"]) + 2)]
+    for p in s["points"]:
+        lines.append("| " + " | ".join([f"{p[_spec_name(sp)]:.4g}" for sp in report["factors"]]
+                                        + [p["status"], _f(p[s["response"]], ".2f")]) + " |")
+    if report.get("search"):
+        se = report["search"]
+        lines += ["", "## Search (quick fidelity)", "", f"{se.get('runs')} runs of a budget of {se.get('budget')} "
+                  f"(plus {se.get('prior_runs')} screen runs as prior data): {se.get('message')}"]
+    if report.get("corrected_search"):
+        se = report["corrected_search"]
+        lines += ["", f"Corrected search for the quick targets " + ", ".join(
+            f"{t['name']} {t['target']:.3f}" for t in se["targets"]) + f": {se.get('runs')} runs; {se.get('message')}"]
+    cs = report.get("consistent_set")
+    if cs:
+        lines += ["", "## Parameter sets consistent with the target", "",
+                  f"The quick surrogate's mean within tolerance of the target minus the measured offset on "
+                  f"{100 * cs['fraction_of_box']:.3g}% of the search box ({cs['n_hits']} of {cs['n_samples']} samples).", ""]
+        if cs["n_hits"]:
+            lines += ["| factor | low | high |", "|---|---|---|"]
+            lines += [f"| {n} | {r[0]:.4g} | {r[1]:.4g} |" for n, r in cs["ranges"].items()]
+        lines += ["", "![consistent set](consistent_set.png)"]
+    fe = report.get("factor_effects")
+    if fe:
+        lines += ["", "## Which factors matter (quick surrogate)", "",
+                  "| factor | range of the angle over its interval, others at the optimum (deg) | share of the variance over the box (first-order index) |",
+                  "|---|---|---|"]
+        lines += [f"| {n} | {e['range_at_optimum']:.2f} | {e['first_order_index']:.2f} |" for n, e in fe.items()]
+        top = max(fe, key=lambda n: fe[n]["first_order_index"])
+        lines += ["", f"Here {top} matters most."]
+        if report["responses"][0]["name"] == "angle_of_repose_deg":
+            lines[-1] += (" In the paper's ANOVA (Table 5) static friction dominated (F = 153.7), then rolling "
+                          "friction; its surface energies (3-15 J/m^2) lie where this engine's soil stands as a plug.")
+    sims = report["simulations"]
+    lines += ["", "## Cost", "", f"{sims['total']} simulations: {sims['screen']} screen, {sims['search']} search, "
+              f"{sims['corrected_search']} corrected search (quick), {sims['reference']} reference; "
+              f"wall time of this command {report['wall_s'] / 60:.1f} min."]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _spec_name(spec: dict) -> str:
+    return FactorSpec(spec["key"], spec["low"], spec["high"], spec["log_scale"]).name

@@ -1,0 +1,100 @@
+"""The main job's pipeline (screen, search, reference correction and verification) on the
+synthetic funnel, whose quick fidelity reads low by a known offset and which stands as a plug
+in a cohesive corner: it recovers the known answer, says when the target is out of reach, and
+resumes after a kill without redoing or losing runs."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.campaign import RunLog
+from experiments.pipeline import calibrate_pipeline
+from experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
+
+FACTORS = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.05:0.25,"
+           "synthetic.rolling_friction=0.10:0.30,synthetic.surface_energy_j_m2=1e-3:0.3:log")
+OFFSET = 2.5
+
+
+def _run(out, seed, target=36.6, extra=(), workers=1, **kwargs):
+    return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=target,
+                              tolerance=0.5, out=out, seed=seed, workers=workers, progress=False,
+                              overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}", *extra],
+                              **kwargs)
+
+
+def _truth(point: dict) -> float:
+    """The noise-free reference-fidelity response at a point."""
+    names = list(SYNTHETIC_BOX)
+    x = np.array([point[f"synthetic.{n}"] for n in names])
+    lo, hi = np.array([SYNTHETIC_BOX[n][0] for n in names]), np.array([SYNTHETIC_BOX[n][1] for n in names])
+    return float(synthetic_angle((x - lo) / (hi - lo))[0])
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_path, seed):
+    report = _run(tmp_path, seed)
+    assert report["calibrated"], report["message"]
+    final = report["verification"]
+    assert abs(final["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6) <= 0.5
+    assert abs(_truth(final["point"]) - 36.6) < 1.0  # the true reference response there
+    # the measured offset is the synthetic quick fidelity's (2.5 deg, +-10 % over the box)
+    offset = report["rounds"][0]["offset"]["synthetic_angle_deg"]
+    assert 1.0 < offset["mean"] < 4.0 and offset["se"] < 1.0
+    sims = report["simulations"]
+    assert sims["total"] <= 40 and sims["reference"] <= 6
+    for name in ("report.md", "optimum.json", "screen.png", "consistent_set.png"):
+        assert (tmp_path / name).exists()
+    assert report["consistent_set"]["n_hits"] > 0
+    assert set(report["factor_effects"]) == {"synthetic_restitution", "synthetic_static_friction",
+                                             "synthetic_rolling_friction", "synthetic_surface_energy_j_m2"}
+
+
+def test_screen_stops_when_the_target_is_out_of_reach(tmp_path):
+    report = _run(tmp_path, 1, target=60.0)
+    assert not report["calibrated"]
+    assert "target out of reach" in report["message"]
+    lo, hi = report["screen"]["reachable"]
+    assert 15 < lo < hi < 50 and f"{report['screen']['observed'][1]:.2f}" in report["message"]
+    assert report["simulations"]["total"] == report["screen"]["runs"] == 10  # nothing beyond the screen
+    assert not (tmp_path / "search").exists()
+    assert "target out of reach" in (tmp_path / "report.md").read_text()
+
+
+def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
+    out = tmp_path / "c"
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).parent.parent)!r})
+        from experiments.pipeline import calibrate_pipeline
+        calibrate_pipeline(preset="synthetic", factors={FACTORS!r}, response="synthetic_angle_deg", target=36.6,
+                           tolerance=0.5, out={str(out)!r}, seed=4, workers=2, progress=False,
+                           overrides=["synthetic.plug=true", "synthetic.quick_offset_deg={OFFSET}",
+                                      "synthetic.run_time_s=0.4"])
+    """)
+    first = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill it in the middle of the search
+        search = out / "search" / "runs.jsonl"
+        if search.exists() and len(search.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.1)
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    before = {p: RunLog.open(p.parent, [], []).records for p in out.rglob("runs.jsonl")}
+    assert sum(len(r) for r in before.values()) >= 13
+    report = _run(out, 4, extra=("synthetic.run_time_s=0.4",), workers=2)  # the same command again
+    for path, records in before.items():  # nothing finished was redone or lost
+        after = RunLog.open(path.parent, [], []).records
+        assert after[:len(records)] == records
+        ids = [r["run_id"] for r in after]
+        assert len(ids) == len(set(ids))
+    assert report["rounds"] and report["simulations"]["reference"] >= 3  # it went on to the end
+    assert (out / "report.md").exists()
