@@ -190,7 +190,7 @@ def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
     assert "calibrated" in printed and "consistent set" in printed
     assert json.loads((out / "campaign.json").read_text())["identity"]["strategy"] == "bayes"
     # the CCD refuses bayes-only options, and a bayes campaign refuses a CCD folder
-    assert main(["calibrate", "--budget", "10", "--out", str(tmp_path / "ccd")]) == 2
+    assert main(["calibrate", "--strategy", "ccd", "--budget", "10", "--out", str(tmp_path / "ccd")]) == 2
     ccd_dir = tmp_path / "ccd_folder"
     ccd_dir.mkdir()
     (ccd_dir / "runs.csv").write_text("run_id,kind,seed,status\n")
