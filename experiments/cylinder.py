@@ -19,6 +19,12 @@ Dimensions (a 0 in the configuration means "derive it"):
   cohesive soil that stands: once the rim is one diameter above the plate with the soil at
   rest and no grain outside the wall, the lift ends there and the result is a ``plug``.
 
+``sector_deg = 90`` simulates a quarter of the test: the quarter x > 0, y > 0 of the charge
+between two frictionless, cohesionless symmetry walls through the axis (a mirror for a heap
+that is axisymmetric on average), sized as the whole test of four times the charge, and
+measured on the heap mirrored into the other three quarters, about the cylinder's axis.  It
+costs a quarter of the whole test; the convergence study in README compares the two.
+
 Refused before anything runs: a lift speed <= 0, a cylinder narrower than 3 largest grains,
 a wall lower than the inserted charge, and a cylinder taller than the simulation domain.
 """
@@ -34,6 +40,8 @@ from .common import SettleMonitor
 from .specimen import fill_cylinder, random_velocities, settle, steps_of
 
 MIN_GRAIN_DIAMETERS = 3.0
+SECTORS_DEG = (360.0, 90.0)
+SYMMETRY = "symmetry"  # material of the symmetry walls (added to the materials by the test)
 LIFT_CHECK_S = 0.005  # simulated time between checks of the rim during the lift
 STANDING_RIM_DIAMETERS = 1.0  # lifted this many diameters with nothing run out and at rest: it stands
 
@@ -48,6 +56,7 @@ class CylinderGeometry:
     lift_speed_m_s: float = 0.05
     clearance_grain_diameters: float = 1.0  # the rim ends this far above the highest grain
     fill_speed_m_s: float = 0.3  # seeded random initial speeds of the inserted charge
+    sector_deg: float = 360.0  # 90: a quarter of the test between two symmetry walls
     material: str = "glass"
 
     def __post_init__(self):
@@ -62,11 +71,21 @@ class CylinderGeometry:
                 raise ValueError(f"cylinder.{key} = {value!r} must be > {low} and <= {high}")
         if not (isinstance(self.fill_speed_m_s, (int, float)) and 0 <= self.fill_speed_m_s <= 10):
             raise ValueError(f"cylinder.fill_speed_m_s = {self.fill_speed_m_s!r} must be in [0, 10]")
+        if self.sector_deg not in SECTORS_DEG:
+            raise ValueError(f"cylinder.sector_deg = {self.sector_deg!r}: allowed 360 (the whole test) or 90 "
+                             "(a quarter between two frictionless symmetry walls)")
+
+    @property
+    def fraction(self) -> float:
+        """The share of the whole test that is simulated."""
+        return self.sector_deg / 360.0
 
     def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "CylinderGeometry":
-        """The concrete diameter for grains of ``largest_diameter_m`` and a charge of
-        ``bulk_volume_m3`` (the wall height follows from the insertion, see :func:`insert`)."""
-        diameter = self.diameter_m or (4.0 * bulk_volume_m3 / (math.pi * self.fill_aspect)) ** (1.0 / 3.0)
+        """The concrete diameter for grains of ``largest_diameter_m`` and a simulated charge of
+        ``bulk_volume_m3`` (of the whole test: that over :attr:`fraction`; the wall height
+        follows from the insertion, see :func:`insert`)."""
+        whole = bulk_volume_m3 / self.fraction
+        diameter = self.diameter_m or (4.0 * whole / (math.pi * self.fill_aspect)) ** (1.0 / 3.0)
         if diameter < MIN_GRAIN_DIAMETERS * largest_diameter_m:
             raise ValueError(f"cylinder.diameter_m = {diameter:.4g} m is narrower than "
                              f"{MIN_GRAIN_DIAMETERS:g} largest grains ({largest_diameter_m:.4g} m each)")
@@ -80,7 +99,10 @@ class CylinderGeometry:
 def insert(geometry: CylinderGeometry, particles, seed: int):
     """The charge on a jittered lattice inside the cylinder, its initial velocities, and the
     geometry with its wall height."""
-    packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, particles.count, particles.distribution, seed)
+    if geometry.fraction == 1.0:
+        packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, particles.count, particles.distribution, seed)
+    else:
+        packing, top = _fill_quarter(geometry, particles, seed)
     highest = float(np.max(packing.positions_m[:, 2] + packing.radii_m))
     height = geometry.height_m or top
     if height < highest:
@@ -90,10 +112,44 @@ def insert(geometry: CylinderGeometry, particles, seed: int):
     return packing, velocities, dataclasses.replace(geometry, height_m=float(height))
 
 
+def _fill_quarter(geometry: CylinderGeometry, particles, seed: int):
+    """The first ``particles.count`` grains (from the bottom) of a whole-cylinder insertion that
+    lie clear of the two symmetry walls (x > r, y > r)."""
+    from soil_dem.particles import Packing
+    whole = int(math.ceil(1.1 * particles.count / geometry.fraction)) + 20
+    for _ in range(10):
+        packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, whole, particles.distribution, seed)
+        x, r = packing.positions_m, packing.radii_m
+        keep = np.flatnonzero((x[:, 0] > r) & (x[:, 1] > r))
+        if keep.size >= particles.count:
+            keep = keep[np.argsort(x[keep, 2], kind="stable")[: particles.count]]
+            top = float(np.max(x[keep, 2] + r[keep])) + max(particles.radii_m)
+            return Packing(x[keep], r[keep], packing.capacity), top
+        whole = int(whole * 1.3)
+    raise ValueError(f"could not place {particles.count} particles in a quarter cylinder")
+
+
 def walls(geometry: CylinderGeometry) -> list:
-    from soil_dem.walls import Cylinder
-    return [Cylinder(geometry.material, origin_m=(0, 0, 0), radius_m=geometry.diameter_m / 2,
-                     height_m=geometry.height_m, name="cylinder")]
+    from soil_dem.walls import Cylinder, Plane
+    out = [Cylinder(geometry.material, origin_m=(0, 0, 0), radius_m=geometry.diameter_m / 2,
+                    height_m=geometry.height_m, name="cylinder")]
+    if geometry.fraction < 1.0:
+        out += [Plane(SYMMETRY, point_m=(0, 0, 0), normal=(1, 0, 0), name="symmetry_x"),
+                Plane(SYMMETRY, point_m=(0, 0, 0), normal=(0, 1, 0), name="symmetry_y")]
+    return out
+
+
+def symmetry_materials(mats, soil: str):
+    """``mats`` plus the symmetry walls' material: the soil's elasticity, and a soil-wall pair
+    with the soil's restitution and no friction, rolling friction or cohesion (a mirror)."""
+    from soil_dem.materials import Interaction, Material, MaterialSet
+    grain = mats.materials[soil]
+    out = MaterialSet(dict(mats.materials), dict(mats.interactions))
+    out.add_material(Material(SYMMETRY, grain.density_kg_m3, grain.poisson_ratio,
+                              shear_modulus_pa=grain.shear_modulus, description="frictionless symmetry wall"))
+    own = mats.interaction(soil, soil)
+    out.add_interaction(Interaction((soil, SYMMETRY), own.restitution, 0.0, 0.0, 0.0))
+    return out
 
 
 WALL = 0  # the cylinder is the first wall of the simulation
@@ -148,8 +204,15 @@ def _ran_out(sim, geometry: CylinderGeometry, largest_diameter_m: float) -> bool
     return bool(np.any(np.hypot(x[:, 0], x[:, 1]) > geometry.diameter_m / 2 + largest_diameter_m))
 
 
-def heap_mask(sim, geometry: CylinderGeometry) -> np.ndarray:
-    return sim.active()
+def heap(sim, geometry: CylinderGeometry):
+    """(positions, radii, axis) of the heap to measure: every grain; a quarter mirrored into
+    the other three quarters, about the cylinder's axis."""
+    act = sim.active()
+    x, r = sim.positions()[act], sim.radii()[act]
+    if geometry.fraction == 1.0:
+        return x, r, "centroid"
+    mirrors = [x * np.array(s) for s in ((1, 1, 1), (-1, 1, 1), (1, -1, 1), (-1, -1, 1))]
+    return np.vstack(mirrors), np.tile(r, 4), (0.0, 0.0)
 
 
 def stood(geometry: CylinderGeometry, base_radius_m, largest_diameter_m: float) -> bool:
@@ -167,4 +230,5 @@ def _packing_fraction(sim, geometry: CylinderGeometry, height_m: float) -> float
     """Solid fraction of the settled fill (grains over the cylinder volume up to their top)."""
     act = sim.active()
     solid = float(np.sum(4.0 / 3.0 * math.pi * sim.radii()[act] ** 3))
-    return solid / (math.pi * (geometry.diameter_m / 2) ** 2 * height_m) if height_m > 0 else math.nan
+    volume = geometry.fraction * math.pi * (geometry.diameter_m / 2) ** 2 * height_m
+    return solid / volume if height_m > 0 else math.nan

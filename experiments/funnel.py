@@ -122,6 +122,7 @@ def form_heap(sim, test, geometry: FunnelGeometry, *, label: str, progress: bool
             "clog_message": f"funnel clogged: {retained} of {sim.n} particles stayed in the funnel"}
 
 
-def heap_mask(sim, geometry: FunnelGeometry) -> np.ndarray:
-    """The particles that make the heap: those below the outlet."""
-    return sim.active() & (sim.positions()[:, 2] < geometry.outlet_height_m)
+def heap(sim, geometry: FunnelGeometry):
+    """(positions, radii, axis) of the heap to measure: the grains below the outlet."""
+    below = sim.active() & (sim.positions()[:, 2] < geometry.outlet_height_m)
+    return sim.positions()[below], sim.radii()[below], "centroid"

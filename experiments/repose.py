@@ -139,6 +139,9 @@ def parse(config: dict) -> tuple[ReposeTest, object]:
     apparatus and plate dimensions are resolved too, so bad ones are refused here."""
     test = parse_sections(ReposeTest, config)
     mats = material_set(config)
+    if test.repose.apparatus == "cylinder" and test.cylinder.fraction < 1.0:
+        check_materials(mats, **{"particles.material": test.particles.material})
+        mats = cylinder.symmetry_materials(mats, test.particles.material)
     check_materials(mats, **{f"{test.repose.apparatus}.material": test.geometry.material,
                              "plate.material": test.plate.material,
                              "particles.material": test.particles.material})
@@ -150,11 +153,12 @@ def parse(config: dict) -> tuple[ReposeTest, object]:
 
 
 def resolve(test: ReposeTest) -> tuple[object, float]:
-    """(the apparatus geometry with every dimension concrete, the plate diameter)."""
+    """(the apparatus geometry with every dimension concrete, the plate diameter: sized for the
+    whole test when a cylinder simulates a quarter of it)."""
     d_max = test.particles.largest_diameter_m
     volume = test.bulk_volume_m3()
     geometry = test.geometry.resolve(d_max, volume)
-    radius, _ = cone_radius_height(volume, PLATE_ANGLE_DEG)
+    radius, _ = cone_radius_height(volume / getattr(geometry, "fraction", 1.0), PLATE_ANGLE_DEG)
     plate = test.plate.diameter_m or max(2.0 * radius, geometry.opening_m + 4.0 * d_max)
     if plate <= geometry.opening_m:
         raise ValueError(f"plate.diameter_m = {plate:.4g} m must exceed the "
@@ -185,10 +189,11 @@ def build(test: ReposeTest, mats, seed: int):
     walls = apparatus.walls(geometry) + [
         Disk(test.plate.material, origin_m=(0, 0, 0), radius_m=plate / 2, name="plate")]
     half = max(plate, geometry.opening_m, getattr(geometry, "top_diameter_m", 0.0)) / 2 + 0.01
+    low_xy = -half if getattr(geometry, "fraction", 1.0) == 1.0 else -4 * r_max  # a quarter: x, y > 0
     sim = Simulation(mats, positions_m=packing.positions_m, radii_m=packing.radii_m,
                      material=test.particles.material, walls=walls, settings=test.simulation,
                      velocities_m_s=velocities,
-                     domain_min_m=(-half, -half, -4 * r_max), domain_max_m=(half, half, top))
+                     domain_min_m=(low_xy, low_xy, -4 * r_max), domain_max_m=(half, half, top))
     return sim, geometry, plate
 
 
@@ -234,13 +239,11 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
             recorder.rec.close(success=False)
         raise
     monitor = formed.pop("monitor")
-    x_all, r_all = sim.positions(), sim.radii()
-    heap = apparatus.heap_mask(sim, geometry)
+    x_heap, r_heap, axis = apparatus.heap(sim, geometry)
     m = test.measurement
-    measurement = measure_heap(x_all[heap], r_all[heap], plate_centre_xy=(0.0, 0.0),
-                               plate_radius_m=plate / 2, plate_top_z_m=0.0,
-                               n_sectors=m.n_sectors, lower_fraction=m.lower_fraction,
-                               upper_fraction=m.upper_fraction)
+    measurement = measure_heap(x_heap, r_heap, plate_centre_xy=(0.0, 0.0), plate_radius_m=plate / 2,
+                               plate_top_z_m=0.0, n_sectors=m.n_sectors, lower_fraction=m.lower_fraction,
+                               upper_fraction=m.upper_fraction, axis=axis, refine_axis=axis == "centroid")
     md = measurement.to_dict()
     status, message, angle = md["status"], md["message"], md["angle_of_repose_deg"]
     clog_message = formed.pop("clog_message")
@@ -249,7 +252,7 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
     if formed["ended_by"] == "clogged":
         # what little fell is no angle of repose of the soil: report the clog, not an angle
         status, angle = "clogged", None
-        message = f"{clog_message}; the {int(heap.sum())} that fell read as: {md['message']}"
+        message = f"{clog_message}; the {len(x_heap)} that fell read as: {md['message']}"
     elif formed["ended_by"] == "not_cleared":
         status, angle = "not_cleared", None
         message = f"the cylinder was lifted by its whole height without clearing the soil; {md['message']}"
@@ -277,7 +280,8 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         "plate_diameter_m": plate,
         "dimensionless": dimensionless(test, mats, geometry, md.get("base_radius_m")),
         "particles": sim.n,
-        "particles_lost": int(md["particles_lost"] + int((~act).sum())),
+        "whole_test_particles": int(round(sim.n / getattr(geometry, "fraction", 1.0))),
+        "particles_lost": _lost(sim, plate),
         "particles_in_apparatus": int(formed.pop("particles_in_apparatus")),
         "simulated_s": sim.time_s,
         "wall_s": time.perf_counter() - wall_start,
@@ -303,6 +307,14 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         plot_heap(measurement, out / "heap.png", title=_title(result))
         atomic_write_json(out / "result.json", result)
     return result
+
+
+def _lost(sim, plate_diameter_m: float) -> int:
+    """Grains that left the domain or rolled off the plate."""
+    act = sim.active()
+    x, r = sim.positions()[act], sim.radii()[act]
+    off = (np.hypot(x[:, 0], x[:, 1]) > plate_diameter_m / 2) | (x[:, 2] < -r)
+    return int((~act).sum() + off.sum())
 
 
 def _title(result: dict) -> str:

@@ -32,21 +32,28 @@ CLOG_MAP_ENERGIES = (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0)
 CLOG_MAP_VARIANTS = ("funnel:5", "funnel:10", "cylinder")
 CONVERGENCE_COUNTS = (2500, 5000, 10000, 20000)
 CONVERGENCE_POINTS = {"no-cohesion": 0.0, "weak-cohesion": 0.0094}  # Bo ~ 0.3 for the paper's grains
-LABELS = ("_variant", "_point", "particles.count")  # run-log columns that identify a run in a study
+LABELS = ("_variant", "_point", "_count", "particles.count")  # run-log columns that identify a run
 
 
 def variant_overrides(variant: str) -> dict:
-    """``funnel:K`` -> a funnel whose outlet is K largest grain diameters; ``cylinder``."""
+    """``funnel:K`` -> a funnel whose outlet is K largest grain diameters; ``cylinder``, or
+    ``cylinder:90``, a quarter of it between symmetry walls."""
     name, _, outlet = variant.partition(":")
-    if name == "cylinder" and not outlet:
-        return {"repose.apparatus": "cylinder"}
+    if name == "cylinder" and outlet in ("", "360", "90"):
+        return {"repose.apparatus": "cylinder", **({"cylinder.sector_deg": 90.0} if outlet == "90" else {})}
     if name == "funnel":
         try:
             k = float(outlet) if outlet else 10.0
         except ValueError:
             raise ValueError(f"apparatus variant {variant!r}: expected funnel:OUTLET_GRAIN_DIAMETERS") from None
         return {"repose.apparatus": "funnel", "funnel.outlet_grain_diameters": k}
-    raise ValueError(f"apparatus variant {variant!r}: allowed funnel:K (K largest grain diameters) or cylinder")
+    raise ValueError(f"apparatus variant {variant!r}: allowed funnel:K (K largest grain diameters), cylinder "
+                     "or cylinder:90 (a quarter)")
+
+
+def simulated_count(variant: str, count: int) -> int:
+    """Grains simulated for a test of ``count`` grains in all (a quarter simulates a quarter)."""
+    return int(round(count * 0.25)) if variant == "cylinder:90" else int(count)
 
 
 def _label(value: float) -> str:
@@ -57,7 +64,8 @@ def clog_map_specs(variants, energies, seed: int, count: int) -> list[RunSpec]:
     specs = []
     for variant in variants:
         for energy in energies:
-            point = {**variant_overrides(variant), ENERGY_KEY: float(energy), "particles.count": int(count),
+            point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
+                     "particles.count": simulated_count(variant, count), "_count": int(count),
                      TEST_KEY: "repose", "_variant": variant, "_point": _label(energy)}
             specs.append(RunSpec(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
     return specs
@@ -74,7 +82,8 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
         for name, energy in points.items():
             for count in counts:
                 for k in range(seeds_for(count, seeds, large_seeds, large_from)):
-                    point = {**variant_overrides(variant), ENERGY_KEY: float(energy), "particles.count": int(count),
+                    point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
+                             "particles.count": simulated_count(variant, count), "_count": int(count),
                              TEST_KEY: "repose", "_variant": variant, "_point": name}
                     specs.append(RunSpec(f"conv-{variant}-{name}-n{count}-s{seed + k}", "convergence",
                                          seed + k, point))
@@ -84,7 +93,7 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
 def _strip(spec: RunSpec) -> RunSpec:
     """The run as the worker sees it: the study's labels are not configuration keys."""
     return RunSpec(spec.run_id, spec.kind, spec.seed,
-                   {k: v for k, v in spec.point.items() if k not in ("_variant", "_point")})
+                   {k: v for k, v in spec.point.items() if k not in ("_variant", "_point", "_count")})
 
 
 def _worker(spec: RunSpec, plan: dict) -> dict:
@@ -127,7 +136,7 @@ def summarise(study: str, rows: list) -> list[dict]:
     one, heap size, Bond number, mean wall and CPU time."""
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["_variant"], r["_point"], int(number(r["particles.count"]))), []).append(r)
+        groups.setdefault((r["_variant"], r["_point"], int(number(r["_count"]))), []).append(r)
     out = []
     for (variant, point, count), members in groups.items():
         angles = np.array([number(r["angle_of_repose_deg"]) for r in members if r["status"] == "ok"])
@@ -177,7 +186,7 @@ def write_summary(study: str, summary: list, out: Path) -> None:
                 _fmt(r["angle_mean_deg"]), _fmt(r["heap_radius_over_mean_diameter"]),
                 _fmt(r["wall_s"], ".0f"), _fmt(r["cpu_s"], ".0f")]) + " |")
     else:
-        head = ["apparatus", "point", "particles", "seeds (angles)", "angle mean (deg)", "sd (deg)",
+        head = ["apparatus", "point", "particles (whole test)", "seeds (angles)", "angle mean (deg)", "sd (deg)",
                 "heap radius / d", "opening / d_max", "wall per run (s)", "CPU per run (s)", "statuses"]
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in summary:

@@ -113,6 +113,26 @@ def test_cylinder_wall_force_falls_to_zero_once_clear(cylinder_heap):
     assert np.all(force[:np.argmax(clear)][-3:] >= 0.0)
 
 
+def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap():
+    config = default_config("quick", overrides=CYLINDER + ["particles.count=400", "cylinder.sector_deg=90"], seed=2)
+    test, mats = parse(config)
+    assert "symmetry" in mats.materials and mats.interaction("soil", "symmetry").static_friction == 0.0
+    geometry, plate = repose.resolve(test)
+    whole, _ = repose.resolve(parse(default_config("quick", overrides=CYLINDER + ["particles.count=1600"]))[0])
+    assert geometry.diameter_m == pytest.approx(whole.diameter_m)  # sized as the whole test
+    from experiments import cylinder
+    sim, built, _ = repose.build(test, mats, seed=2)
+    x, r = sim.positions(), sim.radii()
+    assert np.all(x[:, 0] > r) and np.all(x[:, 1] > r)  # the charge lies in the quarter
+    assert [w.name for w in sim.walls] == ["cylinder", "symmetry_x", "symmetry_y", "plate"]
+    mirrored, radii, axis = cylinder.heap(sim, built)
+    assert len(mirrored) == 4 * sim.n and axis == (0.0, 0.0)
+    result = run_repose(config, progress=False)
+    assert result["status"] == "heap" and 10 < result["angle_of_repose_deg"] < 70
+    assert result["whole_test_particles"] == 1600
+    assert np.isfinite(result["angles_deg"]).all()  # every sector of the mirrored heap is read
+
+
 def test_cohesive_column_that_stands_is_a_plug_not_an_angle():
     """1 mm grains at 1 J/m^2 (Bond number ~70): the soil stands when the cylinder is lifted."""
     config = default_config("quick", overrides=CYLINDER + ["soil-soil.surface_energy_j_m2=1.0"], seed=2)
