@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from .common import seed_number
 from .pipeline import CORRECTION_BUDGET
 
 
@@ -41,7 +42,7 @@ def add_command(subparsers) -> None:
                    help="fidelity of the search (and of every ccd/bayes run)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="configuration override for every run, or TEST:KEY=VALUE for one test (repeatable)")
-    p.add_argument("--seed", type=int, default=1, help="first seed (see the strategy's documentation)")
+    p.add_argument("--seed", type=seed_number, default=1, help="first seed (see the strategy's documentation)")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address (runs on a cluster)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -41,7 +41,8 @@ def add_test_command(subparsers, test: virtual_test.VirtualTest, name: str, fixe
 
 def run_test(args) -> int:
     from .campaign import check_output_folder
-    check_output_folder(args.out)
+    if args.out is not None:
+        check_output_folder(args.out)
     test = args.test
     extra = list(args.fixed) + (test.overrides_from(args) if test.overrides_from and not args.fixed else [])
     config = command_config(args, test, extra)
@@ -74,7 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage and the error (or the help)
+        return int(exc.code or 0)
     from .campaign import Interrupted
     previous = signal.signal(signal.SIGTERM, _stop) if threading.current_thread() is threading.main_thread() else None
     try:

@@ -58,11 +58,23 @@ def add_test_arguments(p, *, fidelity_help: str, set_example: str, record_help: 
                         "(applied before --set)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help=f"override any configuration value, e.g. {set_example} (repeatable)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=seed_number, default=1, help="seed of every random choice (>= 0)")
+    p.add_argument("--out", default=None, help="output folder (required unless --print-config)")
     p.add_argument("--record", help=record_help)
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def seed_number(text: str) -> int:
+    """An argparse type: a seed is an integer >= 0."""
+    import argparse
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0 or value >= 2**32:
+        raise argparse.ArgumentTypeError(f"{value} must be an integer in [0, 2^32)")
+    return value
 
 
 def command_config(args, module, extra: list[str] | None = None) -> dict | None:
@@ -76,6 +88,8 @@ def command_config(args, module, extra: list[str] | None = None) -> dict | None:
     if args.print_config:
         print(json.dumps(config, indent=2))
         return None
+    if args.out is None:
+        raise ValueError("--out is required (the output folder)")
     return config
 
 

@@ -24,6 +24,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_text
 
 from .calibrate import check_workers
+from .common import seed_number
 from .campaign import TEST_KEY, CampaignFolder, RunSpec, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
@@ -273,7 +274,7 @@ def add_command(subparsers) -> None:
     p.add_argument("--preset", default="saline-soil", help="material preset")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="configuration override for every run (repeatable)")
-    p.add_argument("--seed", type=int, default=1, help="first seed")
+    p.add_argument("--seed", type=seed_number, default=1, help="first seed")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -89,6 +89,9 @@ def _parse_pairs(items: list[str], option: str) -> dict[str, tuple[float, float]
     return parsed
 
 
+MAX_VALUE = 1e12  # larger table values overflow the sums of squares
+
+
 def _read_table(path: Path, columns: list[str], response: str) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"no table {path}")
@@ -109,9 +112,13 @@ def _read_table(path: Path, columns: list[str], response: str) -> tuple[np.ndarr
                 return math.nan
             raise ValueError(f"{path}: row {line} has no value for factor {column!r}")
         try:
-            return float(text)
+            value = float(text)
         except ValueError:
             raise ValueError(f"{path}: row {line}, column {column!r}: {text!r} is not a number") from None
+        if not math.isfinite(value) or abs(value) > MAX_VALUE:
+            raise ValueError(f"{path}: row {line}, column {column!r}: {text!r} is not a finite number of "
+                             f"magnitude <= {MAX_VALUE:g} (leave the cell empty for a failed run)")
+        return value
 
     design = np.array(
         [[number(r[c], c, i + 2, False) for c in columns] for i, r in enumerate(rows)], dtype=float
@@ -154,6 +161,11 @@ def run_rsm(args: argparse.Namespace) -> int:
         if stray:
             raise ValueError(f"{option} names {sorted(stray)} that are not in --factors")
 
+    from .campaign import check_output_folder
+    check_output_folder(args.out)
+    for name, (low, high) in bounds_given.items():
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(f"--bounds {name}={low:g}:{high:g}: need finite LOW < HIGH")
     design, response = _read_table(args.table, columns, args.response)
     factors: list[Factor] = []
     coding_source = {}

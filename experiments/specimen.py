@@ -34,6 +34,9 @@ class SettleSpec:
 
 
 
+MAX_PARTICLES = 20_000_000
+
+
 @dataclass(frozen=True)
 class ParticleSpec:
     """Particles of one material; ``count`` 0 chooses the count from the container volume."""
@@ -47,6 +50,9 @@ class ParticleSpec:
         if not (isinstance(self.count, int) and not isinstance(self.count, bool) and self.count >= 0):
             raise ValueError(f"particles.count = {self.count!r} must be an integer >= 0 "
                              "(0: from the container volume)")
+        if self.count > MAX_PARTICLES:
+            raise ValueError(f"particles.count = {self.count} must be at most {MAX_PARTICLES:,} (memory: "
+                             "~4 kB per particle)")
         self.distribution  # validates radii_m / mass_fractions
 
     @property

@@ -20,11 +20,17 @@ PRESETS = ("saline-soil",)
 
 
 def load_toml(path: str | Path) -> dict:
-    with open(path, "rb") as handle:
-        try:
+    try:
+        with open(path, "rb") as handle:
             return tomllib.load(handle)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: invalid TOML: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a TOML file (not UTF-8 text)") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path} is a folder, not a TOML file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 def preset(name: str) -> dict:
@@ -150,7 +156,10 @@ def apply_overrides(data: dict, overrides: list[str] | dict) -> dict:
         if found is None:
             raise ValueError(f"--set {key}: no such configuration key")
         node, last = found
-        node[last] = parse_value(value) if isinstance(value, str) else value
+        value = parse_value(value) if isinstance(value, str) else value
+        if isinstance(node.get(last), dict) and not isinstance(value, dict):
+            raise ValueError(f"--set {key}={value!r}: {key} is a table; set its keys ({key}.KEY=VALUE)")
+        node[last] = value
     return data
 
 

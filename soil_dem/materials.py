@@ -62,6 +62,9 @@ class Material:
         return 2.0 * float(self.shear_modulus_pa) * (1.0 + self.poisson_ratio)
 
 
+MAX_SURFACE_ENERGY_J_M2 = 1000.0  # far beyond any soil (the paper's: 3-15 J/m^2)
+
+
 @dataclass(frozen=True)
 class Interaction:
     """EDEM contact parameters of one material pair (order of the pair does not matter)."""
@@ -77,7 +80,7 @@ class Interaction:
         _check_range(f"{p}.restitution", self.restitution, 0.0, 1.0, low_open=True)
         _check_range(f"{p}.static_friction", self.static_friction, 0.0, math.inf)
         _check_range(f"{p}.rolling_friction", self.rolling_friction, 0.0, math.inf)
-        _check_range(f"{p}.surface_energy_j_m2", self.surface_energy_j_m2, 0.0, math.inf)
+        _check_range(f"{p}.surface_energy_j_m2", self.surface_energy_j_m2, 0.0, MAX_SURFACE_ENERGY_J_M2)
 
     @property
     def key(self) -> frozenset:

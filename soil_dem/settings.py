@@ -27,6 +27,9 @@ class SimulationSettings:
             raise ValueError(f"simulation.time_step_s = {self.time_step_s} must be > 0")
         if len(self.gravity_m_s2) != 3:
             raise ValueError("simulation.gravity_m_s2 must have 3 components")
+        if not all(isinstance(g, (int, float)) and math.isfinite(g) and abs(g) <= 1e4 for g in self.gravity_m_s2):
+            raise ValueError(f"simulation.gravity_m_s2 = {list(self.gravity_m_s2)!r}: every component must be a "
+                             "finite number of magnitude <= 1e4 m/s^2")
         if self.rolling_model not in ROLLING_MODELS:
             raise ValueError(f"simulation.rolling_model = {self.rolling_model!r}: allowed "
                              f"{', '.join(ROLLING_MODELS)}")
