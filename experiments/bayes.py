@@ -59,7 +59,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
 from .calibrate import check_target, check_workers
-from .campaign import (TEST_KEY, CampaignFolder, RunLog, RunSpec, check_output_folder, execute, number, plan_tests,
+from .campaign import (TEST_KEY, CampaignFolder, RunLog, PlannedRun, check_output_folder, execute, number, plan_tests,
                        test_worker)
 
 DEFAULT_BUDGET_PER_TEST = 15
@@ -106,7 +106,7 @@ def parse_responses(text: str) -> list[ResponseTarget]:
 
 @dataclass
 class _Plan:
-    specs: list  # FactorSpec
+    specs: list  # FactorRange
     box: object  # soil_dem.stats.Box
     targets: list  # ResponseTarget
     tests: list  # test names, in order
@@ -214,7 +214,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
                     break
                 proposals.append(batch_record)
                 atomic_write_json(proposals_path, {"batches": proposals})
-            run_specs = [RunSpec(s["run_id"], s["kind"], int(s["seed"]), dict(s["point"]))
+            run_specs = [PlannedRun(s["run_id"], s["kind"], int(s["seed"]), dict(s["point"]))
                          for s in batch_record["runs"]]
             execute(run_specs, test_worker, (plan,), log, workers=workers, scheduler=scheduler,
                     progress=progress, label=f"runs of batch {index} ({batch_record['kind']})", status=status)

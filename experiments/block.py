@@ -70,7 +70,7 @@ BASE, PLATEN = 0, 1  # wall order in the loading simulation
 
 
 @dataclass(frozen=True)
-class SpecimenSpec:
+class BlockSpecimenSpec:
     diameter_m: float = 0.020
     height_m: float = 0.040
     mould_material: str = "steel"
@@ -145,10 +145,10 @@ class LoadingSpec:
 
 
 @dataclass(frozen=True)
-class BlockTest:
+class BlockSetup:
     """The whole declarative description of one compacted-layer block test."""
 
-    specimen: SpecimenSpec = field(default_factory=SpecimenSpec)
+    specimen: BlockSpecimenSpec = field(default_factory=BlockSpecimenSpec)
     particles: ParticleSpec = field(default_factory=_bonded_grains)
     pour: PourSpec = field(default_factory=lambda: PourSpec(surplus_fraction=0.15))
     fill: SettleSpec = field(default_factory=_pack_settle)
@@ -178,13 +178,13 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
                    config_file: str | Path | None = None) -> dict:
     """The resolved configuration: test defaults, fidelity, preset materials, a TOML
     ``config_file``, then ``overrides``."""
-    return experiment_config(BlockTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+    return experiment_config(BlockSetup(), FIDELITIES, fidelity, preset_name, overrides, seed,
                              config_file)
 
 
-def parse(config: dict) -> tuple[BlockTest, MaterialSet]:
+def parse(config: dict) -> tuple[BlockSetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(BlockTest, config)
+    test = parse_sections(BlockSetup, config)
     mats = material_set(config)
     check_materials(mats, **{"specimen.mould_material": test.specimen.mould_material,
                              "loading.platen_material": test.loading.platen_material,
@@ -200,11 +200,11 @@ def parse(config: dict) -> tuple[BlockTest, MaterialSet]:
     return test, mats
 
 
-def grip_thickness(test: BlockTest) -> float:
+def grip_thickness(test: BlockSetup) -> float:
     return test.loading.grip_thickness_m or 3.0 * max(test.particles.radii_m)
 
 
-def packing_materials(test: BlockTest, mats: MaterialSet) -> MaterialSet:
+def packing_materials(test: BlockSetup, mats: MaterialSet) -> MaterialSet:
     """The materials used while packing: the soil-soil surface energy off unless
     ``specimen.pack_with_cohesion``."""
     if test.specimen.pack_with_cohesion:
@@ -218,7 +218,7 @@ def packing_materials(test: BlockTest, mats: MaterialSet) -> MaterialSet:
 
 # ----------------------------------------------------------------------------- stages
 
-def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
+def pack(test: BlockSetup, mats: MaterialSet, seed: int, progress: bool = True):
     """Pour the grains into the mould, settle them and trim the top at the specimen height;
     returns (positions, radii, info)."""
     from soil_dem.simulation import Simulation
@@ -252,7 +252,7 @@ def pack(test: BlockTest, mats: MaterialSet, seed: int, progress: bool = True):
     return x, r, info
 
 
-def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m):
+def bonded_simulation(test: BlockSetup, mats: MaterialSet, positions_m, radii_m):
     """The loading simulation: the packed grains at rest on the base, the top platen parked
     above them (disabled with glued ends), bonds formed; returns (sim, info)."""
     from soil_dem.simulation import Simulation
@@ -279,7 +279,7 @@ def bonded_simulation(test: BlockTest, mats: MaterialSet, positions_m, radii_m):
                  "time_step_note": note}
 
 
-def relax(sim, test: BlockTest) -> dict:
+def relax(sim, test: BlockSetup) -> dict:
     """Let the freshly bonded specimen find its equilibrium (cohesion and gravity on)."""
     ld = test.loading
     monitor = SettleMonitor(ld.relax_speed_m_s, 0.02)
@@ -301,7 +301,7 @@ def _grips(sim, thickness_m: float):
     return low, high, float(x[high, 2].min() - x[low, 2].max())
 
 
-def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
+def load(sim, test: BlockSetup, progress: bool = False, recorder=None) -> dict:
     """Load the bonded specimen to ``loading.max_strain`` (or past failure); returns the
     samples, the bond tracker and the loading geometry.  Strain is the end displacement over
     the specimen height between the platens, or over the gauge length between the glued grips
@@ -389,7 +389,7 @@ def load(sim, test: BlockTest, progress: bool = False, recorder=None) -> dict:
 
 # ----------------------------------------------------------------------------- measurement
 
-def reduce_curve(samples: dict, test: BlockTest) -> dict:
+def reduce_curve(samples: dict, test: BlockSetup) -> dict:
     """Binned stress-strain curve, strength, modulus and failure status."""
     ld = test.loading
     strain, stress = samples["strain"], samples["stress_pa"]
@@ -431,7 +431,7 @@ def reduce_curve(samples: dict, test: BlockTest) -> dict:
     }
 
 
-def crack_pattern(sim, tracker: BondTracker, test: BlockTest) -> dict:
+def crack_pattern(sim, tracker: BondTracker, test: BlockSetup) -> dict:
     """Where and how the bonds broke under load: midpoints (at the end of the run), modes,
     strain at breaking, the bond axes against the loading axis (z) and the best-fit crack
     plane.  Bonds already broken when loading began (relaxation) are counted apart."""

@@ -32,7 +32,7 @@ from soil_dem.stats import (Factor, box_behnken, central_composite, evaluate_poi
                             interaction_terms, linear_terms, plackett_burman, quadratic_terms,
                             rotatable_alpha, two_level_factorial)
 
-from .campaign import (TEST_KEY, CampaignFolder, RunSpec, check_output_folder, default_workers, execute, number,
+from .campaign import (TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, default_workers, execute, number,
                        plan_tests, test_worker)
 from .plotting import figure, save_png
 
@@ -42,7 +42,7 @@ DESIGNS = ("ccd", "ccf", "bbd", "factorial", "pb")
 
 
 @dataclass(frozen=True)
-class FactorSpec:
+class FactorRange:
     key: str  # configuration key, e.g. soil-soil.restitution
     low: float
     high: float
@@ -53,7 +53,7 @@ class FactorSpec:
         return self.key.replace("soil-soil.", "").replace(".", "_")
 
 
-def parse_factors(text: str) -> list[FactorSpec]:
+def parse_factors(text: str) -> list[FactorRange]:
     specs = []
     for item in [t for t in text.split(",") if t.strip()]:
         key, sep, rng = item.partition("=")
@@ -69,7 +69,7 @@ def parse_factors(text: str) -> list[FactorSpec]:
         log = len(parts) == 3
         if log and low <= 0:
             raise ValueError(f"--factors {key.strip()}: a log-scaled factor needs LOW > 0")
-        specs.append(FactorSpec(key.strip(), low, high, log))
+        specs.append(FactorRange(key.strip(), low, high, log))
     if len(specs) < 2:
         raise ValueError("--factors needs at least two factors")
     names = [s.name for s in specs]
@@ -94,7 +94,7 @@ def coded_design(design: str, k: int, n_centre: int) -> tuple[np.ndarray, float,
     raise ValueError(f"--design {design!r}: allowed {', '.join(DESIGNS)}")
 
 
-def factor_objects(specs: list[FactorSpec], extreme: float) -> list[Factor]:
+def factor_objects(specs: list[FactorRange], extreme: float) -> list[Factor]:
     out = []
     for s in specs:
         if s.log_scale:
@@ -123,7 +123,7 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
     fac = factor_objects(specs, extreme)
     real = np.column_stack([f.decode(coded[:, i]) for i, f in enumerate(fac)])
     keys = [s.key for s in specs]
-    runs = [RunSpec(f"d{p:03d}r{r}", "design", seed + r, dict(zip(keys, map(float, real[p])), **{TEST_KEY: name}))
+    runs = [PlannedRun(f"d{p:03d}r{r}", "design", seed + r, dict(zip(keys, map(float, real[p])), **{TEST_KEY: name}))
             for r in range(replicates) for p in range(len(real))]
     identity = {"strategy": "ccd", "design": design, "factors": [s.__dict__ for s in specs],
                 "response": response, "target": target, "tolerance": tolerance, "replicates": replicates,
@@ -136,7 +136,7 @@ def calibrate(*, preset: str = "saline-soil", design: str = "ccd", factors: str 
         report = analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base)
         optimum = report.get("optimum_x")
         if optimum is not None and verification_seeds:
-            vruns = [RunSpec(f"v{k:02d}", "verification", seed + 1000 + k,
+            vruns = [PlannedRun(f"v{k:02d}", "verification", seed + 1000 + k,
                              {**{key: float(optimum[s.name]) for key, s in zip(keys, specs)}, TEST_KEY: name})
                      for k in range(verification_seeds)]
             execute(vruns, test_worker, (plan,), log, workers=workers, scheduler=scheduler,

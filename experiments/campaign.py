@@ -44,7 +44,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text, json_default
 
 BASE_COLUMNS = ["run_id", "kind", "seed", "status", "response", "wall_s", "error"]
-TEST_KEY = "_test"  # key of RunSpec.point naming the virtual test (not a configuration key)
+TEST_KEY = "_test"  # key of PlannedRun.point naming the virtual test (not a configuration key)
 MAX_ATTEMPTS = 3  # a failed run is tried this often in all (resumes included)
 POLL_S = 1.0  # how often the main process looks at its workers
 
@@ -54,7 +54,7 @@ class Interrupted(KeyboardInterrupt):
 
 
 @dataclass(frozen=True)
-class RunSpec:
+class PlannedRun:
     run_id: str
     kind: str  # "design", "verification", ...
     seed: int
@@ -249,7 +249,7 @@ class RunLog:
                 out.add(row["run_id"])
         return out
 
-    def append(self, spec: RunSpec, outcome: dict) -> dict:
+    def append(self, spec: PlannedRun, outcome: dict) -> dict:
         record = {"run_id": spec.run_id, "kind": spec.kind, "seed": spec.seed,
                   "status": outcome.get("status", "failed"), "response": _cell(outcome.get("response")),
                   "wall_s": _cell(outcome.get("wall_s")), "error": str(outcome.get("error") or ""),
@@ -339,7 +339,7 @@ def plan_tests(responses: list, factors: list, *, fidelity: str, preset: str, ov
     return plan
 
 
-def test_worker(spec: RunSpec, plan: dict) -> dict:
+def test_worker(spec: PlannedRun, plan: dict) -> dict:
     """One run of a virtual test at a point (runs in a worker process).  ``spec.point`` names
     the test (:data:`TEST_KEY`) and holds configuration overrides; ``plan`` maps each test name
     to (``VirtualTest``, base configuration, the response keys the campaign needs)."""
@@ -352,7 +352,7 @@ def test_worker(spec: RunSpec, plan: dict) -> dict:
     return outcome
 
 
-def guarded(worker: Callable, spec: RunSpec, *args) -> dict:
+def guarded(worker: Callable, spec: PlannedRun, *args) -> dict:
     """Run ``worker(spec, *args)``; an exception becomes a 'failed' outcome with its error."""
     start = time.perf_counter()
     try:
@@ -381,7 +381,7 @@ def _worker_start(parent_pid: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def tracked(status_dir: str, worker: Callable, spec: RunSpec, *args) -> dict:
+def tracked(status_dir: str, worker: Callable, spec: PlannedRun, *args) -> dict:
     """:func:`guarded` that leaves ``status_dir/<run_id>.json`` while it runs: the worker's pid
     and its progress (see :func:`experiments.common.report_progress_to`)."""
     from .common import report_progress_to
@@ -500,7 +500,7 @@ def execute(specs: list, worker: Callable, args: tuple, log: RunLog, *, workers:
     bar.finish()
 
 
-def _retry(spec: RunSpec, outcome: dict, log: RunLog, max_attempts: int) -> bool:
+def _retry(spec: PlannedRun, outcome: dict, log: RunLog, max_attempts: int) -> bool:
     return outcome.get("status") == "failed" and log.attempts(spec.run_id) < max_attempts
 
 

@@ -47,7 +47,7 @@ STANDING_RIM_DIAMETERS = 1.0  # lifted this many diameters with nothing run out 
 
 
 @dataclass(frozen=True)
-class CylinderGeometry:
+class CylinderSpec:
     """Lifting-cylinder dimensions; 0 derives a dimension from the grains and the charge."""
 
     diameter_m: float = 0.0  # 0: the charge fills fill_aspect x the diameter
@@ -80,7 +80,7 @@ class CylinderGeometry:
         """The share of the whole test that is simulated."""
         return self.sector_deg / 360.0
 
-    def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "CylinderGeometry":
+    def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "CylinderSpec":
         """The concrete diameter for grains of ``largest_diameter_m`` and a simulated charge of
         ``bulk_volume_m3`` (of the whole test: that over :attr:`fraction`; the wall height
         follows from the insertion, see :func:`insert`)."""
@@ -96,7 +96,7 @@ class CylinderGeometry:
         return self.diameter_m
 
 
-def insert(geometry: CylinderGeometry, particles, seed: int):
+def insert(geometry: CylinderSpec, particles, seed: int):
     """The charge on a jittered lattice inside the cylinder, its initial velocities, and the
     geometry with its wall height."""
     if geometry.fraction == 1.0:
@@ -112,7 +112,7 @@ def insert(geometry: CylinderGeometry, particles, seed: int):
     return packing, velocities, dataclasses.replace(geometry, height_m=float(height))
 
 
-def _fill_quarter(geometry: CylinderGeometry, particles, seed: int):
+def _fill_quarter(geometry: CylinderSpec, particles, seed: int):
     """The first ``particles.count`` grains (from the bottom) of a whole-cylinder insertion that
     lie clear of the two symmetry walls (x > r, y > r)."""
     from soil_dem.particles import Packing
@@ -129,7 +129,7 @@ def _fill_quarter(geometry: CylinderGeometry, particles, seed: int):
     raise ValueError(f"could not place {particles.count} particles in a quarter cylinder")
 
 
-def walls(geometry: CylinderGeometry) -> list:
+def walls(geometry: CylinderSpec) -> list:
     from soil_dem.walls import Cylinder, Plane
     out = [Cylinder(geometry.material, origin_m=(0, 0, 0), radius_m=geometry.diameter_m / 2,
                     height_m=geometry.height_m, name="cylinder")]
@@ -155,7 +155,7 @@ def symmetry_materials(mats, soil: str):
 WALL = 0  # the cylinder is the first wall of the simulation
 
 
-def form_heap(sim, test, geometry: CylinderGeometry, *, label: str, progress: bool, recorder) -> dict:
+def form_heap(sim, test, geometry: CylinderSpec, *, label: str, progress: bool, recorder) -> dict:
     """Fill (settle inside the cylinder), lift the cylinder clear, let the heap settle."""
     d_max = test.particles.largest_diameter_m
     filled = settle(sim, test.fill, label=f"{label} fill", progress=progress, recorder=recorder)
@@ -198,13 +198,13 @@ def form_heap(sim, test, geometry: CylinderGeometry, *, label: str, progress: bo
             "clog_message": ""}
 
 
-def _ran_out(sim, geometry: CylinderGeometry, largest_diameter_m: float) -> bool:
+def _ran_out(sim, geometry: CylinderSpec, largest_diameter_m: float) -> bool:
     """Some grain lies outside the cylinder's wall (by more than a grain diameter)."""
     x = sim.positions()[sim.active()]
     return bool(np.any(np.hypot(x[:, 0], x[:, 1]) > geometry.diameter_m / 2 + largest_diameter_m))
 
 
-def heap(sim, geometry: CylinderGeometry):
+def heap(sim, geometry: CylinderSpec):
     """(positions, radii, axis) of the heap to measure: every grain; a quarter mirrored into
     the other three quarters, about the cylinder's axis."""
     act = sim.active()
@@ -215,7 +215,7 @@ def heap(sim, geometry: CylinderGeometry):
     return np.vstack(mirrors), np.tile(r, 4), (0.0, 0.0)
 
 
-def stood(geometry: CylinderGeometry, base_radius_m, largest_diameter_m: float) -> bool:
+def stood(geometry: CylinderSpec, base_radius_m, largest_diameter_m: float) -> bool:
     """The soil stood as a column after the lift: the heap's base is no wider than the
     cylinder plus two grains (a cohesive plug, not an angle of repose)."""
     return base_radius_m is not None and base_radius_m < geometry.diameter_m / 2 + 2 * largest_diameter_m
@@ -226,7 +226,7 @@ def _highest_top(sim) -> float:
     return float(np.max(sim.positions()[act][:, 2] + sim.radii()[act])) if act.any() else 0.0
 
 
-def _packing_fraction(sim, geometry: CylinderGeometry, height_m: float) -> float:
+def _packing_fraction(sim, geometry: CylinderSpec, height_m: float) -> float:
     """Solid fraction of the settled fill (grains over the cylinder volume up to their top)."""
     act = sim.active()
     solid = float(np.sum(4.0 / 3.0 * math.pi * sim.radii()[act] ** 3))

@@ -91,7 +91,7 @@ def _default_density_run() -> SettleSpec:
 
 
 @dataclass(frozen=True)
-class DensityTest:
+class DensitySetup:
     """The whole declarative description of one ring-cutter density test."""
 
     ring: RingSpec = field(default_factory=RingSpec)
@@ -134,13 +134,13 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
                    config_file: str | Path | None = None) -> dict:
     """The resolved configuration: test defaults, fidelity, preset materials, a TOML
     ``config_file`` (same keys as the resolved config), then ``overrides``."""
-    return experiment_config(DensityTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+    return experiment_config(DensitySetup(), FIDELITIES, fidelity, preset_name, overrides, seed,
                              config_file)
 
 
-def parse(config: dict) -> tuple[DensityTest, MaterialSet]:
+def parse(config: dict) -> tuple[DensitySetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(DensityTest, config)
+    test = parse_sections(DensitySetup, config)
     mats = material_set(config)
     check_materials(mats, **{"ring.material": test.ring.material,
                              "ring.base_material": test.ring.base_material,
@@ -152,12 +152,12 @@ def parse(config: dict) -> tuple[DensityTest, MaterialSet]:
     return test, mats
 
 
-def particle_count(test: DensityTest) -> int:
+def particle_count(test: DensitySetup) -> int:
     poured = test.ring.volume_m3 * (1.0 + test.pour.surplus_fraction)
     return test.particles.count_for_volume(poured, test.pour.assumed_packing_fraction)
 
 
-def build(test: DensityTest, mats: MaterialSet, seed: int):
+def build(test: DensitySetup, mats: MaterialSet, seed: int):
     """The simulation: ring (with its collar) on a base plate, particles on a lattice inside."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Cylinder, Disk
@@ -236,7 +236,7 @@ def next_particle_density(history: list[tuple[float, float]], target: float) -> 
     return rho_k * target / bulk_k
 
 
-def _pour(test: DensityTest, mats: MaterialSet, seed: int, density: float, record, progress: bool,
+def _pour(test: DensitySetup, mats: MaterialSet, seed: int, density: float, record, progress: bool,
           label: str) -> dict:
     """One pour, settle and strike-off at particle density ``density``."""
     wall_start = time.perf_counter()

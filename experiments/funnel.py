@@ -42,7 +42,7 @@ CLOG_MIN_GRAINS = 10
 
 
 @dataclass(frozen=True)
-class FunnelGeometry:
+class FunnelSpec:
     """Funnel dimensions; 0 derives a dimension from the grains and the charge."""
 
     outlet_diameter_m: float = 0.0  # 0: outlet_grain_diameters x the largest grain diameter
@@ -62,7 +62,7 @@ class FunnelGeometry:
             raise ValueError(f"funnel.outlet_grain_diameters = {self.outlet_grain_diameters!r} "
                              "must be in [1, 1000]")
 
-    def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "FunnelGeometry":
+    def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "FunnelSpec":
         """The concrete funnel for grains of ``largest_diameter_m`` and a charge of
         ``bulk_volume_m3``."""
         outlet = self.outlet_diameter_m or self.outlet_grain_diameters * largest_diameter_m
@@ -81,7 +81,7 @@ class FunnelGeometry:
         return self.outlet_diameter_m
 
 
-def insert(geometry: FunnelGeometry, particles, seed: int):
+def insert(geometry: FunnelSpec, particles, seed: int):
     """The charge on a jittered lattice in the funnel and a column above it, at rest (the
     funnel wall breaks up the lattice's stacks)."""
     f = geometry
@@ -97,7 +97,7 @@ def insert(geometry: FunnelGeometry, particles, seed: int):
     return fill_region(region, dist, seed, count=particles.count), None
 
 
-def walls(geometry: FunnelGeometry) -> list:
+def walls(geometry: FunnelSpec) -> list:
     from soil_dem.walls import ConeFrustum
     f = geometry
     return [ConeFrustum(f.material, origin_m=(0, 0, f.outlet_height_m),
@@ -105,7 +105,7 @@ def walls(geometry: FunnelGeometry) -> list:
                         height_m=f.height_m, name="funnel")]
 
 
-def form_heap(sim, test, geometry: FunnelGeometry, *, label: str, progress: bool, recorder) -> dict:
+def form_heap(sim, test, geometry: FunnelSpec, *, label: str, progress: bool, recorder) -> dict:
     """Let the charge pour through the funnel; how the pour ended and what stayed inside."""
     outlet_z = geometry.outlet_height_m
 
@@ -122,7 +122,7 @@ def form_heap(sim, test, geometry: FunnelGeometry, *, label: str, progress: bool
             "clog_message": f"funnel clogged: {retained} of {sim.n} particles stayed in the funnel"}
 
 
-def heap(sim, geometry: FunnelGeometry):
+def heap(sim, geometry: FunnelSpec):
     """(positions, radii, axis) of the heap to measure: the grains below the outlet."""
     below = sim.active() & (sim.positions()[:, 2] < geometry.outlet_height_m)
     return sim.positions()[below], sim.radii()[below], "centroid"

@@ -45,8 +45,8 @@ from soil_dem.config import get_value
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
 from .bayes import ResponseTarget, bayes_calibrate, parse_responses
-from .calibrate import FactorSpec, check_target, check_workers, parse_factors
-from .campaign import TEST_KEY, CampaignFolder, RunSpec, check_output_folder, execute, number, plan_tests, test_worker
+from .calibrate import FactorRange, check_target, check_workers, parse_factors
+from .campaign import TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
 DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
@@ -159,7 +159,7 @@ def _point(job: _Job, unit) -> dict:
 
 def _screen(job: _Job, log, n: int, margin: float) -> dict:
     unit = screen_units(len(job.specs), n, job.seed)
-    runs = [RunSpec(f"screen{i:02d}" + ("" if len(job.plan) == 1 else f"-{name}"), "screen", job.seed + i,
+    runs = [PlannedRun(f"screen{i:02d}" + ("" if len(job.plan) == 1 else f"-{name}"), "screen", job.seed + i,
                     {**_point(job, u), TEST_KEY: name})
             for i, u in enumerate(unit) for name in job.plan]
     execute(runs, test_worker, (job.plan,), log, workers=job.workers, scheduler=job.scheduler,
@@ -337,7 +337,7 @@ def _quick_at(search: dict) -> dict:
 
 
 def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dict:
-    runs = [RunSpec(f"ref{index}s{j}" + ("" if len(job.reference_plan) == 1 else f"-{name}"),
+    runs = [PlannedRun(f"ref{index}s{j}" + ("" if len(job.reference_plan) == 1 else f"-{name}"),
                     "reference" if index == 0 else "verification", job.seed + 2000 + 100 * index + j,
                     {**point, TEST_KEY: name})
             for j in range(seeds) for name in job.reference_plan]
@@ -643,4 +643,4 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
 
 
 def _spec_name(spec: dict) -> str:
-    return FactorSpec(spec["key"], spec["low"], spec["high"], spec["log_scale"]).name
+    return FactorRange(spec["key"], spec["low"], spec["high"], spec["log_scale"]).name

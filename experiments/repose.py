@@ -96,12 +96,12 @@ class MeasurementSpec:
 
 
 @dataclass(frozen=True)
-class ReposeTest:
+class ReposeSetup:
     """The whole declarative description of one angle-of-repose test."""
 
     repose: ReposeSpec = field(default_factory=ReposeSpec)
-    funnel: funnel.FunnelGeometry = field(default_factory=funnel.FunnelGeometry)
-    cylinder: cylinder.CylinderGeometry = field(default_factory=cylinder.CylinderGeometry)
+    funnel: funnel.FunnelSpec = field(default_factory=funnel.FunnelSpec)
+    cylinder: cylinder.CylinderSpec = field(default_factory=cylinder.CylinderSpec)
     plate: PlateSpec = field(default_factory=PlateSpec)
     particles: ParticleSpec = field(default_factory=lambda: ParticleSpec(count=QUICK_COUNT))
     fill: SettleSpec = field(default_factory=lambda: SettleSpec(max_time_s=2.0, settle_hold_s=0.1))
@@ -130,14 +130,14 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
                    config_file: str | Path | None = None) -> dict:
     """The resolved configuration: test defaults, fidelity, preset materials, the values of
     a TOML ``config_file`` (same keys as the resolved config), then ``overrides``."""
-    return experiment_config(ReposeTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+    return experiment_config(ReposeSetup(), FIDELITIES, fidelity, preset_name, overrides, seed,
                              config_file)
 
 
-def parse(config: dict) -> tuple[ReposeTest, object]:
+def parse(config: dict) -> tuple[ReposeSetup, object]:
     """Validate a resolved configuration into the test description and its materials; the
     apparatus and plate dimensions are resolved too, so bad ones are refused here."""
-    test = parse_sections(ReposeTest, config)
+    test = parse_sections(ReposeSetup, config)
     mats = material_set(config)
     if test.repose.apparatus == "cylinder" and test.cylinder.fraction < 1.0:
         check_materials(mats, **{"particles.material": test.particles.material})
@@ -152,7 +152,7 @@ def parse(config: dict) -> tuple[ReposeTest, object]:
     return test, mats
 
 
-def resolve(test: ReposeTest) -> tuple[object, float]:
+def resolve(test: ReposeSetup) -> tuple[object, float]:
     """(the apparatus geometry with every dimension concrete, the plate diameter: sized for the
     whole test when a cylinder simulates a quarter of it)."""
     d_max = test.particles.largest_diameter_m
@@ -166,7 +166,7 @@ def resolve(test: ReposeTest) -> tuple[object, float]:
     return geometry, float(plate)
 
 
-def build(test: ReposeTest, mats, seed: int):
+def build(test: ReposeSetup, mats, seed: int):
     """(simulation, concrete geometry, plate diameter): apparatus and plate walls, the charge."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Disk
@@ -197,7 +197,7 @@ def build(test: ReposeTest, mats, seed: int):
     return sim, geometry, plate
 
 
-def dimensionless(test: ReposeTest, mats, geometry, heap_base_radius_m: float | None) -> dict:
+def dimensionless(test: ReposeSetup, mats, geometry, heap_base_radius_m: float | None) -> dict:
     """Bond number, opening over the largest grain diameter, heap radius in mean diameters
     (definitions in the module docstring)."""
     p = test.particles

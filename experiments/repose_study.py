@@ -25,7 +25,7 @@ from soil_dem.io_utils import atomic_write_text
 
 from .calibrate import check_workers
 from .common import seed_number
-from .campaign import TEST_KEY, CampaignFolder, RunSpec, check_output_folder, execute, number, plan_tests, test_worker
+from .campaign import TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
 ENERGY_KEY = "soil-soil.surface_energy_j_m2"
@@ -61,14 +61,14 @@ def _label(value: float) -> str:
     return f"{value:g}"
 
 
-def clog_map_specs(variants, energies, seed: int, count: int) -> list[RunSpec]:
+def clog_map_specs(variants, energies, seed: int, count: int) -> list[PlannedRun]:
     specs = []
     for variant in variants:
         for energy in energies:
             point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
                      "particles.count": simulated_count(variant, count), "_count": int(count),
                      TEST_KEY: "repose", "_variant": variant, "_point": _label(energy)}
-            specs.append(RunSpec(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
+            specs.append(PlannedRun(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
     return specs
 
 
@@ -77,7 +77,7 @@ def seeds_for(count: int, seeds: int, large_seeds: int, large_from: int) -> int:
 
 
 def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3, large_seeds: int = 2,
-                      large_from: int = 20000) -> list[RunSpec]:
+                      large_from: int = 20000) -> list[PlannedRun]:
     specs = []
     for variant in variants:
         for name, energy in points.items():
@@ -86,18 +86,18 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
                     point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
                              "particles.count": simulated_count(variant, count), "_count": int(count),
                              TEST_KEY: "repose", "_variant": variant, "_point": name}
-                    specs.append(RunSpec(f"conv-{variant}-{name}-n{count}-s{seed + k}", "convergence",
+                    specs.append(PlannedRun(f"conv-{variant}-{name}-n{count}-s{seed + k}", "convergence",
                                          seed + k, point))
     return specs
 
 
-def _strip(spec: RunSpec) -> RunSpec:
+def _strip(spec: PlannedRun) -> PlannedRun:
     """The run as the worker sees it: the study's labels are not configuration keys."""
-    return RunSpec(spec.run_id, spec.kind, spec.seed,
+    return PlannedRun(spec.run_id, spec.kind, spec.seed,
                    {k: v for k, v in spec.point.items() if k not in ("_variant", "_point", "_count")})
 
 
-def _worker(spec: RunSpec, plan: dict) -> dict:
+def _worker(spec: PlannedRun, plan: dict) -> dict:
     return test_worker(_strip(spec), plan)
 
 

@@ -124,7 +124,7 @@ class BoxSpec:
 
 
 @dataclass(frozen=True)
-class SpecimenSpec:
+class ShearSpecimenSpec:
     packing_fraction: float = 0.6  # expected after consolidation, sets the automatic count
 
     def __post_init__(self):
@@ -237,12 +237,12 @@ def _default_shear_pour() -> SettleSpec:
 
 
 @dataclass(frozen=True)
-class ShearTest:
+class ShearSetup:
     """The whole declarative description of one direct-shear series."""
 
     box: BoxSpec = field(default_factory=BoxSpec)
     particles: ParticleSpec = field(default_factory=ParticleSpec)
-    specimen: SpecimenSpec = field(default_factory=SpecimenSpec)
+    specimen: ShearSpecimenSpec = field(default_factory=ShearSpecimenSpec)
     pour: InsertionSpec = field(default_factory=InsertionSpec)
     fill: SettleSpec = field(default_factory=_default_shear_pour)
     consolidation: ConsolidationSpec = field(default_factory=ConsolidationSpec)
@@ -276,13 +276,13 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
                    config_file: str | Path | None = None) -> dict:
     """The resolved configuration: test defaults, fidelity, preset materials, a TOML
     ``config_file`` (same keys as the resolved config), then ``overrides``."""
-    return experiment_config(ShearTest(), FIDELITIES, fidelity, preset_name, overrides, seed,
+    return experiment_config(ShearSetup(), FIDELITIES, fidelity, preset_name, overrides, seed,
                              config_file)
 
 
-def parse(config: dict) -> tuple[ShearTest, MaterialSet]:
+def parse(config: dict) -> tuple[ShearSetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(ShearTest, config)
+    test = parse_sections(ShearSetup, config)
     from soil_dem.config import material_set
     mats = material_set(config)
     check_materials(mats, **{"box.material": test.box.material,
@@ -312,24 +312,24 @@ def parse(config: dict) -> tuple[ShearTest, MaterialSet]:
 
 # ----------------------------------------------------------------------------- estimates
 
-def mean_diameter_m(test: ShearTest) -> float:
+def mean_diameter_m(test: ShearSetup) -> float:
     """Mass-mean particle diameter (the 1.5 mm grains of the saline soil: 2.98 mm)."""
     p = test.particles
     return 2.0 * float(np.dot(p.radii_m, p.mass_fractions))
 
 
-def shear_band_m(test: ShearTest) -> float:
+def shear_band_m(test: ShearSetup) -> float:
     return min(test.box.height_m, 10.0 * mean_diameter_m(test))
 
 
-def inertial_number(velocity_m_s: float, sigma_pa: float, test: ShearTest, density: float) -> float:
+def inertial_number(velocity_m_s: float, sigma_pa: float, test: ShearSetup, density: float) -> float:
     """I = gamma_dot d sqrt(rho_p / sigma) with gamma_dot = v / h (see module)."""
     if sigma_pa <= 0:
         return math.inf
     return velocity_m_s / shear_band_m(test) * mean_diameter_m(test) * math.sqrt(density / sigma_pa)
 
 
-def shear_plan(test: ShearTest, mats: MaterialSet, sigma_kpa: float) -> dict:
+def shear_plan(test: ShearSetup, mats: MaterialSet, sigma_kpa: float) -> dict:
     """Shear speed and its inertial number at ``sigma_kpa``."""
     density = mats.materials[test.particles.material].density_kg_m3
     sigma = sigma_kpa * 1e3
@@ -345,7 +345,7 @@ def shear_plan(test: ShearTest, mats: MaterialSet, sigma_kpa: float) -> dict:
 jkr_overlap = jkr_overlap_of_force  # overlap carrying a force: the engine's host-side JKR law
 
 
-def contact_estimate(test: ShearTest, mats: MaterialSet, sigma_pa: float, phi: float = 0.6,
+def contact_estimate(test: ShearSetup, mats: MaterialSet, sigma_pa: float, phi: float = 0.6,
                      coordination: float = 6.0) -> dict:
     """Mean contact force, overlap, contact stiffness and the specimen's constrained modulus at
     a vertical stress, for two particles of the mass-mean size (see module)."""
@@ -365,7 +365,7 @@ def contact_estimate(test: ShearTest, mats: MaterialSet, sigma_pa: float, phi: f
             "wave_crossing_s": wave_s}
 
 
-def servo_setup(test: ShearTest, mats: MaterialSet, dt: float) -> dict:
+def servo_setup(test: ShearSetup, mats: MaterialSet, dt: float) -> dict:
     """Servo gain and time constant (at the largest stress, see module)."""
     sigma_max = max(test.consolidation.stresses_kpa) * 1e3
     est = contact_estimate(test, mats, sigma_max)
@@ -390,7 +390,7 @@ def overlap_stats(x: np.ndarray, r: np.ndarray) -> dict:
             "p95": float(np.percentile(ratio, 95)), "max": float(ratio.max())}
 
 
-def preflight(test: ShearTest, mats: MaterialSet) -> dict:
+def preflight(test: ShearSetup, mats: MaterialSet) -> dict:
     """Box/particle ratios and the estimated overlaps, with warnings, before anything runs."""
     d_max = 2 * max(test.particles.radii_m)
     c = test.checks
@@ -421,7 +421,7 @@ def preflight(test: ShearTest, mats: MaterialSet) -> dict:
 
 # ----------------------------------------------------------------------------- building
 
-def specimen_count(test: ShearTest, mats: MaterialSet) -> int:
+def specimen_count(test: ShearSetup, mats: MaterialSet) -> int:
     """Particles for a specimen of height H at the largest stress (taller at lower ones): the
     consolidated packing fraction, raised by the estimated 1-D overlap strain."""
     sigma_max = max(test.consolidation.stresses_kpa) * 1e3
@@ -431,7 +431,7 @@ def specimen_count(test: ShearTest, mats: MaterialSet) -> int:
     return test.particles.count_for_volume(test.box.area_m2 * test.box.height_m, phi)
 
 
-def build(test: ShearTest, mats: MaterialSet, seed: int):
+def build(test: ShearSetup, mats: MaterialSet, seed: int):
     """The box, its particles on a lattice and the parked platen; returns (sim, info)."""
     from soil_dem.simulation import Simulation
     b, p = test.box, test.particles
@@ -469,7 +469,7 @@ def build(test: ShearTest, mats: MaterialSet, seed: int):
     return sim, {"time_step_note": note, "servo": servo, "particles": count}
 
 
-def fill(test: ShearTest, mats: MaterialSet, seed: int, progress: bool = True, record=None):
+def fill(test: ShearSetup, mats: MaterialSet, seed: int, progress: bool = True, record=None):
     """Pour and settle the specimen under gravity (platen parked), then seat it under the
     seating stress; returns (sim, info).  ``record``: a rerun recording of the pour."""
     sim, info = build(test, mats, seed)
@@ -528,7 +528,7 @@ class PlatenController:
             sim.set_servo_target(PLATEN, self.target + self.integral)
 
 
-def consolidate(sim, test: ShearTest, sigma_kpa: float, servo: dict, on_check=None,
+def consolidate(sim, test: ShearSetup, sigma_kpa: float, servo: dict, on_check=None,
                 approach: bool = False):
     """Servo consolidation to ``sigma_kpa`` (with ``approach``: first a fast approach of the
     parked platen, checked every few steps, until it carries half the load): done when, after
@@ -612,7 +612,7 @@ def step_alternation(sim, reference_force_n: float, steps: int = 64) -> dict:
             "ratio": float(diff[k] / reference_force_n) if reference_force_n > 0 else math.inf}
 
 
-def shear_phase(sim, test: ShearTest, velocity: float, control: PlatenController | None = None,
+def shear_phase(sim, test: ShearSetup, velocity: float, control: PlatenController | None = None,
                 on_sample=None) -> dict:
     """Move the lower box at ``velocity`` to the maximum displacement; sample the wall forces."""
     s = test.shear
@@ -644,7 +644,7 @@ def shear_phase(sim, test: ShearTest, velocity: float, control: PlatenController
     return {k: np.array([r[i] for r in rows]) for i, k in enumerate(cols)}
 
 
-def reduce_curve(samples: dict, test: ShearTest) -> dict:
+def reduce_curve(samples: dict, test: ShearSetup) -> dict:
     """Bin the samples by displacement; the peak and the normal stress up to it."""
     area = test.box.area_m2
     width = test.shear.bin_width_m
@@ -773,12 +773,12 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
     return result
 
 
-def form_specimen_bonds(sim, test: ShearTest) -> int:
+def form_specimen_bonds(sim, test: ShearSetup) -> int:
     """Bond the specimen's touching grains (``[bonds]``); returns the number of bonds."""
     return sim.form_bonds(**test.bonds.form_kwargs(sim.radii()), materials=(test.particles.material,))
 
 
-def bond_summary(sim, tracker: BondTracker, test: ShearTest) -> dict:
+def bond_summary(sim, tracker: BondTracker, test: ShearSetup) -> dict:
     """Bonds broken before / during shearing (``broken_tension`` / ``broken_shear``: all
     broken bonds by mode, before and during) and how closely the breaks in shearing gather at
     the shear plane: ``localisation`` = (share of the bonds broken in shearing that lie within one
@@ -805,7 +805,7 @@ def bond_summary(sim, tracker: BondTracker, test: ShearTest) -> dict:
 
 # ----------------------------------------------------------------------------- the series
 
-def lab_points(test: ShearTest) -> dict | None:
+def lab_points(test: ShearSetup) -> dict | None:
     """The lab's peak strengths and Mohr-Coulomb fit (``experiments.lab``), or None."""
     if test.lab.table_csv.lower() == "none":
         return None

@@ -13,14 +13,14 @@ from pathlib import Path
 import pytest
 
 from campaign_helpers import dies_once, flaky, square
-from experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, RunSpec, check_output_folder,
+from experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, PlannedRun, check_output_folder,
                                   execute)
 
 TESTS_DIR = Path(__file__).parent
 
 
 def _specs(n=5):
-    return [RunSpec(f"r{k}", "design", k, {"x": float(k - 1)}) for k in range(n)]
+    return [PlannedRun(f"r{k}", "design", k, {"x": float(k - 1)}) for k in range(n)]
 
 
 def _csv(folder):
@@ -52,7 +52,7 @@ def test_a_run_that_failed_once_is_retried_and_kept(tmp_path):
 
 
 def test_a_cut_or_damaged_line_is_ignored_and_its_run_redone(tmp_path):
-    specs = [RunSpec(f"r{k}", "design", k, {"x": float(k)}) for k in range(4)]
+    specs = [PlannedRun(f"r{k}", "design", k, {"x": float(k)}) for k in range(4)]
     log = RunLog.open(tmp_path, ["x"], [])
     execute(specs, square, (0.0,), log, workers=1, progress=False)
     lines = (tmp_path / "runs.jsonl").read_text().splitlines(keepends=True)
@@ -149,9 +149,9 @@ def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_pat
         import sys
         sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
         from campaign_helpers import pid_then_sleep
-        from experiments.campaign import Interrupted, RunLog, RunSpec, execute
+        from experiments.campaign import Interrupted, RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])
-        specs = [RunSpec(f"r{{k}}", "design", k, {{"x": float(k)}}) for k in range(4)]
+        specs = [PlannedRun(f"r{{k}}", "design", k, {{"x": float(k)}}) for k in range(4)]
         try:
             execute(specs, pid_then_sleep, ({str(tmp_path)!r},), log, workers=2, progress=False)
         except Interrupted as exc:
@@ -181,9 +181,9 @@ def test_workers_end_when_the_main_process_is_killed(tmp_path):
         import sys
         sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
         from campaign_helpers import pid_then_sleep
-        from experiments.campaign import RunLog, RunSpec, execute
+        from experiments.campaign import RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])
-        execute([RunSpec("r0", "design", 0, {{"x": 0.0}}), RunSpec("r1", "design", 1, {{"x": 1.0}})],
+        execute([PlannedRun("r0", "design", 0, {{"x": 0.0}}), PlannedRun("r1", "design", 1, {{"x": 1.0}})],
                 pid_then_sleep, ({str(tmp_path)!r},), log, workers=2, progress=False)
     """)
     main = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
