@@ -32,6 +32,7 @@ def test_response_parsing():
         bayes_calibrate(responses="no_such_thing=1:1", factors=SYNTHETIC_FACTORS, out="/tmp/never")
 
 
+@pytest.mark.slow
 def test_runs_to_target_on_the_synthetic_funnel_beats_the_ccd_at_the_same_budget(tmp_path):
     """Issue target: a verified 3-seed mean within 0.5 deg in <= 15 simulations (replicates and
     verification included), four factors, over several campaign seeds.  The CCD campaign code
@@ -47,6 +48,7 @@ def test_runs_to_target_on_the_synthetic_funnel_beats_the_ccd_at_the_same_budget
     assert ccd["runs"] > 15 >= max(r["runs_to_target"] for r in reached)
 
 
+@pytest.mark.slow
 def test_campaign_resumes_after_a_kill_without_redoing_runs(tmp_path, monkeypatch):
     out = tmp_path / "c"
     first = bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=out, seed=4,
@@ -73,6 +75,7 @@ def test_campaign_resumes_after_a_kill_without_redoing_runs(tmp_path, monkeypatc
     assert "consistent with the target" in report and "Verification" in report
 
 
+@pytest.mark.slow
 def test_parallel_batches_keep_all_workers_busy(tmp_path):
     out = tmp_path / "p"
     # a demanding verification threshold, so that there are search batches before the verification
@@ -94,6 +97,7 @@ def test_parallel_batches_keep_all_workers_busy(tmp_path):
     assert kinds == ["verification"] * 3 + ["search"]
 
 
+@pytest.mark.slow
 def test_missing_responses_are_a_constraint_and_an_all_plug_box_is_out_of_reach(tmp_path):
     # a plug region in a corner of the box: the campaign still calibrates
     out = tmp_path / "some"
@@ -115,6 +119,7 @@ def test_missing_responses_are_a_constraint_and_an_all_plug_box_is_out_of_reach(
     assert len(np.unique(pts.round(9), axis=0)) >= 10  # it kept exploring the box
 
 
+@pytest.mark.slow
 def test_several_responses_narrow_the_consistent_set(tmp_path):
     u0 = np.array([[0.5, 0.4, 0.6, 0.3]])
     targets = [ResponseTarget("synthetic_angle_deg", round(float(synthetic_angle(u0)[0]), 2), 0.5),
@@ -141,6 +146,7 @@ def test_several_responses_narrow_the_consistent_set(tmp_path):
     assert "narrows the set" in text and "Pareto front" in text
 
 
+@pytest.mark.slow
 def test_responses_come_from_the_registry_and_a_new_test_plugs_in(tmp_path, monkeypatch):
     known = virtual_test.responses()
     assert known["bulk_density_kg_m3"] == "density"
@@ -179,6 +185,7 @@ def test_responses_come_from_the_registry_and_a_new_test_plugs_in(tmp_path, monk
                                                   responses=("angle_of_repose_deg",)))
 
 
+@pytest.mark.slow
 def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
     from experiments.cli import main
     out = tmp_path / "cli"
@@ -209,6 +216,7 @@ TINY = ["repose.apparatus=funnel", "particles.count=300", "particles.radii_m=[0.
         "simulation.time_step_s=2e-5"]
 
 
+@pytest.mark.slow
 def test_real_funnel_response_is_wired(tmp_path):
     out = tmp_path / "funnel"
     report = bayes_calibrate(factors="soil-soil.static_friction=0.3:0.9,soil-soil.rolling_friction=0.1:0.5",

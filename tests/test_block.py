@@ -51,6 +51,7 @@ def _column_modulus(test, columns: int) -> float:
     return columns * KN * math.pi * RB**2 * SPACING / test.specimen.area_m2
 
 
+@pytest.mark.slow
 def test_bonded_lattice_in_tension_matches_the_column_formulas():
     """Young's modulus = N kn A s / A0; every column breaks at once when its bonds reach the
     critical normal stress: strength = N sigma_c A / A0, in tension, at strain sigma_c / (kn s)."""
@@ -82,6 +83,7 @@ def tension(tmp_path_factory):
     return out, block.run_block(config, out_dir=out, record=out / "block.rrd", progress=False)
 
 
+@pytest.mark.slow
 def test_random_bonded_pack_fails_in_tension_across_the_load(tension):
     out, result = tension
     assert result["status"] == "failed" and result["strength_kpa"] > 0
@@ -105,6 +107,7 @@ def csv_rows(path):
         yield from csv.DictReader(fh)
 
 
+@pytest.mark.slow
 def test_block_outputs_and_recording_coloured_by_broken_bonds(tension):
     out, result = tension
     saved = json.loads((out / "result.json").read_text())
@@ -129,6 +132,7 @@ def test_block_outputs_and_recording_coloured_by_broken_bonds(tension):
     assert packed[1] in set(last.tolist())
 
 
+@pytest.mark.slow
 def test_paper_bonds_never_break_in_compression():
     """kn = 3.5e7 N/m^3 and sigma_c = 3.1e7 Pa: a bond breaks only after 0.89 m of stretch, so
     a block compressed by 3 % keeps every bond."""

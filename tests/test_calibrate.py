@@ -33,6 +33,7 @@ def tiny_campaign(tmp_path_factory):
     return out, report
 
 
+@pytest.mark.slow
 def test_tiny_ccd_campaign_end_to_end(tiny_campaign):
     out, report = tiny_campaign
     rows = list(csv.DictReader((out / "runs.csv").open()))
@@ -52,6 +53,7 @@ def test_tiny_ccd_campaign_end_to_end(tiny_campaign):
     assert "Calibration report" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_unreachable_target_is_reported_not_calibrated(tiny_campaign, tmp_path):
     out, _ = tiny_campaign
     # the same folder with another target is another campaign: refused, nothing rerun

@@ -91,6 +91,7 @@ def test_campaign_identity_resumes_the_same_and_refuses_another(tmp_path):
         CampaignFolder(foreign, identity)
 
 
+@pytest.mark.slow
 def test_a_folder_in_use_is_refused(tmp_path):
     script = textwrap.dedent(f"""
         import sys, time
@@ -120,6 +121,7 @@ def test_output_folder_that_is_a_file_is_refused(tmp_path):
         check_output_folder(tmp_path / "f" / "sub")
 
 
+@pytest.mark.slow
 def test_a_dead_worker_costs_only_its_run_which_is_retried(tmp_path):
     log = RunLog.open(tmp_path, ["x"], [])
     execute(_specs(4), dies_once, (str(tmp_path),), log, workers=2, progress=False)
@@ -143,6 +145,7 @@ def _alive(pid: int) -> bool:
         return True
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_path, sig):
     script = textwrap.dedent(f"""
@@ -176,6 +179,7 @@ def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_pat
     assert not any(_alive(p) for p in pids)
 
 
+@pytest.mark.slow
 def test_workers_end_when_the_main_process_is_killed(tmp_path):
     script = textwrap.dedent(f"""
         import sys
@@ -221,6 +225,7 @@ def test_campaign_runs_on_a_local_dask_cluster(tmp_path):
     assert got == {"r0": "", "r1": "0.0", "r2": "1.0", "r3": "4.0", "r4": "9.0"}
 
 
+@pytest.mark.slow
 def test_a_bogus_scheduler_is_a_clear_error(tmp_path):
     log = RunLog.open(tmp_path, ["x"], [])
     start = time.time()

@@ -26,6 +26,7 @@ def inverse_run(tmp_path_factory):
     return out, run_density(config, out_dir=out, progress=False)
 
 
+@pytest.mark.slow
 def test_poured_packing_fraction_is_physical(inverse_run):
     out, result = inverse_run
     first = result["inverse"]["iterations"][0]  # the forward run at the material's density
@@ -42,6 +43,7 @@ def test_poured_packing_fraction_is_physical(inverse_run):
         result["particles_poured"]
 
 
+@pytest.mark.slow
 def test_inverse_reproduces_target_bulk_density(inverse_run):
     out, result = inverse_run
     assert result["mode"] == "inverse"
@@ -54,6 +56,7 @@ def test_inverse_reproduces_target_bulk_density(inverse_run):
         TARGET / inv["iterations"][0]["packing_fraction"], rel=0.05)
 
 
+@pytest.mark.slow
 def test_outputs_on_disk(inverse_run):
     out, result = inverse_run
     on_disk = json.loads((out / "result.json").read_text())
@@ -64,6 +67,7 @@ def test_outputs_on_disk(inverse_run):
     assert (out / "profile.csv").read_text().startswith("z_bottom_m,z_top_m,packing_fraction")
 
 
+@pytest.mark.slow
 def test_forward_mode_says_which_density(tmp_path):
     """No target: the material density is used and the output says so (settle cut short)."""
     config = default_config("quick", overrides=SMALL + ["run.max_time_s=0.05"])

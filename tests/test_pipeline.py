@@ -38,6 +38,7 @@ def _truth(point: dict) -> float:
     return float(synthetic_angle((x - lo) / (hi - lo))[0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_path, seed):
     report = _run(tmp_path, seed)
@@ -57,6 +58,7 @@ def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_pat
                                              "synthetic_rolling_friction", "synthetic_surface_energy_j_m2"}
 
 
+@pytest.mark.slow
 def test_screen_stops_when_the_target_is_out_of_reach(tmp_path):
     report = _run(tmp_path, 1, target=60.0)
     assert not report["calibrated"]
@@ -68,6 +70,7 @@ def test_screen_stops_when_the_target_is_out_of_reach(tmp_path):
     assert "target out of reach" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     out = tmp_path / "c"
     script = textwrap.dedent(f"""

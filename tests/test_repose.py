@@ -31,6 +31,7 @@ def small_heap(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow
 def test_small_heap_forms_and_is_measured(small_heap):
     out, result = small_heap
     assert result["ended_by"] == "settled"
@@ -50,6 +51,7 @@ def test_small_heap_forms_and_is_measured(small_heap):
     assert (out / "heap.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_recording_holds_frames_walls_lines_and_series(small_heap):
     out, result = small_heap
     summary = read_recording(out / "heap.rrd")
@@ -60,6 +62,7 @@ def test_recording_holds_frames_walls_lines_and_series(small_heap):
     assert len(times) >= 3 and times[-1] == pytest.approx(result["simulated_s"])
 
 
+@pytest.mark.slow
 def test_clogged_funnel_is_reported_as_no_heap():
     config = default_config("quick", seed=1, overrides=[
         "particles.count=120", "funnel.top_diameter_m=0.03", "funnel.outlet_diameter_m=0.0035",
@@ -80,6 +83,7 @@ def cylinder_heap(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow
 def test_lifted_cylinder_forms_a_measured_heap(cylinder_heap):
     out, result = cylinder_heap
     assert result["apparatus"] == "cylinder"
@@ -100,6 +104,7 @@ def test_lifted_cylinder_forms_a_measured_heap(cylinder_heap):
     assert "world/walls/cylinder" in summary and "world/flank_lines" in summary
 
 
+@pytest.mark.slow
 def test_cylinder_wall_force_falls_to_zero_once_clear(cylinder_heap):
     _, result = cylinder_heap
     curve = result["lift_curve"]
@@ -113,6 +118,7 @@ def test_cylinder_wall_force_falls_to_zero_once_clear(cylinder_heap):
     assert np.all(force[:np.argmax(clear)][-3:] >= 0.0)
 
 
+@pytest.mark.slow
 def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap():
     config = default_config("quick", overrides=CYLINDER + ["particles.count=400", "cylinder.sector_deg=90"], seed=2)
     test, mats = parse(config)
@@ -133,6 +139,7 @@ def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap()
     assert np.isfinite(result["angles_deg"]).all()  # every sector of the mirrored heap is read
 
 
+@pytest.mark.slow
 def test_cohesive_column_that_stands_is_a_plug_not_an_angle():
     """1 mm grains at 1 J/m^2 (Bond number ~70): the soil stands when the cylinder is lifted."""
     config = default_config("quick", overrides=CYLINDER + ["soil-soil.surface_energy_j_m2=1.0"], seed=2)
@@ -190,6 +197,7 @@ def _cone_of_spheres(angle_deg, base_radius_m, radius_m, seed):
     return np.r_[surface, inner]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("apparatus, angle", [("funnel", 30.0), ("cylinder", 38.0)])
 def test_each_apparatus_hands_its_heap_to_the_measurement(apparatus, angle, monkeypatch):
     """A synthetic cone put in place of the poured heap is read back at its angle, through the

@@ -34,6 +34,7 @@ def series(tmp_path_factory):
     return out, low, high
 
 
+@pytest.mark.slow
 def test_servo_holds_the_target_stress(series):
     _, low, high = series
     for result in (low, high):
@@ -46,6 +47,7 @@ def test_servo_holds_the_target_stress(series):
             assert abs(run["normal_stress_kpa"] / target - 1) < 0.02
 
 
+@pytest.mark.slow
 def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series):
     _, low, high = series
     assert high["friction_angle_deg"] > low["friction_angle_deg"] + 3
@@ -62,6 +64,7 @@ def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series
         assert taus[1] > taus[0] > 0
 
 
+@pytest.mark.slow
 def test_outputs_checks_and_recording(series):
     out, _, high = series
     on_disk = json.loads((out / "result.json").read_text())
@@ -122,6 +125,7 @@ def _command(argv):
     return args.func(args)
 
 
+@pytest.mark.slow
 def test_bonded_specimen_is_stronger_and_breaks_at_the_shear_plane(series, tmp_path):
     """The same box and grains as the mu = 0.5 series, bonded once seated (bonds 5e-4 x the
     paper's critical stresses, so that they break within 1.2 mm of shear): the peak at 20 kPa

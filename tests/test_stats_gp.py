@@ -84,6 +84,7 @@ def test_feasibility_classifier_separates_ok_from_plugs():
     assert Feasibility(u, np.zeros(16, bool)).all_failed
 
 
+@pytest.mark.slow
 def test_batch_proposals_are_distinct_and_near_the_target_level_set():
     rng = np.random.default_rng(1)
     u = space_filling(2, 8, 5)

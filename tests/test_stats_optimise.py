@@ -67,6 +67,7 @@ def test_printed_eq16_coefficients_give_the_quoted_values():
     assert eq16(np.array([PAPER_OPTIMUM]))[0] == pytest.approx(3.11, abs=5e-3)
 
 
+@pytest.mark.slow
 def test_papers_optimum_is_not_a_minimum_of_the_full_fit_either():
     full = paper_polynomial()
     stated = evaluate_point(full, PAPER_OPTIMUM, PAPER_BOUNDS, names="ABCD")
@@ -86,6 +87,7 @@ def test_interior_minimum_of_a_bowl():
     assert check.is_local_minimum and check.is_global_minimum
 
 
+@pytest.mark.slow
 def test_multistart_finds_the_global_of_two_minima_and_flags_the_local_one():
     # minima near x = -0.8 (shallow) and x = +0.8 (deep); a search from 0 could go either way
     wells = lambda x: (x[:, 0] ** 2 - 0.64) ** 2 - 0.1 * x[:, 0] + 0.01 * x[:, 1] ** 2
