@@ -1,8 +1,8 @@
 """Virtual angle-of-repose test (the paper's calibration experiment), with two apparatus.
 
-``repose.apparatus = "funnel"`` pours the soil through a glass funnel onto the steel plate
-(:mod:`experiments.funnel`, the paper's test); ``"cylinder"`` fills a glass cylinder standing
-on the plate and lifts it (:mod:`experiments.cylinder`), which never clogs.  Either way the
+``repose.apparatus = "cylinder"`` (the default) fills a glass cylinder standing on the steel
+plate and lifts it (:mod:`experiments.cylinder`), which never clogs; ``"funnel"`` pours the
+soil through a glass funnel onto the plate (:mod:`experiments.funnel`, the paper's test).  Either way the
 heap is measured by :mod:`experiments.heap_angle` (8 sector readings, flank fit over 0.2-0.8
 of the heap height).  ``soil-dem repose --apparatus funnel|cylinder``; ``soil-dem funnel``
 is the funnel case.
@@ -59,7 +59,7 @@ PAPER_COUNT = 20000
 
 @dataclass(frozen=True)
 class ReposeSpec:
-    apparatus: str = "funnel"
+    apparatus: str = "cylinder"  # the lifted cylinder never clogs (see the clog map in README)
     domain_height_m: float = 0.0  # top of the simulation domain above the plate; 0: automatic
 
     def __post_init__(self):
@@ -347,8 +347,8 @@ class _HeapRecording(PourRecording):
 
 def _add_arguments(p) -> None:
     p.add_argument("--apparatus", choices=tuple(APPARATUS), default=None,
-                   help="funnel (the paper's test) or cylinder (a lifted hollow cylinder); "
-                        "default: repose.apparatus (funnel)")
+                   help="cylinder (a lifted hollow cylinder, never clogs) or funnel (the paper's test); "
+                        "default: repose.apparatus (cylinder)")
 
 
 def _overrides_from(args) -> list[str]:

@@ -65,7 +65,7 @@ def test_recording_holds_frames_walls_lines_and_series(small_heap):
 @pytest.mark.slow
 def test_clogged_funnel_is_reported_as_no_heap():
     config = default_config("quick", seed=1, overrides=[
-        "particles.count=120", "funnel.top_diameter_m=0.03", "funnel.outlet_diameter_m=0.0035",
+        "repose.apparatus=funnel", "particles.count=120", "funnel.top_diameter_m=0.03", "funnel.outlet_diameter_m=0.0035",
         "funnel.height_m=0.015", "funnel.outlet_height_m=0.02", "plate.diameter_m=0.06",
         "run.max_time_s=0.8", "run.settle_hold_s=0.1"])
     result = run_repose(config, progress=False)
