@@ -164,10 +164,8 @@ def _screen(job: _Job, log, n: int, margin: float) -> dict:
             for i, u in enumerate(unit) for name in job.plan]
     execute(runs, test_worker, (job.plan,), log, workers=job.workers, scheduler=job.scheduler,
             progress=job.progress, label="screen runs (stage 1 of 3)")
-    rows = log.of_kind("screen")
     first = job.targets[0]
-    test_name = next(n for n, (_, _, keys) in job.plan.items() if first.name in keys)
-    rows = [r for r in rows if r.get("test") == test_name]
+    rows = _screen_rows(job, log, first.name)
     statuses: dict = {}
     for r in rows:
         key = r.get("test_status") or r["status"]
@@ -184,26 +182,68 @@ def _screen(job: _Job, log, n: int, margin: float) -> dict:
             f"({', '.join(f'{k}: {v}' for k, v in statuses.items())}); the soil does not form a heap anywhere "
             "in the factor box"))
         return out
-    lo, hi = float(y[ok].min()), float(y[ok].max())
-    model_range = _model_range(job, x, y)
-    if model_range is not None:
-        lo, hi = min(lo, model_range[0]), max(hi, model_range[1])
-    out["reachable"] = [lo, hi]
-    out["observed"] = [float(y[ok].min()), float(y[ok].max())]
     out["search_box"] = _search_box(job, x, ok)
-    reach_lo, reach_hi = lo - margin - first.tolerance, hi + margin + first.tolerance
-    if not reach_lo <= first.target <= reach_hi:
-        side = "above" if first.target > hi else "below"
-        out.update(stop=True, message=(
-            f"NOT calibrated: target out of reach: the screen's {int(ok.sum())} heaps span {first.name} "
-            f"{out['observed'][0]:.2f}..{out['observed'][1]:.2f} (the surrogate over the part of the box likely to "
-            f"give a heap {lo:.2f}..{hi:.2f}); the target {first.target:g} lies {side} that range even allowing "
-            f"{margin:g} for the quick fidelity and the tolerance {first.tolerance:g}; statuses: "
-            + ", ".join(f"{k}: {v}" for k, v in statuses.items())))
+    out["responses"] = {}
+    problems = []
+    for t in job.targets:  # the reachable range of every response, with the quick fidelity's margin
+        reach = _reach(job, log, t, margin if t is first else 0.0)
+        out["responses"][t.name] = reach
+        if reach["problem"]:
+            problems.append(reach["problem"])
+    out["reachable"], out["observed"] = out["responses"][first.name]["reachable"], out["responses"][first.name]["observed"]
+    if problems:
+        out.update(stop=True, message="NOT calibrated: target out of reach: " + "; ".join(problems) + "; statuses: "
+                   + ", ".join(f"{k}: {v}" for k, v in statuses.items()))
     else:
+        lo, hi = out["reachable"]
         out["message"] = (f"the screen brackets the target: {first.name} {lo:.2f}..{hi:.2f} reachable; search box "
                           + ", ".join(f"{k} {a:.4g}..{b:.4g}" for k, (a, b) in out["search_box"].items()))
     return out
+
+
+def _screen_rows(job: _Job, log, response: str) -> list:
+    test_name = next(n for n, (_, _, keys) in job.plan.items() if response in keys)
+    return [r for r in log.of_kind("screen") if r.get("test") == test_name]
+
+
+def _reach(job: _Job, log, t, margin: float) -> dict:
+    """Observed and surrogate range of response ``t`` over the screen, and why the target is
+    out of reach if it is (None otherwise)."""
+    rows = _screen_rows(job, log, t.name)
+    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
+    y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
+    ok = np.isfinite(y)
+    if not ok.any():
+        return {"observed": None, "reachable": None,
+                "problem": f"none of the {len(rows)} screen runs gave {t.name}"}
+    observed = [float(y[ok].min()), float(y[ok].max())]
+    lo, hi = observed
+    model = _model_range(job, x, y)
+    if model is not None:
+        lo, hi = min(lo, model[0]), max(hi, model[1])
+    out = {"observed": observed, "reachable": [lo, hi], "problem": None}
+    if not lo - margin - t.tolerance <= t.target <= hi + margin + t.tolerance:
+        side = "above" if t.target > hi else "below"
+        out["problem"] = (f"the screen's {int(ok.sum())} runs span {t.name} {observed[0]:.4g}..{observed[1]:.4g} (the "
+                          f"surrogate over the part of the box likely to give one {lo:.4g}..{hi:.4g}); the target "
+                          f"{t.target:g} lies {side} that range even allowing " + (f"{margin:g} for the quick "
+                          "fidelity and " if margin else "") + f"the tolerance {t.tolerance:g}"
+                          + _extra_factor_hint(job, t, rows))
+    return out
+
+
+def _extra_factor_hint(job: _Job, t, rows: list) -> str:
+    """Which further factor would make the target reachable, where the physics says so."""
+    if t.name != "bulk_density_kg_m3" or any(s.key.endswith("density_kg_m3") for s in job.specs):
+        return ""
+    phi = np.array([number(r.get("packing_fraction")) for r in rows])
+    phi = phi[np.isfinite(phi) & (phi > 0)]
+    if not phi.size:
+        return ""
+    low, high = t.target / phi.max(), t.target / phi.min()
+    return (f"; the bulk density is the packing fraction ({phi.min():.3f}..{phi.max():.3f} here) times the particle "
+            f"density, so it needs a particle density of about {low:.0f}..{high:.0f} kg/m^3: add the factor "
+            f"soil.density_kg_m3 (e.g. --factors ...,soil.density_kg_m3={0.8 * low:.0f}:{1.2 * high:.0f})")
 
 
 def _model_range(job: _Job, x: np.ndarray, y: np.ndarray):
