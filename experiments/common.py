@@ -65,6 +65,15 @@ def add_test_arguments(p, *, fidelity_help: str, set_example: str, record_help: 
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
 
+def help_formatter():
+    """An argparse formatter that keeps the description's layout and shows every default."""
+    import argparse
+
+    class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+        pass
+    return Formatter
+
+
 def seed_number(text: str) -> int:
     """An argparse type: a seed is an integer >= 0."""
     import argparse

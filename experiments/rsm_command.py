@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
+
+from .common import help_formatter
 from soil_dem.stats import (
     Factor,
     backward_eliminate,
@@ -36,7 +38,7 @@ def add_command(subparsers) -> argparse.ArgumentParser:
         "rsm",
         help="response-surface fit, ANOVA and optimisation of an existing design table",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=help_formatter(),
     )
     parser.add_argument("--table", required=True, type=Path, help="CSV file with one row per run")
     parser.add_argument("--factors", required=True, help="comma-separated factor columns, in order")

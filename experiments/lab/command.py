@@ -16,6 +16,7 @@ import numpy as np
 
 from soil_dem.io_utils import atomic_write_text
 
+from ..common import help_formatter
 from ..plotting import figure, save_png
 from . import formulas as F
 from .tables import (LabDataError, read_sheet, reduce_density, reduce_direct_shear,
@@ -429,7 +430,7 @@ def add_command(subparsers) -> argparse.ArgumentParser:
             "table + summary.json) and a simulator material (material.toml). With no input "
             "files the data shipped with the package are reduced.", 78),
         epilog=epilog,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=help_formatter(),
     )
     g = parser.add_argument_group("input files (CSV)")
     g.add_argument("--density", metavar="FILE", help="ring-cutter masses (eq. 1)")
