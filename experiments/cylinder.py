@@ -20,10 +20,11 @@ Dimensions (a 0 in the configuration means "derive it"):
   rest and no grain outside the wall, the lift ends there and the result is a ``plug``.
 
 ``sector_deg = 90`` simulates a quarter of the test: the quarter x > 0, y > 0 of the charge
-between two frictionless, cohesionless symmetry walls through the axis (a mirror for a heap
-that is axisymmetric on average), sized as the whole test of four times the charge, and
-measured on the heap mirrored into the other three quarters, about the cylinder's axis.  It
-costs a quarter of the whole test; the convergence study in README compares the two.
+(``particles.count`` is the whole test's, a quarter of it is simulated) between two
+frictionless, cohesionless symmetry walls through the axis (a mirror for a heap that is
+axisymmetric on average), measured on the heap mirrored into the other three quarters, about
+the cylinder's axis.  It costs a quarter of the whole test; the convergence study in README
+compares the two.
 
 Refused before anything runs: a lift speed <= 0, a cylinder narrower than 3 largest grains,
 a wall lower than the inserted charge, and a cylinder taller than the simulation domain.
@@ -81,11 +82,9 @@ class CylinderSpec:
         return self.sector_deg / 360.0
 
     def resolve(self, largest_diameter_m: float, bulk_volume_m3: float) -> "CylinderSpec":
-        """The concrete diameter for grains of ``largest_diameter_m`` and a simulated charge of
-        ``bulk_volume_m3`` (of the whole test: that over :attr:`fraction`; the wall height
-        follows from the insertion, see :func:`insert`)."""
-        whole = bulk_volume_m3 / self.fraction
-        diameter = self.diameter_m or (4.0 * whole / (math.pi * self.fill_aspect)) ** (1.0 / 3.0)
+        """The concrete diameter for grains of ``largest_diameter_m`` and a whole test's charge
+        of ``bulk_volume_m3`` (the wall height follows from the insertion, see :func:`insert`)."""
+        diameter = self.diameter_m or (4.0 * bulk_volume_m3 / (math.pi * self.fill_aspect)) ** (1.0 / 3.0)
         if diameter < MIN_GRAIN_DIAMETERS * largest_diameter_m:
             raise ValueError(f"cylinder.diameter_m = {diameter:.4g} m is narrower than "
                              f"{MIN_GRAIN_DIAMETERS:g} largest grains ({largest_diameter_m:.4g} m each)")
@@ -96,9 +95,14 @@ class CylinderSpec:
         return self.diameter_m
 
 
+def simulated_count(geometry: CylinderSpec, particles) -> int:
+    """Grains simulated: the whole charge, or a quarter of it."""
+    return max(1, int(round(particles.count * geometry.fraction)))
+
+
 def insert(geometry: CylinderSpec, particles, seed: int):
-    """The charge on a jittered lattice inside the cylinder, its initial velocities, and the
-    geometry with its wall height."""
+    """The charge on a jittered lattice inside the cylinder (a quarter of it between the
+    symmetry walls), its initial velocities, and the geometry with its wall height."""
     if geometry.fraction == 1.0:
         packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, particles.count, particles.distribution, seed)
     else:
@@ -108,25 +112,26 @@ def insert(geometry: CylinderSpec, particles, seed: int):
     if height < highest:
         raise ValueError(f"cylinder.height_m = {height:.4g} m is lower than the inserted charge "
                          f"({highest:.4g} m high); give at least that, or 0 (from the charge)")
-    velocities = random_velocities(particles.count, geometry.fill_speed_m_s, seed)
+    velocities = random_velocities(len(packing.radii_m), geometry.fill_speed_m_s, seed)
     return packing, velocities, dataclasses.replace(geometry, height_m=float(height))
 
 
 def _fill_quarter(geometry: CylinderSpec, particles, seed: int):
-    """The first ``particles.count`` grains (from the bottom) of a whole-cylinder insertion that
-    lie clear of the two symmetry walls (x > r, y > r)."""
+    """The first quarter of the charge (from the bottom) of a whole-cylinder insertion that lies
+    clear of the two symmetry walls (x > r, y > r)."""
     from soil_dem.particles import Packing
-    whole = int(math.ceil(1.1 * particles.count / geometry.fraction)) + 20
+    count = simulated_count(geometry, particles)
+    whole = int(math.ceil(1.1 * particles.count)) + 20
     for _ in range(10):
         packing, top = fill_cylinder(geometry.diameter_m / 2, 0.0, whole, particles.distribution, seed)
         x, r = packing.positions_m, packing.radii_m
         keep = np.flatnonzero((x[:, 0] > r) & (x[:, 1] > r))
-        if keep.size >= particles.count:
-            keep = keep[np.argsort(x[keep, 2], kind="stable")[: particles.count]]
+        if keep.size >= count:
+            keep = keep[np.argsort(x[keep, 2], kind="stable")[:count]]
             top = float(np.max(x[keep, 2] + r[keep])) + max(particles.radii_m)
             return Packing(x[keep], r[keep], packing.capacity), top
         whole = int(whole * 1.3)
-    raise ValueError(f"could not place {particles.count} particles in a quarter cylinder")
+    raise ValueError(f"could not place {count} particles in a quarter cylinder")
 
 
 def walls(geometry: CylinderSpec) -> list:

@@ -147,18 +147,18 @@ def parse(config: dict) -> tuple[ReposeSetup, object]:
                              "particles.material": test.particles.material})
     if test.particles.count < 1:
         raise ValueError(f"particles.count = {test.particles.count} must be an integer >= 1 (the "
-                         "test has no container volume to choose it from)")
+                         "test has no container volume to choose it from; the whole test's charge)")
     resolve(test)
     return test, mats
 
 
 def resolve(test: ReposeSetup) -> tuple[object, float]:
-    """(the apparatus geometry with every dimension concrete, the plate diameter: sized for the
-    whole test when a cylinder simulates a quarter of it)."""
+    """(the apparatus geometry with every dimension concrete, the plate diameter), sized for
+    the whole test's charge (also when a cylinder simulates a quarter of it)."""
     d_max = test.particles.largest_diameter_m
     volume = test.bulk_volume_m3()
     geometry = test.geometry.resolve(d_max, volume)
-    radius, _ = cone_radius_height(volume / getattr(geometry, "fraction", 1.0), PLATE_ANGLE_DEG)
+    radius, _ = cone_radius_height(volume, PLATE_ANGLE_DEG)
     plate = test.plate.diameter_m or max(2.0 * radius, geometry.opening_m + 4.0 * d_max)
     if plate <= geometry.opening_m:
         raise ValueError(f"plate.diameter_m = {plate:.4g} m must exceed the "
@@ -280,7 +280,7 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         "plate_diameter_m": plate,
         "dimensionless": dimensionless(test, mats, geometry, md.get("base_radius_m")),
         "particles": sim.n,
-        "whole_test_particles": int(round(sim.n / getattr(geometry, "fraction", 1.0))),
+        "whole_test_particles": test.particles.count,
         "particles_lost": _lost(sim, plate),
         "particles_in_apparatus": int(formed.pop("particles_in_apparatus")),
         "simulated_s": sim.time_s,

@@ -33,7 +33,7 @@ CLOG_MAP_ENERGIES = (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0)
 CLOG_MAP_VARIANTS = ("funnel:5", "funnel:10", "cylinder")
 CONVERGENCE_COUNTS = (2500, 5000, 10000, 20000)
 CONVERGENCE_POINTS = {"no-cohesion": 0.0, "weak-cohesion": 0.0094}  # Bo ~ 0.3 for the paper's grains
-LABELS = ("_variant", "_point", "_count", "particles.count")  # run-log columns that identify a run
+LABELS = ("_variant", "_point", "particles.count")  # run-log columns that identify a run in a study
 
 
 def variant_overrides(variant: str) -> dict:
@@ -52,10 +52,6 @@ def variant_overrides(variant: str) -> dict:
                      "or cylinder:90 (a quarter)")
 
 
-def simulated_count(variant: str, count: int) -> int:
-    """Grains simulated for a test of ``count`` grains in all (a quarter simulates a quarter)."""
-    return int(round(count * 0.25)) if variant == "cylinder:90" else int(count)
-
 
 def _label(value: float) -> str:
     return f"{value:g}"
@@ -66,7 +62,7 @@ def clog_map_specs(variants, energies, seed: int, count: int) -> list[PlannedRun
     for variant in variants:
         for energy in energies:
             point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
-                     "particles.count": simulated_count(variant, count), "_count": int(count),
+                     "particles.count": int(count),
                      TEST_KEY: "repose", "_variant": variant, "_point": _label(energy)}
             specs.append(PlannedRun(f"map-{variant}-g{_label(energy)}", "clog-map", seed, point))
     return specs
@@ -84,7 +80,7 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
             for count in counts:
                 for k in range(seeds_for(count, seeds, large_seeds, large_from)):
                     point = {**variant_overrides(variant), ENERGY_KEY: float(energy),
-                             "particles.count": simulated_count(variant, count), "_count": int(count),
+                             "particles.count": int(count),
                              TEST_KEY: "repose", "_variant": variant, "_point": name}
                     specs.append(PlannedRun(f"conv-{variant}-{name}-n{count}-s{seed + k}", "convergence",
                                          seed + k, point))
@@ -94,7 +90,7 @@ def convergence_specs(variants, counts, points: dict, seed: int, seeds: int = 3,
 def _strip(spec: PlannedRun) -> PlannedRun:
     """The run as the worker sees it: the study's labels are not configuration keys."""
     return PlannedRun(spec.run_id, spec.kind, spec.seed,
-                   {k: v for k, v in spec.point.items() if k not in ("_variant", "_point", "_count")})
+                   {k: v for k, v in spec.point.items() if k not in ("_variant", "_point")})
 
 
 def _worker(spec: PlannedRun, plan: dict) -> dict:
@@ -137,7 +133,7 @@ def summarise(study: str, rows: list) -> list[dict]:
     one, heap size, Bond number, mean wall and CPU time."""
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["_variant"], r["_point"], int(number(r["_count"]))), []).append(r)
+        groups.setdefault((r["_variant"], r["_point"], int(number(r["particles.count"]))), []).append(r)
     out = []
     for (variant, point, count), members in groups.items():
         angles = np.array([number(r["angle_of_repose_deg"]) for r in members if r["status"] == "ok"])

@@ -120,7 +120,7 @@ def test_cylinder_wall_force_falls_to_zero_once_clear(cylinder_heap):
 
 @pytest.mark.slow
 def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap():
-    config = default_config("quick", overrides=CYLINDER + ["particles.count=400", "cylinder.sector_deg=90"], seed=2)
+    config = default_config("quick", overrides=CYLINDER + ["particles.count=1600", "cylinder.sector_deg=90"], seed=2)
     test, mats = parse(config)
     assert "symmetry" in mats.materials and mats.interaction("soil", "symmetry").static_friction == 0.0
     geometry, plate = repose.resolve(test)
@@ -132,7 +132,7 @@ def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap()
     assert np.all(x[:, 0] > r) and np.all(x[:, 1] > r)  # the charge lies in the quarter
     assert [w.name for w in sim.walls] == ["cylinder", "symmetry_x", "symmetry_y", "plate"]
     mirrored, radii, axis = cylinder.heap(sim, built)
-    assert len(mirrored) == 4 * sim.n and axis == (0.0, 0.0)
+    assert sim.n == 400 and len(mirrored) == 4 * sim.n and axis == (0.0, 0.0)
     result = run_repose(config, progress=False)
     assert result["status"] == "heap" and 10 < result["angle_of_repose_deg"] < 70
     assert result["whole_test_particles"] == 1600
