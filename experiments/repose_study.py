@@ -118,7 +118,8 @@ def run_study(study: str, out: str | Path, *, variants=None, energies=None, coun
     for s in specs:  # every run's configuration is valid before anything runs
         test.parse(apply_overrides(base, {k: v for k, v in _strip(s).point.items() if k != TEST_KEY}))
     extra = ["test", "test_status", "angle_of_repose_deg", *test.extra_columns]
-    with CampaignFolder(out, {"study": study, "configs": {"repose": base}}) as folder:
+    varied = {k for s in specs for k in s.point if k not in ("_variant", "_point", TEST_KEY)}
+    with CampaignFolder(out, {"study": study, "configs": {"repose": _without(base, varied)}}) as folder:
         log = folder.run_log(keys, extra)
         execute(specs, _worker, (plan,), log, workers=check_workers(workers), progress=progress,
                 label=f"{study} runs")
@@ -126,6 +127,20 @@ def run_study(study: str, out: str | Path, *, variants=None, energies=None, coun
         summary = summarise(study, rows)
         write_summary(study, summary, out)
     return {"study": study, "runs": len(rows), "summary": summary}
+
+
+def _without(config: dict, keys) -> dict:
+    """``config`` without the dotted ``keys`` the study sets run by run (they are not part of
+    its identity: a study with more points or sizes resumes the same folder)."""
+    import copy
+    from soil_dem.config import _resolve
+    out = copy.deepcopy(config)
+    for key in keys:
+        found = _resolve(out, key, allow_new=False)
+        if found is not None:
+            node, last = found
+            node.pop(last, None)
+    return out
 
 
 def summarise(study: str, rows: list) -> list[dict]:
