@@ -148,7 +148,8 @@ def summarise(study: str, rows: list) -> list[dict]:
     one, heap size, Bond number, mean wall and CPU time."""
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["_variant"], r["_point"], int(number(r["particles.count"]))), []).append(r)
+        groups.setdefault((str(r["_variant"]), _label(r["_point"]) if isinstance(r["_point"], (int, float))
+                           else str(r["_point"]), int(number(r["particles.count"]))), []).append(r)
     out = []
     for (variant, point, count), members in groups.items():
         angles = np.array([number(r["angle_of_repose_deg"]) for r in members if r["status"] == "ok"])
@@ -219,7 +220,8 @@ def plot(study: str, summary: list, path: Path) -> None:
     for r in summary:
         key = r["variant"] if study == "clog-map" else f"{r['variant']}, {r['point']}"
         groups.setdefault(key, []).append(r)
-    for key, rows in groups.items():
+    xs = []
+    for index, (key, rows) in enumerate(groups.items()):
         if study == "clog-map":
             x = np.array([max(float(r["point"]), 3e-5) for r in rows])
             ax.set_xscale("log")
@@ -230,12 +232,16 @@ def plot(study: str, summary: list, path: Path) -> None:
             ax.set_xlabel("particles")
         y = np.array([r["angle_mean_deg"] if r["angle_mean_deg"] is not None else np.nan for r in rows])
         sd = np.array([r["angle_sd_deg"] if r["angle_sd_deg"] is not None else 0.0 for r in rows])
+        xs += list(x)
         line = ax.errorbar(x, y, yerr=sd, marker="o", capsize=3, label=key)
-        if study == "clog-map":
+        if study == "clog-map":  # runs without an angle: their status at the bottom, one row per variant
             for xi, r in zip(x, rows):
                 if r["angle_mean_deg"] is None:
-                    ax.annotate(next(iter(r["statuses"])), (xi, 2.0), rotation=90, fontsize=7,
+                    ax.plot([xi], [1.5 + 4.0 * index], marker="x", color=line[0].get_color())
+                    ax.annotate(next(iter(r["statuses"])), (xi * 1.08, 1.0 + 4.0 * index), fontsize=7,
                                 color=line[0].get_color())
+    if xs:
+        ax.set_xlim(min(xs) / 1.6, max(xs) * 2.5)
     ax.axhline(36.6, color="0.5", ls="--", lw=0.8, label="real soil 36.6 deg")
     ax.set_ylabel("angle of repose (deg)")
     ax.set_ylim(bottom=0.0)
