@@ -160,7 +160,10 @@ class CampaignFolder:
                              f"same settings to resume it, or give another --out to start afresh")
 
     def run_log(self, factor_keys: list, extra_keys: list) -> "RunLog":
-        return RunLog.open(self.path, factor_keys, extra_keys)
+        log = RunLog.open(self.path, factor_keys, extra_keys)
+        if log.records:
+            log.write_table()  # runs.csv in this campaign's columns, also when nothing is left to run
+        return log
 
     def close(self) -> None:
         if self._lock is not None:
