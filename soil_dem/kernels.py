@@ -4,13 +4,16 @@ Step order (velocity Verlet):
   1. move walls (servo walls set their speed from the force of the previous step);
   2. half kick + drift of the particles; leaving the domain marks a particle lost;
   3. rebuild the cell grid and the neighbour lists if anything moved more than skin/2;
-  4. forces: gravity, particle pairs (half list, i < j), triangles, analytic walls;
+  4. forces: gravity, particle pairs (half list, i < j), triangles, analytic walls, bonds;
   5. half kick.
-Every phase is one ``ti.func`` with one loop over particles (or walls).  Two drivers run
-them: ``run_serial`` executes many steps inside one kernel launch on one thread (launching
-a kernel costs ~0.3 ms here, more than a step of a small heap), ``step_a``/``rebuild``/
-``step_b`` run each phase as parallel loops, which pays off for large systems.  The same
-phase code serves both; in serial mode the result is bit-reproducible.
+Every phase is one ``ti.func``; the drivers (:mod:`soil_dem.drivers`) launch them.
+``run_serial`` executes many steps inside one kernel launch on one thread, adding every
+contact to both particles in particle order (scatter): the deterministic reference.  The
+parallel driver's kernels (``walls_step``, ``drift``, ``relist``, ``gather_step``,
+``health``, below) run every phase as parallel loops in which no iteration writes another
+particle's rows (gather, see the note there).  The per-particle contact code is shared:
+:func:`particle_forces` takes the mode as a compile-time switch, and only the contact law's
+arithmetic differs (:func:`soil_dem.contact.law.contact_law_fast`, the same law rearranged).
 
 State lives in ndarrays so that the kernels compile once per process (and are cached on
 disk), whatever the number of particles or walls; :mod:`soil_dem.state` lists them with
@@ -21,8 +24,8 @@ independent of the neighbour list, so it survives neighbour rebuilds untouched.
 
 import taichi as ti
 
-from .contact.law import break_overlap, contact_law
-from .contact.rolling import spin_after_rolling_resistance
+from .contact.law import break_overlap, contact_law, contact_law_fast, released
+from .contact.rolling import spin_after_drop, spin_after_rolling_resistance
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT, bond_stresses, bond_update
 from .walls import (MESH, W_RHO0, MODE_DISABLED, MODE_SERVO, W_CENTRE, W_DISP, W_SERVO_AXIS,
                     W_SERVO_GAIN, W_SERVO_TARGET, W_SERVO_VMAX, W_VEL, W_OMEGA, W_ORIGIN,
@@ -36,6 +39,11 @@ from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TA
                     I_ROLL_MODEL, I_STEP, I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE)
 
 TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh contacts
+# per-particle constants of the parallel driver (its array ``pk``), reciprocals so that its
+# contact and integration code divides as little as possible: 1/r, 1/m, 1/m + r^2/I (the
+# contact point's), 1/(I + m r^2) (rolling about a contact), 1/I
+K_INV_R, K_INV_M, K_INV_MT, K_INV_J, K_INV_I = 0, 1, 2, 3, 4
+K_WIDTH = 5
 
 
 # ------------------------------------------------------------------ small helpers
@@ -64,6 +72,18 @@ def cell_index(gi: ti.template(), c):
 def tri_code(gi: ti.template(), t):
     """History / neighbour code of triangle t (particles are >= 0, walls < 0)."""
     return -1 - gi[I_WCAP] - t
+
+
+@ti.func
+def find_slot_near(hid: ti.template(), i, code, guess):
+    """:func:`find_slot` trying slot ``guess`` first (the slot after the previous contact's:
+    contacts are met in about the order their slots were filled)."""
+    slot = -1
+    if guess < hid[i, 0] and hid[i, 1 + guess] == code:
+        slot = guess
+    else:
+        slot = find_slot(hid, i, code)
+    return slot
 
 
 @ti.func
@@ -118,46 +138,100 @@ def move_walls(wf: ti.template(), wi: ti.template(), wout: ti.template(), tv: ti
 
 
 @ti.func
+def kick_drift_one(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
+                   tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(),
+                   pint: ti.template(), gf: ti.template(), gi: ti.template()):
+    """Half kick and drift of particle i; flags a rebuild, marks a particle that left lost."""
+    dt = gf[G_DT]
+    half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
+    if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
+        x[i] += dt * v[i]
+        if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
+            gi[I_NEED_REBUILD] = 1
+    elif pint[i, STATE] == ACTIVE:
+        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
+        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
+                                             prop[i, INERTIA], 0.5 * dt)
+        x[i] += dt * v[i]
+        outside = False
+        for k in ti.static(range(3)):
+            if x[i][k] < gf[G_LO + k] or x[i][k] > gf[G_HI + k]:
+                outside = True
+        if outside:
+            pint[i, STATE] = LOST
+            gi[I_LOST] += 1
+            gi[I_NEED_REBUILD] = 1
+            if v[i].norm_sqr() > gf[G_VMAX] * gf[G_VMAX]:  # shot out: a blow-up, not a loss
+                gi[I_HALT] = HALT_SPEED
+                ti.atomic_min(gi[I_BAD], i)
+        elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
+            gi[I_NEED_REBUILD] = 1
+
+
+@ti.func
 def kick_drift(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
                tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(), pint: ti.template(),
                gf: ti.template(), gi: ti.template()):
-    dt = gf[G_DT]
-    half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
     for i in range(gi[I_N]):
-        if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
-            x[i] += dt * v[i]
-            if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-                gi[I_NEED_REBUILD] = 1
-        elif pint[i, STATE] == ACTIVE:
-            v[i] += 0.5 * dt * f[i] / prop[i, MASS]
-            w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
-                                                 prop[i, INERTIA], 0.5 * dt)
-            x[i] += dt * v[i]
-            outside = False
-            for k in ti.static(range(3)):
-                if x[i][k] < gf[G_LO + k] or x[i][k] > gf[G_HI + k]:
-                    outside = True
-            if outside:
-                pint[i, STATE] = LOST
-                gi[I_LOST] += 1
-                gi[I_NEED_REBUILD] = 1
-                if v[i].norm_sqr() > gf[G_VMAX] * gf[G_VMAX]:  # shot out: a blow-up, not a loss
-                    gi[I_HALT] = HALT_SPEED
-                    ti.atomic_min(gi[I_BAD], i)
-            elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-                gi[I_NEED_REBUILD] = 1
+        kick_drift_one(i, x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
+
+
+@ti.func
+def kick_one(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
+             roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template()):
+    dt = gf[G_DT]
+    if pint[i, STATE] == ACTIVE:
+        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
+        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
+                                             prop[i, INERTIA], 0.5 * dt)
 
 
 @ti.func
 def kick(v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
          roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template(),
          gi: ti.template()):
-    dt = gf[G_DT]
     for i in range(gi[I_N]):
-        if pint[i, STATE] == ACTIVE:
-            v[i] += 0.5 * dt * f[i] / prop[i, MASS]
-            w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
-                                                 prop[i, INERTIA], 0.5 * dt)
+        kick_one(i, v, w, f, tq, roll, prop, pint, gf)
+
+
+@ti.func
+def kick_fast(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
+              roll: ti.template(), pk: ti.template(), pint: ti.template(), gf: ti.template()):
+    """:func:`kick_one` with the parallel driver's reciprocals (equal to rounding)."""
+    half = 0.5 * gf[G_DT]
+    if pint[i, STATE] == ACTIVE:
+        v[i] += (half * pk[i, K_INV_M]) * f[i]
+        inv_i = half * pk[i, K_INV_I]
+        w[i] = spin_after_drop(w[i] + inv_i * tq[i], roll[i] * inv_i)
+
+
+@ti.func
+def kick_drift_fast(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
+                    tq: ti.template(), roll: ti.template(), xb: ti.template(), pk: ti.template(),
+                    pint: ti.template(), gf: ti.template(), gi: ti.template()):
+    """:func:`kick_drift_one` with the parallel driver's reciprocals (equal to rounding)."""
+    dt = gf[G_DT]
+    half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
+    if pint[i, STATE] == FIXED:
+        x[i] += dt * v[i]
+        if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
+            gi[I_NEED_REBUILD] = 1
+    elif pint[i, STATE] == ACTIVE:
+        kick_fast(i, v, w, f, tq, roll, pk, pint, gf)
+        x[i] += dt * v[i]
+        outside = False
+        for k in ti.static(range(3)):
+            if x[i][k] < gf[G_LO + k] or x[i][k] > gf[G_HI + k]:
+                outside = True
+        if outside:
+            pint[i, STATE] = LOST
+            gi[I_LOST] += 1
+            gi[I_NEED_REBUILD] = 1
+            if v[i].norm_sqr() > gf[G_VMAX] * gf[G_VMAX]:
+                gi[I_HALT] = HALT_SPEED
+                ti.atomic_min(gi[I_BAD], i)
+        elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
+            gi[I_NEED_REBUILD] = 1
 
 
 @ti.func
@@ -238,7 +312,8 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
                   tq: ti.template(), roll: ti.template(), prop: ti.template(), pint: ti.template(), hid: ti.template(),
                   hflag: ti.template(), hvec: ti.template(), pair: ti.template(), wf: ti.template(),
                   wout: ti.template(), gf: ti.template(), gi: ti.template()):
-    """Resolve one contact of particle i with particle j (j >= 0) or wall ``wall``.
+    """Resolve one contact of particle i with particle j (j >= 0) or wall ``wall`` and add
+    its force, torque and rolling resistance to i, j and the wall (the serial driver).
 
     ``n`` points from the partner to i; ``point`` is the contact point; ``v_partner`` the
     partner's material velocity at the contact point (walls) or its centre velocity
@@ -300,10 +375,79 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
 
 
 @ti.func
-def bonds(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
-          tq: ti.template(), bid: ti.template(), bst: ti.template(), bvec: ti.template(),
-          brad: ti.template(), gf: ti.template(), gi: ti.template()):
-    """Parallel bonds of particle i (each stored once, by its lower-id particle)."""
+def gather_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
+                   inv_mt_j, inv_j_j, mat_j, v: ti.template(), w: ti.template(), pk: ti.template(),
+                   prop: ti.template(), pint: ti.template(), hid: ti.template(), hflag: ti.template(),
+                   hvec: ti.template(), hj: ti.template(), pair: ti.template(), wf: ti.template(),
+                   wout: ti.template(), wrow, guess, gf: ti.template(), gi: ti.template()):
+    """:func:`apply_contact` for the parallel driver: the same contact, with the partner's
+    reciprocal constants (all 0 for a wall: infinite mass and radius of curvature), returning
+    i's share (force, torque, rolling resistance).  j's share is left in ``hj[i, slot]`` (the
+    contact force itself in ``hvec[i, slot, 2]``), the wall's in row ``wrow + wall`` of
+    ``wout`` (the rows of i's block); nothing outside i's rows is written."""
+    f_i = ti.Vector([0.0, 0.0, 0.0])
+    tq_i = ti.Vector([0.0, 0.0, 0.0])
+    roll_i = 0.0
+    mat_i = pint[i, MAT]
+    r_i = prop[i, RADIUS]
+    inv_r_eff = pk[i, K_INV_R] + inv_r_j
+    slot = find_slot_near(hid, i, code, guess)
+    fresh = False
+    if slot >= 0:
+        if released(pair, mat_i, mat_j, d, inv_r_eff):
+            slot = -1
+    elif d >= 0.0:
+        if hid[i, 0] < gi[I_KC]:
+            slot = hid[i, 0]
+            hid[i, 0] += 1
+            hid[i, 1 + slot] = code
+            fresh = True
+        else:
+            gi[I_OVF_HIST] += 1
+    if slot >= 0:
+        zero = ti.Vector([0.0, 0.0, 0.0])
+        spring_t, spring_r = zero, zero
+        if not fresh:
+            spring_t, spring_r = hvec[i, slot, 0], hvec[i, slot, 1]
+        arm_i = -(r_i - 0.5 * d) * n
+        v_rel = v[i] + w[i].cross(arm_i) - v_partner
+        arm_j = (r_j - 0.5 * d) * n
+        if j >= 0:
+            v_rel -= omega_j.cross(arm_j)
+        force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
+            pair, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (pk[i, K_INV_M] + inv_m_j),
+            spring_t, spring_r, w[i], omega_j, pk[i, K_INV_J] + inv_j_j, pk[i, K_INV_MT] + inv_mt_j,
+            gi[I_ROLL_MODEL], gf[G_ROLL_DAMP], gf[G_DT])
+        hflag[i, slot] = 1
+        hvec[i, slot, 0] = spring_t
+        hvec[i, slot, 1] = spring_r
+        hvec[i, slot, 2] = force
+        f_i = force
+        tq_i = arm_i.cross(force) + torque_i
+        roll_i = rolling_force * r_i
+        if j >= 0:
+            tq_j = arm_j.cross(-force) - torque_i
+            for k in ti.static(range(3)):
+                hj[i, slot, k] = tq_j[k]
+            hj[i, slot, 3] = rolling_force * r_j
+        if wall >= 0:
+            centre = ti.Vector([wf[wall, W_CENTRE], wf[wall, W_CENTRE + 1], wf[wall, W_CENTRE + 2]])
+            moment = (point - centre).cross(-force) - torque_i
+            for k in ti.static(range(3)):
+                wout[wrow + wall, k] -= force[k]
+                wout[wrow + wall, 3 + k] += moment[k]
+    return f_i, tq_i, roll_i, slot
+
+
+@ti.func
+def bonds(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
+          f: ti.template(), tq: ti.template(), bid: ti.template(), bst: ti.template(),
+          bvec: ti.template(), brad: ti.template(), gf: ti.template(), gi: ti.template()):
+    """Parallel bonds of particle i (each stored once, by its lower-id particle).  Scatter:
+    applied to both particles; gather: i's share returned (j takes its own, see
+    :func:`gather_partners`)."""
+    f_i = ti.Vector([0.0, 0.0, 0.0])
+    tq_i = ti.Vector([0.0, 0.0, 0.0])
     dt = gf[G_DT]
     for k in range(bid[i, 0]):
         if bst[i, k] == INTACT:
@@ -330,10 +474,174 @@ def bonds(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.templat
                 bvec[i, k, 2] = m_tw
                 bvec[i, k, 3] = m_bd
                 force = f_n + f_t
-                f[i] += force
-                f[j] -= force
-                tq[i] += arm_i.cross(force) + m_tw + m_bd
-                tq[j] += arm_j.cross(-force) - m_tw - m_bd
+                if ti.static(gather):
+                    f_i += force
+                    tq_i += arm_i.cross(force) + m_tw + m_bd
+                else:
+                    f[i] += force
+                    f[j] -= force
+                    tq[i] += arm_i.cross(force) + m_tw + m_bd
+                    tq[j] += arm_j.cross(-force) - m_tw - m_bd
+    return f_i, tq_i
+
+
+@ti.func
+def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
+                    f: ti.template(), tq: ti.template(), roll: ti.template(), bid: ti.template(),
+                    bst: ti.template(), bvec: ti.template(), brad: ti.template(),
+                    prop: ti.template(), pint: ti.template(), nbr: ti.template(),
+                    hid: ti.template(), hflag: ti.template(), hvec: ti.template(),
+                    hj: ti.template(), pk: ti.template(), pair: ti.template(), wf: ti.template(),
+                    wi: ti.template(), wout: ti.template(), wrow, tv: ti.template(),
+                    tinfo: ti.template(), gf: ti.template(), gi: ti.template()):
+    """Every contact and bond of particle i as seen from i: its neighbour list (particles
+    j > i, mesh triangles), the analytic walls and its bonds.  Returns i's own share in
+    gather mode (zeros in scatter mode, where everything is added in place)."""
+    f_i = ti.Vector([0.0, 0.0, 0.0])
+    tq_i = ti.Vector([0.0, 0.0, 0.0])
+    roll_i = 0.0
+    if present(pint[i, STATE]):
+        for k in range(hid[i, 0]):
+            hflag[i, k] = 0
+        r_i = prop[i, RADIUS]
+        # mesh triangles touched on their face: an edge or vertex contact that belongs
+        # to one of them (or repeats an edge/vertex already taken) is the same contact
+        faces = ti.Vector([-1] * TRI_LOCAL)
+        n_faces = 0
+        for k in range(nbr[i, 0] if gi[I_NTRI] > 0 else 0):
+            e = nbr[i, 1 + k]
+            if e < 0:
+                t = -1 - gi[I_WCAP] - e
+                q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
+                    faces[n_faces] = t
+                    n_faces += 1
+        taken = ti.Vector([-1] * TRI_LOCAL)  # edges (a * 2^16 + b style pairs) / vertices
+        taken_b = ti.Vector([-1] * TRI_LOCAL)
+        n_taken = 0
+        guess = 0
+        for k in range(nbr[i, 0]):
+            e = nbr[i, 1 + k]
+            if e >= 0:
+                j = e
+                if present(pint[j, STATE]):
+                    diff = x[i] - x[j]
+                    dist = diff.norm()
+                    d = r_i + prop[j, RADIUS] - dist
+                    if d > -gf[G_REACH] and dist > 0.0:
+                        n = diff / dist
+                        point = x[i] - (r_i - 0.5 * d) * n
+                        if ti.static(gather):
+                            df, dtq, dr, slot = gather_contact(
+                                i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, K_INV_R],
+                                pk[j, K_INV_M], pk[j, K_INV_MT], pk[j, K_INV_J], pint[j, MAT], v, w,
+                                pk, prop, pint, hid, hflag, hvec, hj, pair, wf, wout, wrow, guess,
+                                gf, gi)
+                            if slot >= 0:
+                                guess = slot + 1
+                            f_i += df
+                            tq_i += dtq
+                            roll_i += dr
+                        else:
+                            apply_contact(i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS],
+                                          prop[j, MASS], prop[j, INERTIA], pint[j, MAT],
+                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
+                                          wout, gf, gi)
+            else:
+                t = -1 - gi[I_WCAP] - e
+                q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                diff = x[i] - q
+                dist = diff.norm()
+                if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WI_MODE] != MODE_DISABLED:
+                    keep = True
+                    va, vb = -1, -1
+                    if feature >= 1 and feature <= 3:
+                        va = tinfo[t, feature]
+                        vb = tinfo[t, 1 + feature % 3]
+                        if va > vb:
+                            va, vb = vb, va
+                    elif feature >= 4:
+                        va = tinfo[t, feature - 3]
+                    if feature > 0:
+                        for s in range(n_faces):
+                            tf = faces[s]
+                            has_a = False
+                            has_b = vb < 0
+                            for c in ti.static(range(1, 4)):
+                                if tinfo[tf, c] == va:
+                                    has_a = True
+                                if tinfo[tf, c] == vb:
+                                    has_b = True
+                            if has_a and has_b:
+                                keep = False
+                        for s in range(n_taken):
+                            if vb >= 0 and taken[s] == va and taken_b[s] == vb:
+                                keep = False  # the same edge again
+                            if vb < 0 and (taken[s] == va or taken_b[s] == va):
+                                keep = False  # a vertex of an edge (or the vertex) taken
+                        if keep and n_taken < TRI_LOCAL:
+                            taken[n_taken] = va
+                            taken_b[n_taken] = vb
+                            n_taken += 1
+                    if keep:
+                        wall = tinfo[t, 0]
+                        d = r_i - dist
+                        n = diff / dist
+                        v_wall = wall_velocity_at(wf, wall, q)
+                        omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
+                        if ti.static(gather):
+                            df, dtq, dr, slot = gather_contact(
+                                i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
+                                0.0, 0.0, 0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag,
+                                hvec, hj, pair, wf, wout, wrow, 0, gf, gi)
+                            f_i += df
+                            tq_i += dtq
+                            roll_i += dr
+                        else:
+                            apply_contact(i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall,
+                                          0.0, 0.0, 0.0, wi[wall, WI_MAT],
+                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
+                                          wout, gf, gi)
+        for wall in range(gi[I_NWALL]):
+            kind = wi[wall, WI_KIND]
+            if kind != MESH and wi[wall, WI_MODE] != MODE_DISABLED:
+                dist, n, q = analytic_closest(wf, wi, wall, x[i])
+                d = r_i - dist
+                if d > -gf[G_REACH] and d < 2.0 * r_i:
+                    v_wall = wall_velocity_at(wf, wall, q)
+                    omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
+                    if ti.static(gather):
+                        df, dtq, dr, slot = gather_contact(
+                            i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0, 0.0,
+                            0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag, hvec, hj, pair,
+                            wf, wout, wrow, 0, gf, gi)
+                        f_i += df
+                        tq_i += dtq
+                        roll_i += dr
+                    else:
+                        apply_contact(i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall,
+                                      0.0, 0.0, 0.0, wi[wall, WI_MAT],
+                                      x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
+                                      wout, gf, gi)
+        # drop the contacts that were not touched this step (separated or released)
+        kept = 0
+        for k in range(hid[i, 0]):
+            if hflag[i, k] == 1:
+                if kept != k:
+                    hid[i, 1 + kept] = hid[i, 1 + k]
+                    hvec[i, kept, 0] = hvec[i, k, 0]
+                    hvec[i, kept, 1] = hvec[i, k, 1]
+                    hvec[i, kept, 2] = hvec[i, k, 2]
+                    if ti.static(gather):
+                        for c in ti.static(range(4)):
+                            hj[i, kept, c] = hj[i, k, c]
+                kept += 1
+        hid[i, 0] = kept
+        df, dtq = bonds(gather, i, x, v, w, f, tq, bid, bst, bvec, brad, gf, gi)
+        if ti.static(gather):
+            f_i += df
+            tq_i += dtq
+    return f_i, tq_i, roll_i
 
 
 @ti.func
@@ -343,6 +651,7 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
            hflag: ti.template(), hvec: ti.template(), pair: ti.template(), wf: ti.template(),
            wi: ti.template(), wout: ti.template(), tv: ti.template(), tinfo: ti.template(),
            gf: ti.template(), gi: ti.template()):
+    """All forces, scattered (the serial driver: every sum in particle order)."""
     gravity = ti.Vector([gf[G_GRAV], gf[G_GRAV + 1], gf[G_GRAV + 2]])
     zero = ti.Vector([0.0, 0.0, 0.0])
     for i in range(gi[I_N]):
@@ -353,108 +662,8 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
         for k in ti.static(range(6)):
             wout[wall, k] = 0.0
     for i in range(gi[I_N]):
-        if present(pint[i, STATE]):
-            for k in range(hid[i, 0]):
-                hflag[i, k] = 0
-            r_i = prop[i, RADIUS]
-            # mesh triangles touched on their face: an edge or vertex contact that belongs
-            # to one of them (or repeats an edge/vertex already taken) is the same contact
-            faces = ti.Vector([-1] * TRI_LOCAL)
-            n_faces = 0
-            for k in range(nbr[i, 0] if gi[I_NTRI] > 0 else 0):
-                e = nbr[i, 1 + k]
-                if e < 0:
-                    t = -1 - gi[I_WCAP] - e
-                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
-                    if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
-                        faces[n_faces] = t
-                        n_faces += 1
-            taken = ti.Vector([-1] * TRI_LOCAL)  # edges (a * 2^16 + b style pairs) / vertices
-            taken_b = ti.Vector([-1] * TRI_LOCAL)
-            n_taken = 0
-            for k in range(nbr[i, 0]):
-                e = nbr[i, 1 + k]
-                if e >= 0:
-                    j = e
-                    if present(pint[j, STATE]):
-                        diff = x[i] - x[j]
-                        dist = diff.norm()
-                        d = r_i + prop[j, RADIUS] - dist
-                        if d > -gf[G_REACH] and dist > 0.0:
-                            n = diff / dist
-                            point = x[i] - (r_i - 0.5 * d) * n
-                            apply_contact(i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS],
-                                          prop[j, MASS], prop[j, INERTIA], pint[j, MAT],
-                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                          wout, gf, gi)
-                else:
-                    t = -1 - gi[I_WCAP] - e
-                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
-                    diff = x[i] - q
-                    dist = diff.norm()
-                    if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WI_MODE] != MODE_DISABLED:
-                        keep = True
-                        va, vb = -1, -1
-                        if feature >= 1 and feature <= 3:
-                            va = tinfo[t, feature]
-                            vb = tinfo[t, 1 + feature % 3]
-                            if va > vb:
-                                va, vb = vb, va
-                        elif feature >= 4:
-                            va = tinfo[t, feature - 3]
-                        if feature > 0:
-                            for s in range(n_faces):
-                                tf = faces[s]
-                                has_a = False
-                                has_b = vb < 0
-                                for c in ti.static(range(1, 4)):
-                                    if tinfo[tf, c] == va:
-                                        has_a = True
-                                    if tinfo[tf, c] == vb:
-                                        has_b = True
-                                if has_a and has_b:
-                                    keep = False
-                            for s in range(n_taken):
-                                if vb >= 0 and taken[s] == va and taken_b[s] == vb:
-                                    keep = False  # the same edge again
-                                if vb < 0 and (taken[s] == va or taken_b[s] == va):
-                                    keep = False  # a vertex of an edge (or the vertex) taken
-                            if keep and n_taken < TRI_LOCAL:
-                                taken[n_taken] = va
-                                taken_b[n_taken] = vb
-                                n_taken += 1
-                        if keep:
-                            wall = tinfo[t, 0]
-                            d = r_i - dist
-                            n = diff / dist
-                            apply_contact(i, -1, wall, tri_code(gi, t), d, n, q,
-                                          wall_velocity_at(wf, wall, q), ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]]),
-                                          0.0, 0.0, 0.0, wi[wall, WI_MAT],
-                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                          wout, gf, gi)
-            for wall in range(gi[I_NWALL]):
-                kind = wi[wall, WI_KIND]
-                if kind != MESH and wi[wall, WI_MODE] != MODE_DISABLED:
-                    dist, n, q = analytic_closest(wf, wi, wall, x[i])
-                    d = r_i - dist
-                    if d > -gf[G_REACH] and d < 2.0 * r_i:
-                        apply_contact(i, -1, wall, -1 - wall, d, n, q, wall_velocity_at(wf, wall, q),
-                                      ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]]),
-                                      0.0, 0.0, 0.0, wi[wall, WI_MAT],
-                                      x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                      wout, gf, gi)
-            # drop the contacts that were not touched this step (separated or released)
-            kept = 0
-            for k in range(hid[i, 0]):
-                if hflag[i, k] == 1:
-                    if kept != k:
-                        hid[i, 1 + kept] = hid[i, 1 + k]
-                        hvec[i, kept, 0] = hvec[i, k, 0]
-                        hvec[i, kept, 1] = hvec[i, k, 1]
-                        hvec[i, kept, 2] = hvec[i, k, 2]
-                    kept += 1
-            hid[i, 0] = kept
-            bonds(i, x, v, w, f, tq, bid, bst, bvec, brad, gf, gi)
+        particle_forces(False, i, x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid,
+                        hflag, hvec, hvec, prop, pair, wf, wi, wout, 0, tv, tinfo, gf, gi)
 
 
 @ti.func
@@ -524,37 +733,212 @@ def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: N
 
 
 @ti.kernel
-def step_a(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-           roll: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), wf: ND(ndim=2), wi: ND(ndim=2),
-           wout: ND(ndim=2), tv: ND(ndim=2), tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
-    """Parallel driver, first half: walls, half kick, drift, rebuild flag."""
+def rebuild(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
+            cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1), wf: ND(ndim=2),
+            tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+    """Grid and neighbour lists from the current positions (the serial driver's start)."""
+    _rebuild(x, xb, prop, pint, nbr, cell_count, cell_start, cell_idx, wf, tv, gf, gi)
+
+
+@ti.kernel
+def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
+                   roll: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
+                   brad: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
+                   hid: ND(ndim=2), hflag: ND(ndim=2), hvec: ND(ndim=3), pair: ND(ndim=3),
+                   wf: ND(ndim=2), wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2),
+                   tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+    """Forces of the current state as the serial driver computes them (its start)."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        forces(x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid, hflag, hvec, pair, wf,
+               wi, wout, tv, tinfo, gf, gi)
+
+
+# ------------------------------------------------------------------ the parallel driver
+#
+# Every loop is a parallel loop, and no loop writes where another iteration reads or writes
+# (gather instead of scatter): the lower-id particle i of a pair resolves the contact and
+# keeps its own share, j's share waits in i's contact slot (``hj``) and j adds it in its
+# own loop; a wall's share goes to the rows of i's block of BLOCK particles (``wpart``),
+# summed in block order afterwards.  Every sum therefore runs in a fixed order: the results
+# do not depend on the number of threads, and differ from the serial driver's (which adds
+# in particle order) only by rounding.
+
+BLOCK = 128  # particles per block of the force loop (one set of wall rows each)
+
+
+@ti.func
+def build_grid_parallel(xb: ti.template(), pint: ti.template(), cell_count: ti.template(),
+                        cell_start: ti.template(), cell_idx: ti.template(), gf: ti.template(),
+                        gi: ti.template()):
+    """The counting sort of :func:`build_grid` with a parallel fill; each cell's ids are then
+    sorted, so the result is the same (ascending ids inside a cell)."""
+    cells = gi[I_DIMS] * gi[I_DIMS + 1] * gi[I_DIMS + 2]
+    for c in range(cells):
+        cell_count[c] = 0
+    for i in range(gi[I_N]):
+        if present(pint[i, STATE]):
+            ti.atomic_add(cell_count[cell_index(gi, cell_coord(gf, gi, xb[i]))], 1)
+    running = 0
+    ti.loop_config(serialize=True)
+    for c in range(cells):
+        cell_start[c] = running
+        running += cell_count[c]
+        cell_count[c] = cell_start[c]
+    for i in range(gi[I_N]):
+        if present(pint[i, STATE]):
+            c = cell_index(gi, cell_coord(gf, gi, xb[i]))
+            cell_idx[ti.atomic_add(cell_count[c], 1)] = i
+    for c in range(cells):
+        for s in range(cell_start[c] + 1, cell_count[c]):  # insertion sort: a few ids per cell
+            value = cell_idx[s]
+            t = s
+            while t > cell_start[c] and cell_idx[t - 1] > value:
+                cell_idx[t] = cell_idx[t - 1]
+                t -= 1
+            cell_idx[t] = value
+
+
+@ti.func
+def build_reverse(nbr: ti.template(), rev: ti.template(), gi: ti.template()):
+    """rev[j] = [count, the particles i < j whose neighbour list holds j, ascending]."""
+    cap = rev.shape[1] - 1
+    for j in range(gi[I_N]):
+        rev[j, 0] = 0
+    for i in range(gi[I_N]):
+        for k in range(nbr[i, 0]):
+            j = nbr[i, 1 + k]
+            if j >= 0:
+                slot = ti.atomic_add(rev[j, 0], 1)
+                if slot < cap:
+                    rev[j, 1 + slot] = i
+                else:
+                    gi[I_OVF_NBR] += 1
+    for j in range(gi[I_N]):
+        count = ti.min(rev[j, 0], cap)
+        rev[j, 0] = count
+        for s in range(2, count + 1):
+            value = rev[j, s]
+            t = s
+            while t > 1 and rev[j, t - 1] > value:
+                rev[j, t] = rev[j, t - 1]
+                t -= 1
+            rev[j, t] = value
+
+
+@ti.func
+def gather_partners(j, x: ti.template(), f: ti.template(), tq: ti.template(), roll: ti.template(),
+                    bst: ti.template(), bvec: ti.template(), brev: ti.template(),
+                    pint: ti.template(), rev: ti.template(), hid: ti.template(),
+                    hvec: ti.template(), hj: ti.template()):
+    """Add to particle j the shares its lower-id partners left for it (contacts, bonds)."""
+    f_j, tq_j, roll_j = f[j], tq[j], roll[j]
+    for m in range(rev[j, 0]):
+        i = rev[j, 1 + m]
+        if present(pint[i, STATE]):
+            s = find_slot(hid, i, j)
+            if s >= 0:
+                f_j -= hvec[i, s, 2]
+                tq_j += ti.Vector([hj[i, s, 0], hj[i, s, 1], hj[i, s, 2]])
+                roll_j += hj[i, s, 3]
+    bcap = bst.shape[1]
+    for m in range(brev[j, 0]):
+        code = brev[j, 1 + m]
+        i = code // bcap
+        k = code % bcap
+        if bst[i, k] == INTACT and present(pint[i, STATE]):
+            diff = x[i] - x[j]
+            dist = diff.norm()
+            arm_j = 0.5 * dist * (diff / dist)
+            force = bvec[i, k, 0] + bvec[i, k, 1]
+            f_j -= force
+            tq_j += arm_j.cross(-force) - bvec[i, k, 2] - bvec[i, k, 3]
+    f[j] = f_j
+    tq[j] = tq_j
+    roll[j] = roll_j
+
+
+@ti.kernel
+def walls_step(wf: ND(ndim=2), wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2), tinfo: ND(ndim=2),
+               gf: ND(ndim=1), gi: ND(ndim=1)):
+    """Parallel driver: move the walls, flag a rebuild when a mesh moved far enough."""
     move_walls(wf, wi, wout, tv, tinfo, gf, gi)
-    kick_drift(x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
     for wall in range(gi[I_NWALL]):
         if wf[wall, W_DISP] > 0.5 * gf[G_SKIN]:
             gi[I_NEED_REBUILD] = 1
 
 
 @ti.kernel
-def rebuild(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-            cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1), wf: ND(ndim=2),
-            tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
-    """Grid and neighbour lists from the current positions (parallel driver)."""
-    _rebuild(x, xb, prop, pint, nbr, cell_count, cell_start, cell_idx, wf, tv, gf, gi)
+def drift(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
+          roll: ND(ndim=1), xb: ND(ndim=1), pk: ND(ndim=2), pint: ND(ndim=2), gf: ND(ndim=1),
+          gi: ND(ndim=1)):
+    """Parallel driver: half kick + drift."""
+    for i in range(gi[I_N]):
+        kick_drift_fast(i, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
 
 
 @ti.kernel
-def step_b(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-           roll: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
-           brad: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2), hid: ND(ndim=2),
-           hflag: ND(ndim=2), hvec: ND(ndim=3), pair: ND(ndim=3), wf: ND(ndim=2), wi: ND(ndim=2),
-           wout: ND(ndim=2), tv: ND(ndim=2), tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1),
-           advance: ti.i32, check: ti.i32):
-    """Forces (+ with ``advance``: the second half kick, the clock and the health check)."""
-    forces(x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid, hflag, hvec, pair, wf, wi, wout, tv, tinfo, gf, gi)
-    if advance == 1:
-        kick(v, w, f, tq, roll, prop, pint, gf, gi)
+def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
+           rev: ND(ndim=2), cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1),
+           wf: ND(ndim=2), tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+    """Parallel driver: grid, neighbour lists (the same as the serial driver's) and their
+    reverse."""
+    start_build(x, xb, wf, gi)
+    build_grid_parallel(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
+    build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
+    build_reverse(nbr, rev, gi)
+    gi[I_NEED_REBUILD] = 0
+    gi[I_REBUILDS] += 1
+
+
+@ti.kernel
+def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), gi: ND(ndim=1)):
+    """Parallel driver: the reverse lists of the current neighbour lists (on starting)."""
+    build_reverse(nbr, rev, gi)
+
+
+@ti.kernel
+def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
+                roll: ND(ndim=1), xb: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
+                brad: ND(ndim=2), brev: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2),
+                nbr: ND(ndim=2), rev: ND(ndim=2), hid: ND(ndim=2), hflag: ND(ndim=2),
+                hvec: ND(ndim=3), hj: ND(ndim=3), pk: ND(ndim=2), pair: ND(ndim=3), wf: ND(ndim=2),
+                wi: ND(ndim=2), wout: ND(ndim=2), wpart: ND(ndim=2), tv: ND(ndim=2),
+                tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1), mode: ti.i32):
+    """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
+    state), 1 the second half kick and the clock, 2 also the next step's half kick and drift
+    (the same operations in the same order as mode 1 followed by :func:`drift`)."""
+    gravity = ti.Vector([gf[G_GRAV], gf[G_GRAV + 1], gf[G_GRAV + 2]])
+    n = gi[I_N]
+    rows = gi[I_WCAP]
+    for b in range((n + BLOCK - 1) // BLOCK):
+        for r in range(gi[I_NWALL]):
+            for k in ti.static(range(6)):
+                wpart[b * rows + r, k] = 0.0
+        for i in range(b * BLOCK, ti.min(n, (b + 1) * BLOCK)):
+            f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, tq, roll, bid, bst, bvec, brad,
+                                                prop, pint, nbr, hid, hflag, hvec, hj, pk, pair, wf,
+                                                wi, wpart, b * rows, tv, tinfo, gf, gi)
+            f[i] = prop[i, MASS] * gravity + f_i
+            tq[i] = tq_i
+            roll[i] = roll_i
+    for j in range(n):
+        gather_partners(j, x, f, tq, roll, bst, bvec, brev, pint, rev, hid, hvec, hj)
+        if mode >= 1:
+            kick_fast(j, v, w, f, tq, roll, pk, pint, gf)
+        if mode == 2:
+            kick_drift_fast(j, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
+    for q in range(gi[I_NWALL] * 6):
+        total = 0.0
+        for b in range((n + BLOCK - 1) // BLOCK):
+            total += wpart[b * rows + q // 6, q % 6]
+        wout[q // 6, q % 6] = total
+    if mode >= 1:
         gf[G_TIME] += gf[G_DT]
         gi[I_STEP] += 1
-        if check == 1:
-            check_health(x, v, pint, gf, gi)
+
+
+@ti.kernel
+def health(x: ND(ndim=1), v: ND(ndim=1), pint: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+    """Parallel driver: the health check."""
+    check_health(x, v, pint, gf, gi)

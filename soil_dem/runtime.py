@@ -18,8 +18,11 @@ ARCHES = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal
 PRECISIONS = ("f64", "f32")
 
 
-def init(arch: str | None = None, precision: str | None = None) -> tuple[str, str]:
-    """Initialise Taichi once; return the (arch, precision) in force."""
+def init(arch: str | None = None, precision: str | None = None, threads: int = 0) -> tuple[str, str]:
+    """Initialise Taichi once; return the (arch, precision) in force.
+
+    ``threads`` > 0 caps the CPU threads (else ``SOIL_DEM_THREADS``, else Taichi's
+    ``TI_CPU_MAX_NUM_THREADS``, else all cores); like the arch, the first caller decides."""
     arch = arch or _STATE.get("arch") or os.environ.get("SOIL_DEM_ARCH", "cpu")
     precision = precision or _STATE.get("precision") or "f64"
     if arch not in ARCHES:
@@ -33,8 +36,10 @@ def init(arch: str | None = None, precision: str | None = None) -> tuple[str, st
                 f"in this process; run arch={arch} precision={precision} in another process")
         return arch, precision
     fp = ti.f64 if precision == "f64" else ti.f32
+    threads = threads or int(os.environ.get("SOIL_DEM_THREADS", "0") or 0)
+    extra = {"cpu_max_num_threads": threads} if threads > 0 else {}
     ti.init(arch=getattr(ti, ARCHES[arch]), default_fp=fp, default_ip=ti.i32,
-            offline_cache=True, log_level=ti.WARN)
+            offline_cache=True, log_level=ti.WARN, **extra)
     _STATE.update(arch=arch, precision=precision)
     return arch, precision
 
@@ -42,3 +47,11 @@ def init(arch: str | None = None, precision: str | None = None) -> tuple[str, st
 def numpy_float():
     import numpy as np
     return np.float64 if _STATE.get("precision", "f64") == "f64" else np.float32
+
+
+def threads() -> int:
+    """CPU threads of the running Taichi (1 before it starts)."""
+    if not _STATE:
+        return 1
+    from taichi.lang import impl
+    return int(impl.current_cfg().cpu_max_num_threads)

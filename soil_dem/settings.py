@@ -18,9 +18,10 @@ class SimulationSettings:
     skin_fraction: float = 0.25  # Verlet skin as a fraction of the smallest radius
     max_speed_m_s: float = 100.0  # a particle faster than this is a blow-up
     check_every: int = 100  # steps between health checks
-    parallel: str = "auto"  # "serial", "parallel" or "auto" (parallel above 20k particles)
+    parallel: str = "auto"  # "serial", "parallel" or "auto" (parallel from PARALLEL_THRESHOLD grains)
     arch: str = "cpu"
     precision: str = "f64"
+    threads: int = 0  # CPU threads of the process (0: all cores); fixed by its first simulation
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_step_s) and self.time_step_s > 0):
@@ -46,6 +47,10 @@ class SimulationSettings:
             raise ValueError("simulation.arch must be cpu, gpu, cuda, vulkan or metal")
         if self.precision not in ("f64", "f32"):
             raise ValueError("simulation.precision must be f64 or f32")
+        if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
+                and self.threads >= 0):
+            raise ValueError(f"simulation.threads = {self.threads!r} must be an integer >= 0 "
+                             "(0: all cores)")
 
 
 @dataclass(frozen=True)

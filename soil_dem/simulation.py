@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import bonds, checkpoint, grid, runtime
+from . import bonds, checkpoint, drivers, grid, runtime
 from .contact.pair_table import PairTable
 from .contact.rolling import MODELS as ROLLING_MODELS
 from .materials import MaterialSet, rayleigh_time_step
@@ -36,8 +36,10 @@ from .state import (ACTIVE, FIXED, G_CELL, G_DT, G_GRAV, G_HI, G_LO, G_REACH, G_
 from .walls import (MESH, MODE_DISABLED, MODE_PRESCRIBED, MODE_SERVO, W_CENTRE, W_OMEGA, W_ORIGIN,
                     W_SERVO_TARGET, W_VEL, WI_MODE, Wall, pack_walls, triangle_count)
 
-PARALLEL_THRESHOLD = 20_000  # particles; below it one-thread multi-step launches are faster
-SERIAL_CHUNK = 2000  # steps per launch when no callback asks for less
+# particles; from here on "auto" takes the parallel driver (measured on 2 cores: it is faster
+# than the serial driver from a few hundred grains, on one thread or two; below, launching its
+# kernels every step costs more than the step)
+PARALLEL_THRESHOLD = 1000
 
 
 class SimulationBlowUp(RuntimeError):
@@ -49,7 +51,7 @@ class Simulation:
                  velocities_m_s=None, angular_velocities_rad_s=None, walls: list[Wall] = (),
                  settings: SimulationSettings | None = None, domain_min_m=None, domain_max_m=None):
         settings = settings or SimulationSettings()
-        runtime.init(settings.arch, settings.precision)
+        runtime.init(settings.arch, settings.precision, settings.threads)
         walls = list(walls)
         x, r, mat_ids = _checked_particles(materials, positions_m, radii_m, material, walls)
         rayleigh = _checked_time_step(materials, r, mat_ids, settings)
@@ -81,8 +83,6 @@ class Simulation:
     def _assemble(self, materials: MaterialSet, walls: list[Wall], settings: SimulationSettings,
                   state: EngineState, scalars: dict) -> None:
         """Attach the pieces (construction and restart)."""
-        from . import kernels  # imported after ti.init
-        self._kernels = kernels
         self.materials, self.walls, self.settings, self.state = materials, walls, settings, state
         self.pair_table = PairTable.from_materials(materials)
         self.n = int(scalars["n"])
@@ -92,6 +92,8 @@ class Simulation:
         self.capacity = {key: int(value) for key, value in scalars["capacity"].items()}
         self.parallel = bool(scalars["parallel"])
         self._started = bool(scalars["started"])
+        self._driver = drivers.DRIVERS["parallel" if self.parallel else "serial"](
+            state, settings, self._raise_if_halted)
 
     def _scalars(self) -> dict:
         """What :meth:`_assemble` needs besides the pieces (for checkpoints)."""
@@ -103,18 +105,18 @@ class Simulation:
 
     # ------------------------------------------------------------------ running
 
-    def _launch(self, kernel, *scalars) -> None:
-        kernel(*self.state.args(kernel), *scalars)
+    @property
+    def driver(self) -> str:
+        """"serial" (one thread, bit-reproducible) or "parallel" (see :mod:`soil_dem.drivers`)."""
+        return self._driver.name
 
     def _start(self):
         if not self._started:
-            k = self._kernels
-            self._launch(k.rebuild)
             # forces of the initial state: with dt = 0, so that no history (tangential and
             # rolling springs, bond forces) is integrated by what is not a time step
             gf = self.state["gf"]
             gf[G_DT] = 0.0
-            self._launch(k.step_b, 0, 0)
+            self._driver.start()
             gf[G_DT] = self.settings.time_step_s
             self._started = True
             self._raise_if_halted()
@@ -122,37 +124,30 @@ class Simulation:
     def step(self, steps: int = 1) -> None:
         """Advance ``steps`` time steps."""
         self._start()
-        k = self._kernels
-        if not self.parallel:
-            done = 0
-            while done < steps:
-                chunk = min(SERIAL_CHUNK, steps - done)
-                self._launch(k.run_serial, chunk)
-                done += chunk
-                self._raise_if_halted()
-            return
-        gi = self.state["gi"]
-        every = self.settings.check_every
-        for _ in range(steps):
-            self._launch(k.step_a)
-            if gi[I_NEED_REBUILD]:
-                self._launch(k.rebuild)
-            check = int((gi[I_STEP] + 1) % every == 0)
-            self._launch(k.step_b, 1, check)
-            if check:
-                self._raise_if_halted()
+        self._driver.advance(int(steps))
 
     def run(self, duration_s: float | None = None, *, steps: int | None = None,
-            callback: Callable[["Simulation"], bool | None] | None = None, every: int = 1000) -> int:
+            callback: Callable[["Simulation"], bool | None] | None = None, every: int | None = None,
+            every_s: float | None = None) -> int:
         """Run for a simulated duration or a number of steps; return the steps taken.
 
-        ``callback(sim)`` is called every ``every`` steps (and at the end); returning True
-        stops the run early (e.g. a settling criterion).
+        ``callback(sim)`` is called every ``every`` steps, or every ``every_s`` simulated
+        seconds (rounded to whole steps, at least one), and at the end; returning True stops
+        the run early (e.g. a settling criterion).  Default: every 1000 steps.
         """
         if (duration_s is None) == (steps is None):
             raise ValueError("give exactly one of duration_s or steps")
         if steps is None:
+            if not (np.isfinite(duration_s) and duration_s >= 0):
+                raise ValueError(f"duration_s = {duration_s!r} must be finite and >= 0")
             steps = int(round(duration_s / self.settings.time_step_s))
+        if every is not None and every_s is not None:
+            raise ValueError("give at most one of every (steps) or every_s (seconds)")
+        if every_s is not None:
+            if not (np.isfinite(every_s) and every_s > 0):
+                raise ValueError(f"every_s = {every_s!r} must be > 0")
+            every = max(1, int(round(every_s / self.settings.time_step_s)))
+        every = 1000 if every is None else every
         if every < 1:
             raise ValueError("every must be >= 1")
         done = 0
@@ -401,6 +396,11 @@ class Simulation:
         return {"i": rows, "partner": np.where(partner >= 0, partner, -1 - wall_of),
                 "is_wall": partner < 0, "force_n": hvec[rows, slots, 2].astype(float)}
 
+    def memory_bytes(self) -> dict[str, int]:
+        """Bytes held on the device: ``state`` (the engine arrays, what a checkpoint saves) and
+        ``driver`` (the parallel driver's own arrays, derived from the state)."""
+        return {"state": self.state.nbytes(), "driver": self._driver.nbytes()}
+
     def contact_count(self) -> int:
         return int(self.state.read("hid")[:, 0].sum())
 
@@ -408,7 +408,7 @@ class Simulation:
         gi = self.state.read("gi")
         return {"steps": int(gi[I_STEP]), "rebuilds": int(gi[I_REBUILDS]),
                 "lost": int(gi[I_LOST]), "contacts": self.contact_count(),
-                "parallel": self.parallel, "capacity": dict(self.capacity)}
+                "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity)}
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -424,7 +424,7 @@ class Simulation:
         """The simulation a :meth:`checkpoint` wrote; ValueError naming the file for an empty,
         foreign, truncated, damaged or newer-format file."""
         saved = checkpoint.read(path)
-        runtime.init(saved.settings.arch, saved.settings.precision)
+        runtime.init(saved.settings.arch, saved.settings.precision, saved.settings.threads)
         sim = cls.__new__(cls)
         sim._assemble(saved.materials, saved.walls, saved.settings,
                       EngineState.from_host(saved.arrays), saved.scalars)

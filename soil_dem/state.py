@@ -262,6 +262,7 @@ class EngineState:
 
     def __init__(self, arrays: dict):
         self._arrays = arrays
+        self.version = 0  # counts :meth:`replace` calls: kernel bindings made before are stale
 
     @classmethod
     def from_host(cls, host: dict[str, np.ndarray]) -> "EngineState":
@@ -285,6 +286,7 @@ class EngineState:
     def replace(self, name: str, values: np.ndarray) -> None:
         """Swap an array for one of another shape (e.g. more bond slots)."""
         self._arrays[name] = _to_device(SPECS[name], values)
+        self.version += 1
 
     def args(self, kernel) -> list:
         """The arrays ``kernel`` takes, in its parameter order."""

@@ -1,22 +1,17 @@
-"""Smoke test of ``soil-dem bench`` (experiments.bench_command): a tiny run through the
-command function, checking the JSON it writes.  Not a timing test: only sanity of the
-figures (positive throughput, shares summing to 1, contacts and memory present)."""
+"""Smoke test of ``soil-dem bench`` (soil_dem.bench, experiments.bench_command): tiny runs
+through the command, checking the JSON it writes.  Not a timing test: only the sanity of
+the figures (positive throughput, contacts, memory per grain)."""
 from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import numpy as np
 import pytest
 
-from experiments.bench_command import (
-    add_command,
-    column_packing,
-    default_column_width,
-    default_steps,
-    read_init_csv,
-)
+from experiments.bench_command import add_command
+from soil_dem.bench import (column_packing, default_column_width, default_steps, heap_state,
+                            read_init_csv)
 
 pytest.importorskip("taichi")
 
@@ -27,44 +22,31 @@ def _parse(argv):
     return parser.parse_args(["bench", *argv])
 
 
-def _check_case(case, n, steps):
-    assert case["particles"] == n and case["steps"] == steps
-    assert case["particle_steps_per_s"] > 0 and math.isfinite(case["particle_steps_per_s"])
-    assert case["wall_s"] > 0
-    assert case["contacts_per_particle"] >= 0
-    assert case["contacts"]["contacts"] == case["contacts"]["particle_pairs"] + case["contacts"]["wall"]
-    assert case["rebuilds"] >= 0 and case["lost"] == 0
-    shares = case["phases"]["shares"]
-    assert set(shares) == {"neighbour_search", "forces", "integration"}
-    assert all(0.0 <= v <= 1.0 for v in shares.values())
-    assert sum(shares.values()) == pytest.approx(1.0, abs=1e-9)
-    assert case["phases"]["per_step_s"]["forces"] > 0
-    assert case["phases"]["measured_with"] == "one_thread"  # the serial driver's own phases
-    assert case["phases"]["engine_kernels"]["per_step_s"]["forces"] >= 0
-    memory = case["memory"]
-    assert memory["engine_array_bytes_per_particle"] > 100
-    assert memory["peak_rss_after_run_bytes"] >= memory["peak_rss_before_build_bytes"] > 0
-    assert len(case["timeline"]) >= 2
+def _check_run(run, n, steps):
+    assert run["particles"] == n and run["steps"] == steps
+    assert run["particle_steps_per_s"] > 0 and run["wall_s"] > 0
+    assert run["contacts_after"]["contacts"] == run["contacts_after"]["pairs"] + run["contacts_after"]["floor"]
+    assert run["rebuilds"] >= 0 and run["lost"] == 0
+    assert run["bytes_per_grain"]["engine_arrays"] > 100
+    assert run["driver"] in ("serial", "parallel")
 
 
-def test_bench_smoke_json(tmp_path, capsys):
+def test_bench_side_by_side_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    args = _parse(["--particles", "300", "--steps", "200", "--json", str(out),
-                   "--phase-seconds", "0.02", "--quiet"])
+    args = _parse(["--states", "heap,column", "--particles", "300", "--threads", "1,2",
+                   "--steps", "30", "--json", str(out), "--quiet"])
     assert args.func(args) == 0
     printed = capsys.readouterr().out
-    assert "particle-steps/s" in printed and "no-jkr" in printed
+    assert "1 thread" in printed and "2 threads" in printed and "speed-up" in printed
     assert not printed.lstrip().startswith("{")  # the JSON goes to the file only
     result = json.loads(out.read_text())
-    assert result["setup"]["particles"] == 300
-    assert result["setup"]["steps"] == 200 and result["setup"]["warmup_steps"] == 0
-    assert result["setup"]["driver"] == "serial"
-    assert [c["name"] for c in result["cases"]] == ["jkr", "no-jkr"]
-    jkr, plain = result["cases"]
-    assert jkr["surface_energy_j_m2"] == pytest.approx(10.084)
-    assert plain["surface_energy_j_m2"] == 0.0
-    for case in result["cases"]:
-        _check_case(case, 300, 200)
+    runs = result["runs"]
+    assert [(r["state"], r["threads"]) for r in runs] == [("heap", 1), ("heap", 2), ("column", 1),
+                                                          ("column", 2)]
+    for run in runs:
+        _check_run(run, 300, 30)
+    heap = runs[0]
+    assert heap["contacts_after"]["contacts_per_grain"] > 2  # the formed heap is in contact
     assert result["reference"]["particle_steps_per_s_1_core"] == 3.7e6
 
 
@@ -80,13 +62,12 @@ def test_bench_init_csv(tmp_path, capsys):
     pos, rad = read_init_csv(csv)
     assert pos.shape == (50, 3) and np.allclose(rad, radius)
     out = tmp_path / "b.json"
-    args = _parse(["--init", str(csv), "--steps", "50", "--no-jkr", "--json", str(out),
-                   "--phase-seconds", "0.02", "--quiet"])
+    args = _parse(["--init", str(csv), "--threads", "1", "--steps", "20", "--no-jkr",
+                   "--driver", "parallel", "--json", str(out), "--quiet"])
     assert args.func(args) == 0
-    result = json.loads(out.read_text())
-    assert result["setup"]["source"] == str(csv) and result["setup"]["particles"] == 50
-    assert [c["name"] for c in result["cases"]] == ["no-jkr"]
-    _check_case(result["cases"][0], 50, 50)
+    run, = json.loads(out.read_text())["runs"]
+    assert run["state"] == str(csv) and run["driver"] == "parallel" and not run["jkr"]
+    _check_run(run, 50, 20)
 
 
 def test_init_csv_errors(tmp_path):
@@ -100,6 +81,12 @@ def test_init_csv_errors(tmp_path):
         read_init_csv(below)
     with pytest.raises(FileNotFoundError):
         read_init_csv(tmp_path / "missing.csv")
+    args = _parse(["--init", str(tmp_path / "missing.csv"), "--quiet"])
+    with pytest.raises(FileNotFoundError, match="missing.csv"):
+        args.func(args)
+    with pytest.raises(ValueError, match="'pile' is not one of heap, column"):
+        args = _parse(["--states", "pile", "--quiet"])
+        args.func(args)
 
 
 def test_column_packing_has_no_overlap():
@@ -112,9 +99,21 @@ def test_column_packing_has_no_overlap():
     assert np.abs(x[:, :2]).max() <= 0.5 * default_column_width(2000) + 1e-3
 
 
+def test_heap_state_tiles_and_cores():
+    x, r = heap_state(5000)
+    assert len(x) == 5000 and np.all(x[:, 2] > 0)
+    big, big_r = heap_state(12_000)  # three copies, side by side, never touching
+    assert len(big) == 15_000 and np.array_equal(big_r[:5000], r)
+    copies = big.reshape(3, 5000, 3)
+    assert np.allclose(copies[1] - copies[0], copies[1][0] - copies[0][0])
+    assert np.linalg.norm(copies[1][0] - copies[0][0]) > 0.09
+    core, core_r = heap_state(300)
+    assert len(core) == 300 and np.isin(core_r, r).all()
+
+
 def test_defaults():
     assert default_steps(5000) == (20000, 0)
-    assert default_steps(50_000)[0] < 20000 and default_steps(50_000)[1] > 0
-    assert default_steps(500_000)[0] <= 500
+    assert default_steps(50_000) == (2000, 200)
+    assert default_steps(1_000_000)[0] == 100
     assert default_column_width(5000) == pytest.approx(0.1)
     assert default_column_width(500_000) == pytest.approx(1.0)

@@ -2,7 +2,7 @@
 """Engine benchmark: ``python tools/bench.py [options]`` = ``soil-dem bench [options]``.
 
 A thin wrapper; the implementation (and the description of what is measured) lives in
-:mod:`experiments.bench_command`.  ``python tools/bench.py --help`` lists the options.
+:mod:`soil_dem.bench` (the command: :mod:`experiments.bench_command`).  ``python tools/bench.py --help`` lists the options.
 """
 from __future__ import annotations
 

@@ -10,8 +10,10 @@ that is meant to leave the physics alone must leave every hash unchanged.  Cases
   on a disk, EDEM type A rolling friction;
 * ``jkr_heap_restart``: the same run checkpointed half-way and continued from the file
   (must print the ``jkr_heap`` hash);
-* ``jkr_heap_parallel``: the same run on the parallel driver (informational: its atomic
-  force sums may differ from the serial driver in the last bits; so far they have not);
+* ``jkr_heap_parallel``: the same run on the parallel driver (informational: it adds in
+  another order and evaluates the same law rearranged, so it differs from the serial driver
+  by rounding, which the lifted cylinder's flow amplifies; it is reproducible and the same on
+  any number of threads);
 * ``stl_mesh``: 60 grains dropped onto a tilted, moving STL mesh (written to a temporary
   folder) with EPSD rolling;
 * ``bonded_beam``: a bonded cantilever of 10 grains, the root clamped, swinging under gravity;

@@ -19,10 +19,10 @@ so m* = m and R* = r there).  Choices where EDEM is silent:
 import taichi as ti
 
 from .damping import damping_coefficient
-from .normal import elastic_normal
+from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
 from .rolling import CONSTANT_TORQUE, epsd
-from .tangential import mindlin_tangential
+from .tangential import mindlin_tangential, mindlin_tangential_fast
 
 # the columns of pair[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
 P_E = column_index("youngs_modulus_pa")
@@ -32,6 +32,10 @@ P_MU_S = column_index("static_friction")
 P_MU_R = column_index("rolling_friction")
 P_GAMMA = column_index("surface_energy_j_m2")
 P_DC = column_index("jkr_break_overlap_m_per_cbrt_m")
+P_DC3 = column_index("jkr_break_overlap_cubed_m2_per_m")
+P_JKR_C = column_index("jkr_overlap_coefficient_sqrt_m")
+P_JKR_A = column_index("jkr_attraction_n_per_m1_5")
+P_T_DAMP = column_index("tangential_damping_ratio")
 
 
 @ti.func
@@ -72,4 +76,50 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
         else:
             torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
                                       k_n, inertia_roll, rolling_damping, dt)
+    return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r
+
+
+@ti.func
+def released(pair: ti.template(), ma, mb, d, inv_r_eff):
+    """:func:`break_overlap` without a cube root or a division: d <= d_c(R*) as
+    d^3 / R* <= (d_c / R*^(1/3))^3 (both sides <= 0 where it matters; the parallel driver's
+    form)."""
+    return d < 0.0 and d * d * d * inv_r_eff <= pair[ma, mb, P_DC3]
+
+
+@ti.func
+def contact_law_fast(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff, m_eff, spring_t,
+                     spring_r, omega_i, omega_j, inv_inertia_roll, inv_m_tangential, rolling_model,
+                     rolling_damping, dt):
+    """:func:`contact_law` as the parallel driver evaluates it: the pair's constants
+    precomputed, reciprocals of the effective radius, rolling inertia and tangential mass
+    passed in, no pow, a third of the square roots and divisions.  The same law, equal to
+    rounding (tests compare the two)."""
+    e_eff, beta, mu_s, mu_r = pair[ma, mb, P_E], pair[ma, mb, P_BETA], pair[ma, mb, P_MU_S], pair[ma, mb, P_MU_R]
+    jkr_c = pair[ma, mb, P_JKR_C]
+    a_hertz = ti.sqrt(r_eff * ti.max(d, 0.0))
+    a = a_hertz
+    attraction = 0.0
+    if jkr_c > 0.0:
+        root = jkr_root(d, r_eff, jkr_c)
+        a = root * root
+        attraction = pair[ma, mb, P_JKR_A] * a * root
+    coulomb_normal = (4.0 / 3.0) * e_eff * a * a * a * inv_r_eff  # repulsive part of F_JKR
+    k_n = 2.0 * e_eff * a_hertz
+    v_n = v_rel.dot(n)
+    eta_n = damping_coefficient(beta, k_n, m_eff)
+    f_n = coulomb_normal - attraction - eta_n * v_n
+    v_t = v_rel - v_n * n
+    eta_t = eta_n * pair[ma, mb, P_T_DAMP]  # sqrt(St m*) = sqrt(4 G* / E*) sqrt(Sn m*)
+    eta_t = eta_t / (1.0 + eta_t * dt * inv_m_tangential)
+    k_t = 8.0 * pair[ma, mb, P_G] * a_hertz
+    f_t, spring_t = mindlin_tangential_fast(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
+    torque_i = ti.Vector([0.0, 0.0, 0.0])
+    rolling_force = 0.0
+    if mu_r > 0.0:
+        if rolling_model == CONSTANT_TORQUE:
+            rolling_force = mu_r * coulomb_normal
+        else:
+            torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
+                                      k_n, 1.0 / inv_inertia_roll, rolling_damping, dt)
     return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r

@@ -24,8 +24,13 @@ def _cbrt(x):
 @ti.func
 def jkr_contact_radius(d, r_eff, e_eff, gamma):
     """Contact radius a on the stable branch of d = a^2/R - sqrt(4 pi gamma a / E)."""
+    return jkr_contact_radius_c(d, r_eff, ti.sqrt(4.0 * PI * gamma / e_eff))
+
+
+@ti.func
+def jkr_contact_radius_c(d, r_eff, c):
+    """The same with c = sqrt(4 pi gamma / E*) given: d = a^2/R - c sqrt(a)."""
     # u = sqrt(a) solves u^4 + p u + q = 0, p = -c R, q = -d R; y is the resolvent root.
-    c = ti.sqrt(4.0 * PI * gamma / e_eff)
     p = -c * r_eff
     big_p = d * r_eff
     big_q = -p * p / 8.0
@@ -58,3 +63,28 @@ def elastic_normal(d, r_eff, e_eff, gamma):
         a = ti.sqrt(r_eff * ti.max(d, 0.0))
         force = 4.0 * e_eff * a * a * a / (3.0 * r_eff)
     return force, a
+
+
+@ti.func
+def jkr_root(d, r_eff, c):
+    """sqrt(a) on the stable branch, c = sqrt(4 pi gamma / E*): :func:`jkr_contact_radius_c`
+    with two divisions fewer (the parallel driver's form; equal to rounding)."""
+    p = -c * r_eff
+    big_p = d * r_eff
+    big_q = -0.125 * p * p
+    disc = 0.25 * big_q * big_q + big_p * big_p * big_p / 27.0
+    y = 0.0
+    if disc >= 0.0:
+        u = _cbrt(-0.5 * big_q + ti.sqrt(disc))
+        if big_p >= 0.0:
+            # u - v with v = P / (3u), written without cancellation: -Q u^2 / (u^4 + P/3 u^2 + (P/3)^2)
+            u2 = u * u
+            third = big_p / 3.0
+            y = -big_q * u2 / (u2 * u2 + third * u2 + third * third)
+        else:
+            y = u - big_p / (3.0 * u)
+    else:
+        m = 2.0 * ti.sqrt(-big_p / 3.0)
+        y = m * ti.cos(ti.acos(ti.math.clamp(3.0 * big_q / (big_p * m), -1.0, 1.0)) / 3.0)
+    s2y = ti.sqrt(2.0 * y)
+    return 0.5 * (s2y + ti.sqrt(ti.max(-2.0 * y - 2.0 * p / s2y, 0.0)))

@@ -9,6 +9,7 @@ here plus the law that uses it.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -48,6 +49,22 @@ COLUMNS = (
                "is released below d_c = this x R*^(1/3)",
                lambda a, b, inter, row: jkr_break_overlap(1.0, row["youngs_modulus_pa"],
                                                           row["surface_energy_j_m2"])),
+    # derived constants the parallel driver's law reads instead of recomputing them per contact
+    PairColumn("jkr_break_overlap_cubed_m2_per_m", "m^2",
+               "(d_c / R*^(1/3))^3 (<= 0): released where d^3 <= this x R* (no cube root)",
+               lambda a, b, inter, row: row["jkr_break_overlap_m_per_cbrt_m"] ** 3),
+    PairColumn("jkr_overlap_coefficient_sqrt_m", "m^(1/2)",
+               "sqrt(4 pi gamma / E*): d = a^2 / R* - this x sqrt(a)",
+               lambda a, b, inter, row: math.sqrt(4.0 * math.pi * row["surface_energy_j_m2"]
+                                                  / row["youngs_modulus_pa"])),
+    PairColumn("jkr_attraction_n_per_m1_5", "N/m^1.5",
+               "4 sqrt(pi gamma E*): the attractive JKR force is this x a^1.5",
+               lambda a, b, inter, row: 4.0 * math.sqrt(math.pi * row["surface_energy_j_m2"]
+                                                        * row["youngs_modulus_pa"])),
+    PairColumn("tangential_damping_ratio", "1",
+               "sqrt(4 G* / E*) = sqrt(St / Sn): the tangential dashpot over the normal one",
+               lambda a, b, inter, row: math.sqrt(4.0 * row["shear_modulus_pa"]
+                                                  / row["youngs_modulus_pa"])),
 )
 WIDTH = len(COLUMNS)
 _INDEX = {column.name: k for k, column in enumerate(COLUMNS)}

@@ -28,9 +28,14 @@ _OMEGA_TINY = 1e-12  # rad/s: below this the direction of w is undefined
 @ti.func
 def spin_after_rolling_resistance(omega, torque_magnitude, inertia, dt):
     """Type A: decelerate the spin by torque_magnitude dt / I, stopping at zero."""
+    return spin_after_drop(omega, torque_magnitude * dt / inertia)
+
+
+@ti.func
+def spin_after_drop(omega, drop):
+    """The spin ``omega`` slowed by ``drop`` (rad/s) in magnitude, stopping at zero."""
     w = omega.norm()
     out = ti.Vector([0.0, 0.0, 0.0])
-    drop = torque_magnitude * dt / inertia
     if w > drop and w > _OMEGA_TINY:
         out = omega * (1.0 - drop / w)
     return out

@@ -32,3 +32,22 @@ def mindlin_tangential(spring, n, v_t, stiffness, eta, limit, dt):
         if stiffness > 0.0:
             spring = -(force + eta * v_t) / stiffness
     return force, spring
+
+
+@ti.func
+def mindlin_tangential_fast(spring, n, v_t, stiffness, eta, limit, dt):
+    """:func:`mindlin_tangential` with one square root and one division fewer while sticking
+    (the parallel driver's form; equal to rounding)."""
+    projected = spring - n * n.dot(spring)
+    p2 = projected.norm_sqr()
+    rotated = ti.Vector([0.0, 0.0, 0.0])
+    if p2 > 0.0:
+        rotated = projected * ti.sqrt(spring.norm_sqr() / p2)
+    spring = rotated + v_t * dt
+    force = -stiffness * spring - eta * v_t
+    m2 = force.norm_sqr()
+    if m2 > limit * limit:
+        force = force * (limit / ti.sqrt(m2))
+        if stiffness > 0.0:
+            spring = -(force + eta * v_t) / stiffness
+    return force, spring

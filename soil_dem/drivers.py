@@ -1,0 +1,189 @@
+"""The two drivers of the time loop: how the phases of :mod:`soil_dem.kernels` are launched.
+
+* :class:`SerialDriver` (``simulation.parallel = "serial"``, the deterministic mode): up to
+  :data:`SERIAL_CHUNK` whole steps inside one kernel launch, every loop on one thread, every
+  sum in particle order.  Bit-reproducible, and the reference the fingerprints
+  (``tools/trajectory_fingerprint.py``) are taken with.
+* :class:`ParallelDriver` (``"parallel"``): each phase is a parallel loop over the particles
+  and a step costs two launches (the forces with the second half kick and the next step's
+  first half kick and drift in one; the walls in the other, skipped while no wall moves),
+  plus a neighbour-list build when anything moved more than half the skin.  No loop scatters
+  into another particle's rows (see the note in :mod:`soil_dem.kernels`), so its results do
+  not depend on the number of threads and are reproducible from run to run; they differ from
+  the serial driver's by rounding (sums in another order), which a chaotic granular flow
+  amplifies.
+Both keep the same state (:mod:`soil_dem.state`) with the same meaning, so a checkpoint of
+one restarts under either.  The parallel driver's own arrays (reverse neighbour lists,
+partner shares, wall rows per block, reverse bond index) are derived from the state.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .launch import BoundKernel
+from .state import HALT_NONE, I_HALT, I_NEED_REBUILD, I_STEP, SPECS, host_dtype
+from .walls import MODE_SERVO, W_OMEGA, W_VEL, WI_MODE
+
+SERIAL_CHUNK = 2000  # steps per launch of the serial driver
+
+
+def _arguments(kernel, arrays: dict) -> list:
+    """The leading array arguments of ``kernel``, by parameter name."""
+    import inspect
+    names = []
+    for param in inspect.signature(kernel.__wrapped__).parameters:
+        if param not in arrays:
+            break
+        names.append(arrays[param])
+    return names
+
+
+class SerialDriver:
+    name = "serial"
+
+    def __init__(self, state, settings, raise_if_halted):
+        self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
+        from . import kernels
+        self.k = kernels
+        self._bound: dict = {}
+        self._version = None
+
+    def _kernel(self, name):
+        if self._version != self.state.version:
+            self._bound, self._version = {}, self.state.version
+        if name not in self._bound:
+            kernel = getattr(self.k, name)
+            self._bound[name] = BoundKernel(kernel, self.state.args(kernel))
+        return self._bound[name]
+
+    def nbytes(self) -> int:
+        return 0
+
+    def start(self) -> None:
+        """Lists and forces of the initial state (the caller sets dt = 0 around this)."""
+        self._kernel("rebuild")()
+        self._kernel("scatter_forces")()
+
+    def advance(self, steps: int) -> None:
+        done = 0
+        while done < steps:
+            chunk = min(SERIAL_CHUNK, steps - done)
+            self._kernel("run_serial")(chunk)
+            done += chunk
+            self.raise_if_halted()
+
+
+class ParallelDriver:
+    name = "parallel"
+
+    def __init__(self, state, settings, raise_if_halted):
+        self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
+        from . import kernels
+        self.k = kernels
+        self._bound: dict = {}
+        self._version = None
+        self.scratch: dict = {}
+
+    # ------------------------------------------------------------------ derived arrays
+
+    def _prepare(self) -> None:
+        """(Re)build the derived arrays and the kernel bindings when the state changed."""
+        if self._version == self.state.version:
+            return
+        import taichi as ti
+        st = self.state
+        n = st["x"].shape[0]
+        kn = st["nbr"].shape[1] - 1
+        kc = st["hid"].shape[1] - 1
+        rows = st["wf"].shape[0]
+        fp = ti.f64 if host_dtype(SPECS["x"]) == np.float64 else ti.f32
+        blocks = (n + self.k.BLOCK - 1) // self.k.BLOCK
+        brev = _reverse_bonds(st.read("bid"), st["bst"].shape[1])
+        prop = st.read("prop").astype(np.float64)
+        r, m, inertia = prop[:, 0], prop[:, 1], prop[:, 2]
+        pk = np.column_stack([1.0 / r, 1.0 / m, 1.0 / m + r * r / inertia, 1.0 / (inertia + m * r * r),
+                              1.0 / inertia])
+        assert pk.shape[1] == self.k.K_WIDTH
+        self.scratch = {"rev": ti.ndarray(ti.i32, (n, kn + 1)),
+                        "pk": ti.ndarray(fp, pk.shape),
+                        "hj": ti.ndarray(fp, (n, kc, 4)),
+                        "wpart": ti.ndarray(fp, (blocks * rows, 6)),
+                        "brev": ti.ndarray(ti.i32, brev.shape)}
+        self.scratch["brev"].from_numpy(brev)
+        self.scratch["pk"].from_numpy(pk.astype(host_dtype(SPECS["x"])))
+        arrays = {**{name: st[name] for name in SPECS}, **self.scratch}
+        self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays))
+                       for name in ("walls_step", "drift", "relist", "reverse", "gather_step", "health")}
+        self._version = st.version
+        self._bound["reverse"]()
+
+    def nbytes(self) -> int:
+        return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self.scratch.values()))
+
+    def _walls_move(self) -> bool:
+        wf, wi = self.state.read("wf"), self.state.read("wi")
+        n_walls = len(wf)
+        moving = np.any(wf[:, W_VEL:W_VEL + 3] != 0, axis=1) | np.any(wf[:, W_OMEGA:W_OMEGA + 3] != 0, axis=1)
+        return bool(np.any(moving[:n_walls]) or np.any(wi[:, WI_MODE] == MODE_SERVO))
+
+    # ------------------------------------------------------------------ stepping
+
+    def start(self) -> None:
+        self._prepare()
+        self._bound["relist"]()
+        self._bound["gather_step"](0)
+
+    def advance(self, steps: int) -> None:
+        if steps <= 0:
+            return
+        self._prepare()
+        b = self._bound
+        gi = self.state["gi"]
+        every = self.settings.check_every
+        step = int(gi[I_STEP])
+        moving = self._walls_move()
+        done = 0
+        while done < steps:
+            # a run of steps that ends at the next health check or at the end
+            run = min(steps - done, every - step % every)
+            if moving:
+                b["walls_step"]()
+            b["drift"]()
+            for s in range(run):
+                if gi[I_NEED_REBUILD]:
+                    b["relist"]()
+                last = s == run - 1
+                b["gather_step"](1 if last else 2)
+                if moving and not last:
+                    b["walls_step"]()
+            step += run
+            done += run
+            if step % every == 0:
+                b["health"]()
+            if step % every == 0 or done == steps:
+                if gi[I_HALT] != HALT_NONE:
+                    self.raise_if_halted()
+        self.raise_if_halted()
+
+
+def _reverse_bonds(bid: np.ndarray, bond_slots: int) -> np.ndarray:
+    """brev[j] = [count, codes i * bond_slots + k of the bonds (i, slot k) whose partner is j]
+    in ascending order (bonds are stored by their lower-id particle)."""
+    n = len(bid)
+    counts = bid[:, 0]
+    rows = np.repeat(np.arange(n), counts)
+    slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
+    partners = bid[rows, 1 + slots] if len(rows) else np.zeros(0, int)
+    codes = rows * bond_slots + slots
+    per = np.bincount(partners, minlength=n) if len(partners) else np.zeros(n, int)
+    out = np.zeros((n, max(1, int(per.max()) if n else 1) + 1), np.int32)
+    order = np.lexsort((codes, partners))
+    partners, codes = partners[order], codes[order]
+    starts = np.concatenate([[0], np.cumsum(per)[:-1]])
+    position = np.arange(len(partners)) - starts[partners] if len(partners) else np.zeros(0, int)
+    out[:, 0] = per
+    out[partners, 1 + position] = codes
+    return out
+
+
+DRIVERS = {"serial": SerialDriver, "parallel": ParallelDriver}

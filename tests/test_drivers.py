@@ -1,0 +1,253 @@
+"""The parallel driver against the serial one (soil_dem.drivers), its reproducibility, the
+parallel driver's law against the reference law, the kernel launcher, and run(every_s=...)."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import soil_dem as sd
+from physics_helpers import materials
+from soil_dem.simulation import PARALLEL_THRESHOLD
+
+ZERO_G = (0.0, 0.0, 0.0)
+
+
+def _heap(parallel, n=120, surface_energy=0.5, rolling_model="constant_torque", seed=4):
+    mats = materials(restitution=0.3, friction=0.5, rolling=0.2, surface_energy=surface_energy)
+    pk = sd.fill_region(sd.CylinderRegion((0, 0), 0.0015, 0.03, 0.0085), sd.SizeDistribution(
+        radii_m=(1e-3, 1.4e-3), mass_fractions=(0.5, 0.5)), seed, count=n)
+    walls = [sd.Cylinder("w", radius_m=0.01, height_m=0.05), sd.Disk("w", radius_m=0.03)]
+    return sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
+                         walls=walls, settings=sd.SimulationSettings(
+                             time_step_s=1e-5, parallel=parallel, rolling_model=rolling_model))
+
+
+def _digest(sim) -> str:
+    h = hashlib.sha256()
+    for arr in (sim.positions(), sim.velocities(), sim.angular_velocities(), sim.wall_forces()):
+        h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def test_driver_choice():
+    small = _heap("auto", n=20)
+    assert small.driver == "serial" and not small.parallel
+    assert _heap("parallel", n=20).driver == "parallel"
+    x = np.stack(np.meshgrid(*[np.arange(11) * 3e-3] * 3, indexing="ij"), -1).reshape(-1, 3)[:PARALLEL_THRESHOLD]
+    big = sd.Simulation(materials(), positions_m=x, radii_m=np.full(len(x), 1e-3), material="p",
+                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G))
+    assert big.driver == "parallel" and big.stats()["driver"] == "parallel"
+    with pytest.raises(ValueError, match="simulation.threads"):
+        sd.SimulationSettings(threads=-1)
+
+
+@pytest.mark.parametrize("rolling_model", ["constant_torque", "epsd"])
+def test_parallel_driver_follows_the_serial_one_to_rounding(rolling_model):
+    """Over a short JKR collapse in a cylinder the two drivers differ only by rounding (the
+    sums run in another order and the parallel law is the same law rearranged)."""
+    serial, parallel = _heap("serial", rolling_model=rolling_model), _heap("parallel", rolling_model=rolling_model)
+    for sim in (serial, parallel):
+        sim.run(steps=5000)
+    assert parallel.driver == "parallel" and serial.driver == "serial"
+    assert serial.contact_count() > 60 and parallel.contact_count() == serial.contact_count()
+    np.testing.assert_allclose(parallel.positions(), serial.positions(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(parallel.velocities(), serial.velocities(), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(parallel.wall_forces(), serial.wall_forces(), rtol=1e-6,
+                               atol=1e-9 * np.abs(serial.wall_forces()).max())
+    assert parallel.stats()["rebuilds"] == serial.stats()["rebuilds"]
+
+
+def test_parallel_driver_is_reproducible_whatever_the_batches(tmp_path):
+    """Same result twice; the same whether run in one call, in callback-sized pieces or across
+    a checkpoint (the fused and unfused step sequences are the same operations)."""
+    one = _heap("parallel")
+    one.run(steps=900)
+    pieces = _heap("parallel")
+    pieces.run(steps=900, callback=lambda s: None, every=37)
+    again = _heap("parallel")
+    again.run(steps=450)
+    again.checkpoint(tmp_path / "p.ckpt")
+    restarted = sd.Simulation.restart(tmp_path / "p.ckpt")
+    assert restarted.driver == "parallel"
+    restarted.run(steps=450)
+    assert _digest(one) == _digest(pieces) == _digest(restarted)
+
+
+def test_parallel_driver_does_not_depend_on_the_thread_count():
+    """A gather-only force loop: the result on one thread equals the result on all of them."""
+    here = _heap("parallel")
+    here.run(steps=600)
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+            "s = t._heap('parallel'); s.run(steps=600); print(t._digest(s))")
+    env = dict(os.environ, SOIL_DEM_THREADS="1")
+    done = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__)], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == _digest(here)
+
+
+def test_parallel_driver_conserves_momentum_to_round_off():
+    mats = materials(restitution=0.3, friction=0.5, rolling=0.2, surface_energy=1.0)
+    dist = sd.SizeDistribution(radii_m=(1e-3, 1.5e-3), mass_fractions=(0.5, 0.5))
+    pk = sd.fill_region(sd.BoxRegion((-0.01,) * 3, (0.01,) * 3), dist, 5, count=80)
+    v = np.random.default_rng(5).normal(0, 0.3, size=(80, 3))
+    sim = sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
+                        velocities_m_s=v - v.mean(0), domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3,
+                        settings=sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G,
+                                                       parallel="parallel"))
+    m = sim.masses()[:, None]
+    scale = np.sum(m * np.abs(sim.velocities()))
+    p0 = np.sum(m * sim.velocities(), axis=0)
+    sim.run(duration_s=0.02)
+    assert sim.contact_count() > 0
+    assert np.all(np.abs(np.sum(m * sim.velocities(), axis=0) - p0) < 1e-12 * scale)
+
+
+def test_parallel_driver_with_bonds_mesh_and_servo():
+    """Bonds (their j side gathered through the reverse bond index), a moving STL-like mesh and
+    a servo platen: the same as the serial driver over a short run."""
+    def bonded(parallel):
+        n, r, gap = 10, 1e-3, 2.04e-3
+        x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
+        sim = sd.Simulation(materials(), positions_m=x, radii_m=np.full(n, r), material="p",
+                            settings=sd.SimulationSettings(time_step_s=2e-6, parallel=parallel),
+                            domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
+        assert sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7,
+                              shear_stiffness_n_m3=2.4e7, critical_normal_stress_pa=3.1e4,
+                              critical_shear_stress_pa=2.1e4, contact_radius_m=1.05 * r) == 9
+        sim.set_fixed([0, 1])
+        sim.run(steps=5000)
+        return sim
+
+    def meshed(parallel):
+        plate = sd.TriangleMesh("w", vertices_m=[[-0.02, -0.02, 0], [0.02, -0.02, 0.004],
+                                                 [0, 0.03, 0.002]], triangles=[[0, 1, 2]],
+                                velocity_m_s=(0.005, 0, 0))
+        pk = sd.fill_region(sd.BoxRegion((-0.006, -0.006, 0.004), (0.006, 0.006, 0.016)),
+                            sd.SizeDistribution(radii_m=(1e-3,), mass_fractions=(1.0,)), 2, count=40)
+        walls = [plate, sd.Plane("w", point_m=(0, 0, 0.02), normal=(0, 0, -1),
+                                 servo=sd.Servo(target_force_n=0.05, gain_m_s_per_n=0.2))]
+        sim = sd.Simulation(materials(friction=0.4, surface_energy=0.2), positions_m=pk.positions_m,
+                            radii_m=pk.radii_m, material="p", walls=walls,
+                            settings=sd.SimulationSettings(time_step_s=1e-5, parallel=parallel),
+                            domain_min_m=(-0.05,) * 3, domain_max_m=(0.05,) * 3)
+        sim.run(steps=2000)
+        return sim
+
+    for build in (bonded, meshed):
+        serial, parallel = build("serial"), build("parallel")
+        assert parallel.driver == "parallel"
+        np.testing.assert_allclose(parallel.positions(), serial.positions(), rtol=0, atol=1e-9)
+        if serial.walls:
+            np.testing.assert_allclose(parallel.wall_forces(), serial.wall_forces(), rtol=1e-5,
+                                       atol=1e-9 + 1e-6 * np.abs(serial.wall_forces()).max())
+        assert parallel.bond_counts() == serial.bond_counts()
+        assert parallel.contact_count() == serial.contact_count()
+
+
+def test_parallel_law_equals_the_reference_law():
+    """contact.law.contact_law_fast (the parallel driver's) against contact_law over random
+    contacts: Hertz and JKR, sticking and sliding, both rolling models."""
+    from soil_dem import runtime
+    runtime.init()
+    import taichi as ti
+
+    from soil_dem.contact.law import contact_law, contact_law_fast
+    from soil_dem.contact.normal import jkr_contact_radius, jkr_root
+    from soil_dem.contact.pair_table import PairTable, column_index
+
+    mats = materials(restitution=0.26, friction=0.3, rolling=0.2, surface_energy=10.0)
+    mats.add_interaction(sd.Interaction(("w", "w"), 0.5, 0.4, 0.1, 0.0))  # a Hertz pair
+    table = PairTable.from_materials(mats).values
+    nd = ti.types.ndarray
+
+    @ti.kernel
+    def compare(pair: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
+        for k in range(inp.shape[0]):
+            d, r, m = inp[k, 0], inp[k, 1], inp[k, 2]
+            n = ti.Vector([inp[k, 3], inp[k, 4], inp[k, 5]]).normalized()
+            v = ti.Vector([inp[k, 6], inp[k, 7], inp[k, 8]])
+            st = ti.Vector([inp[k, 9], inp[k, 10], inp[k, 11]])
+            sr = ti.Vector([inp[k, 12], inp[k, 13], inp[k, 14]])
+            wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
+            wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
+            f1, t1, rf1, s1, q1 = contact_law(pair, mat, mat, d, n, v, r, m, st, sr, wi, wj,
+                                              inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
+            f2, t2, rf2, s2, q2 = contact_law_fast(pair, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
+                                                   wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
+                                                   model, 0.3, 1.2e-5)
+            for c in ti.static(range(3)):
+                out[k, c], out[k, 3 + c] = f1[c], f2[c]
+                out[k, 6 + c], out[k, 9 + c] = s1[c], s2[c]
+                out[k, 12 + c], out[k, 15 + c] = t1[c], t2[c]
+                out[k, 18 + c], out[k, 21 + c] = q1[c], q2[c]
+            out[k, 24], out[k, 25] = rf1, rf2
+            e = pair[0, 0, 0]
+            c_ = ti.sqrt(4.0 * 3.141592653589793 * 10.0 / e)
+            root = jkr_root(d, r, c_)
+            out[k, 26], out[k, 27] = jkr_contact_radius(d, r, e, 10.0), root * root
+
+    count = 4000
+    rng = np.random.default_rng(1)
+    inp = np.zeros((count, 23))
+    inp[:, 0] = rng.uniform(-2e-6, 6e-5, count)  # stretched JKR necks too
+    inp[:, 1] = rng.uniform(0.5e-3, 1.0e-3, count)
+    inp[:, 2] = rng.uniform(5e-6, 5e-5, count)
+    inp[:, 3:6] = rng.normal(size=(count, 3))
+    inp[:, 6:9] = rng.normal(size=(count, 3)) * rng.choice([1e-3, 0.05, 1.0], (count, 1))
+    inp[:, 9:15] = rng.normal(size=(count, 6)) * np.array([1e-6] * 3 + [1e-8] * 3)
+    inp[:, 15:21] = rng.normal(size=(count, 6)) * 5
+    inp[:, 21] = rng.uniform(1e-11, 1e-10, count)
+    inp[:, 22] = rng.uniform(1e-6, 1e-5, count)
+    assert column_index("static_friction") < table.shape[2]
+    for model in (0, 1):
+        for mat in (0, 1):
+            out = np.zeros((count, 28))
+            compare(table, inp, out, model, mat)
+            for a, b in ((slice(0, 3), slice(3, 6)), (slice(6, 9), slice(9, 12)),
+                         (slice(12, 15), slice(15, 18)), (slice(18, 21), slice(21, 24)),
+                         (slice(24, 25), slice(25, 26))):
+                scale = np.abs(out[:, a]).max(axis=1, keepdims=True) + 1e-300
+                assert np.all(np.abs(out[:, a] - out[:, b]) <= 1e-11 * scale)
+            jkr = inp[:, 0] > -1e-6  # away from the end of the branch
+            np.testing.assert_allclose(out[jkr, 27], out[jkr, 26], rtol=1e-13)
+
+
+def test_bound_kernels_take_the_fast_path():
+    sim = _heap("parallel", n=30)
+    sim.run(steps=10)
+    bound = sim._driver._bound  # noqa: SLF001 - the launcher's own check
+    assert bound and all(kernel.fast_path_error is None for kernel in bound.values())
+    plain = subprocess.run(
+        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+         "s = t._heap('parallel', n=30); s.run(steps=10); print(t._digest(s)); "
+         "print(all(k.fast_path_error for k in s._driver._bound.values()))", os.path.dirname(__file__)],
+        env=dict(os.environ, SOIL_DEM_PLAIN_LAUNCH="1"), capture_output=True, text=True, timeout=600)
+    assert plain.returncode == 0, plain.stderr[-2000:]
+    digest, all_plain = plain.stdout.strip().splitlines()[-2:]
+    assert digest == _digest(sim) and all_plain == "True"
+
+
+def test_run_every_seconds():
+    sim = _heap("serial", n=20)
+    seen = []
+    assert sim.run(duration_s=0.001, callback=lambda s: seen.append(s.step_count), every_s=2.5e-4) == 100
+    assert seen == [25, 50, 75, 100]
+    seen.clear()
+    sim.run(steps=7, callback=lambda s: seen.append(s.step_count), every_s=1e-9)  # at least one step
+    assert seen == list(range(101, 108))
+    seen.clear()
+    sim.run(steps=10, callback=lambda s: seen.append(s.step_count) or True, every_s=3e-5)
+    assert seen == [110]  # True stops the run
+    with pytest.raises(ValueError, match="at most one of every"):
+        sim.run(steps=10, every=2, every_s=1e-4)
+    with pytest.raises(ValueError, match="every_s = 0"):
+        sim.run(steps=10, every_s=0)
+    with pytest.raises(ValueError, match="duration_s"):
+        sim.run(duration_s=float("nan"))
+    assert json.dumps(sim.stats())  # plain data
