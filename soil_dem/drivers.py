@@ -21,10 +21,12 @@ from __future__ import annotations
 import numpy as np
 
 from .launch import BoundKernel
-from .state import HALT_NONE, I_HALT, I_NEED_REBUILD, I_STEP, SPECS, host_dtype
+from .state import HALT_NONE, I_HALT, I_NEED_REBUILD, I_REV_MAX, I_STEP, SPECS, host_dtype
 from .walls import MODE_SERVO, W_OMEGA, W_VEL, WI_MODE
 
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
+INBOX_MIN = 8  # places per particle inbox, grown in steps of this as the reverse lists need
+INBOX_WIDTH = 7  # force (3), torque (3), rolling resistance (1) left by one partner
 
 
 def _arguments(kernel, arrays: dict) -> list:
@@ -94,7 +96,6 @@ class ParallelDriver:
         st = self.state
         n = st["x"].shape[0]
         kn = st["nbr"].shape[1] - 1
-        kc = st["hid"].shape[1] - 1
         rows = st["wf"].shape[0]
         fp = ti.f64 if host_dtype(SPECS["x"]) == np.float64 else ti.f32
         blocks = (n + self.k.BLOCK - 1) // self.k.BLOCK
@@ -104,18 +105,39 @@ class ParallelDriver:
         pk = np.column_stack([1.0 / r, 1.0 / m, 1.0 / m + r * r / inertia, 1.0 / (inertia + m * r * r),
                               1.0 / inertia])
         assert pk.shape[1] == self.k.K_WIDTH
+        self._fp = fp
         self.scratch = {"rev": ti.ndarray(ti.i32, (n, kn + 1)),
+                        "nrev": ti.ndarray(ti.i32, (n, kn)),
                         "pk": ti.ndarray(fp, pk.shape),
-                        "hj": ti.ndarray(fp, (n, kc, 4)),
+                        "inbox": ti.ndarray(fp, (n, INBOX_MIN, INBOX_WIDTH)),
                         "wpart": ti.ndarray(fp, (blocks * rows, 6)),
                         "brev": ti.ndarray(ti.i32, brev.shape)}
         self.scratch["brev"].from_numpy(brev)
         self.scratch["pk"].from_numpy(pk.astype(host_dtype(SPECS["x"])))
-        arrays = {**{name: st[name] for name in SPECS}, **self.scratch}
-        self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays))
-                       for name in ("walls_step", "drift", "relist", "reverse", "gather_step", "health")}
+        self._bind()
         self._version = st.version
         self._bound["reverse"]()
+        self._fit_inbox()
+
+    def _bind(self) -> None:
+        arrays = {**{name: self.state[name] for name in SPECS}, **self.scratch}
+        self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays))
+                       for name in ("walls_step", "drift", "relist", "reverse", "gather_step", "health")}
+
+    def _fit_inbox(self) -> None:
+        """Room in every inbox for the longest reverse list of the last build (grown, never
+        shrunk, in steps of INBOX_MIN)."""
+        need = int(self.state["gi"][I_REV_MAX])
+        inbox = self.scratch["inbox"]
+        if need > inbox.shape[1]:
+            import taichi as ti
+            width = INBOX_MIN * -(-need // INBOX_MIN)
+            self.scratch["inbox"] = ti.ndarray(self._fp, (inbox.shape[0], width, INBOX_WIDTH))
+            self._bind()
+
+    def _relist(self) -> None:
+        self._bound["relist"]()
+        self._fit_inbox()
 
     def nbytes(self) -> int:
         return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self.scratch.values()))
@@ -130,14 +152,13 @@ class ParallelDriver:
 
     def start(self) -> None:
         self._prepare()
-        self._bound["relist"]()
+        self._relist()
         self._bound["gather_step"](0)
 
     def advance(self, steps: int) -> None:
         if steps <= 0:
             return
         self._prepare()
-        b = self._bound
         gi = self.state["gi"]
         every = self.settings.check_every
         step = int(gi[I_STEP])
@@ -146,12 +167,14 @@ class ParallelDriver:
         while done < steps:
             # a run of steps that ends at the next health check or at the end
             run = min(steps - done, every - step % every)
+            b = self._bound
             if moving:
                 b["walls_step"]()
             b["drift"]()
             for s in range(run):
                 if gi[I_NEED_REBUILD]:
-                    b["relist"]()
+                    self._relist()
+                    b = self._bound
                 last = s == run - 1
                 b["gather_step"](1 if last else 2)
                 if moving and not last:

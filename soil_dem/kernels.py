@@ -35,7 +35,7 @@ from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TA
                     G_GRAV, G_HI, G_LO, G_REACH, G_ROLL_DAMP, G_SKIN, G_TIME, G_VMAX, HALT_NONE,
                     HALT_NONFINITE, HALT_OVERFLOW, HALT_SPEED, I_BAD, I_BROKEN_NORMAL,
                     I_BROKEN_SHEAR, I_CHECK_EVERY, I_DIMS, I_HALT, I_KC, I_KN, I_LOST, I_N,
-                    I_NEED_REBUILD, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS,
+                    I_NEED_REBUILD, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS, I_REV_MAX,
                     I_ROLL_MODEL, I_STEP, I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE)
 
 TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh contacts
@@ -378,16 +378,19 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
 def gather_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
                    inv_mt_j, inv_j_j, mat_j, v: ti.template(), w: ti.template(), pk: ti.template(),
                    prop: ti.template(), pint: ti.template(), hid: ti.template(), hflag: ti.template(),
-                   hvec: ti.template(), hj: ti.template(), pair: ti.template(), wf: ti.template(),
+                   hvec: ti.template(), pair: ti.template(), wf: ti.template(),
                    wout: ti.template(), wrow, guess, gf: ti.template(), gi: ti.template()):
     """:func:`apply_contact` for the parallel driver: the same contact, with the partner's
     reciprocal constants (all 0 for a wall: infinite mass and radius of curvature), returning
-    i's share (force, torque, rolling resistance).  j's share is left in ``hj[i, slot]`` (the
-    contact force itself in ``hvec[i, slot, 2]``), the wall's in row ``wrow + wall`` of
-    ``wout`` (the rows of i's block); nothing outside i's rows is written."""
+    i's share (force, torque, rolling resistance), j's torque and rolling resistance (its force
+    is minus i's) for the caller to leave in j's inbox, and the slot.  The wall's share goes to
+    row ``wrow + wall`` of ``wout`` (the rows of i's block); nothing else outside i's rows is
+    written."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
+    tq_j = ti.Vector([0.0, 0.0, 0.0])
     roll_i = 0.0
+    roll_j = 0.0
     mat_i = pint[i, MAT]
     r_i = prop[i, RADIUS]
     inv_r_eff = pk[i, K_INV_R] + inv_r_j
@@ -427,16 +430,14 @@ def gather_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r
         roll_i = rolling_force * r_i
         if j >= 0:
             tq_j = arm_j.cross(-force) - torque_i
-            for k in ti.static(range(3)):
-                hj[i, slot, k] = tq_j[k]
-            hj[i, slot, 3] = rolling_force * r_j
+            roll_j = rolling_force * r_j
         if wall >= 0:
             centre = ti.Vector([wf[wall, W_CENTRE], wf[wall, W_CENTRE + 1], wf[wall, W_CENTRE + 2]])
             moment = (point - centre).cross(-force) - torque_i
             for k in ti.static(range(3)):
                 wout[wrow + wall, k] -= force[k]
                 wout[wrow + wall, 3 + k] += moment[k]
-    return f_i, tq_i, roll_i, slot
+    return f_i, tq_i, roll_i, tq_j, roll_j, slot
 
 
 @ti.func
@@ -491,8 +492,9 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     bst: ti.template(), bvec: ti.template(), brad: ti.template(),
                     prop: ti.template(), pint: ti.template(), nbr: ti.template(),
                     hid: ti.template(), hflag: ti.template(), hvec: ti.template(),
-                    hj: ti.template(), pk: ti.template(), pair: ti.template(), wf: ti.template(),
-                    wi: ti.template(), wout: ti.template(), wrow, tv: ti.template(),
+                    inbox: ti.template(), nrev: ti.template(), pk: ti.template(),
+                    pair: ti.template(), wf: ti.template(), wi: ti.template(), wout: ti.template(),
+                    wrow, tv: ti.template(),
                     tinfo: ti.template(), gf: ti.template(), gi: ti.template()):
     """Every contact and bond of particle i as seen from i: its neighbour list (particles
     j > i, mesh triangles), the analytic walls and its bonds.  Returns i's own share in
@@ -524,6 +526,9 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
             e = nbr[i, 1 + k]
             if e >= 0:
                 j = e
+                share_f = ti.Vector([0.0, 0.0, 0.0])  # j's share of the contact (gather)
+                share_t = ti.Vector([0.0, 0.0, 0.0])
+                share_r = 0.0
                 if present(pint[j, STATE]):
                     diff = x[i] - x[j]
                     dist = diff.norm()
@@ -532,21 +537,29 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         n = diff / dist
                         point = x[i] - (r_i - 0.5 * d) * n
                         if ti.static(gather):
-                            df, dtq, dr, slot = gather_contact(
+                            df, dtq, dr, tq_j, roll_j, slot = gather_contact(
                                 i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, K_INV_R],
                                 pk[j, K_INV_M], pk[j, K_INV_MT], pk[j, K_INV_J], pint[j, MAT], v, w,
-                                pk, prop, pint, hid, hflag, hvec, hj, pair, wf, wout, wrow, guess,
+                                pk, prop, pint, hid, hflag, hvec, pair, wf, wout, wrow, guess,
                                 gf, gi)
                             if slot >= 0:
                                 guess = slot + 1
                             f_i += df
                             tq_i += dtq
                             roll_i += dr
+                            share_f, share_t, share_r = -df, tq_j, roll_j
                         else:
                             apply_contact(i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS],
                                           prop[j, MASS], prop[j, INERTIA], pint[j, MAT],
                                           x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
                                           wout, gf, gi)
+                if ti.static(gather):
+                    m = nrev[i, k]  # i's place in j's reverse list: a slot no one else writes
+                    if m >= 0:
+                        for c in ti.static(range(3)):
+                            inbox[j, m, c] = share_f[c]
+                            inbox[j, m, 3 + c] = share_t[c]
+                        inbox[j, m, 6] = share_r
             else:
                 t = -1 - gi[I_WCAP] - e
                 q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
@@ -590,10 +603,10 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         v_wall = wall_velocity_at(wf, wall, q)
                         omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
                         if ti.static(gather):
-                            df, dtq, dr, slot = gather_contact(
+                            df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                                 i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
                                 0.0, 0.0, 0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag,
-                                hvec, hj, pair, wf, wout, wrow, 0, gf, gi)
+                                hvec, pair, wf, wout, wrow, 0, gf, gi)
                             f_i += df
                             tq_i += dtq
                             roll_i += dr
@@ -611,9 +624,9 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     v_wall = wall_velocity_at(wf, wall, q)
                     omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
                     if ti.static(gather):
-                        df, dtq, dr, slot = gather_contact(
+                        df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                             i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0, 0.0,
-                            0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag, hvec, hj, pair,
+                            0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag, hvec, pair,
                             wf, wout, wrow, 0, gf, gi)
                         f_i += df
                         tq_i += dtq
@@ -632,9 +645,6 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     hvec[i, kept, 0] = hvec[i, k, 0]
                     hvec[i, kept, 1] = hvec[i, k, 1]
                     hvec[i, kept, 2] = hvec[i, k, 2]
-                    if ti.static(gather):
-                        for c in ti.static(range(4)):
-                            hj[i, kept, c] = hj[i, k, c]
                 kept += 1
         hid[i, 0] = kept
         df, dtq = bonds(gather, i, x, v, w, f, tq, bid, bst, bvec, brad, gf, gi)
@@ -663,7 +673,7 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
             wout[wall, k] = 0.0
     for i in range(gi[I_N]):
         particle_forces(False, i, x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid,
-                        hflag, hvec, hvec, prop, pair, wf, wi, wout, 0, tv, tinfo, gf, gi)
+                        hflag, hvec, hvec, nbr, prop, pair, wf, wi, wout, 0, tv, tinfo, gf, gi)
 
 
 @ti.func
@@ -758,8 +768,8 @@ def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), t
 #
 # Every loop is a parallel loop, and no loop writes where another iteration reads or writes
 # (gather instead of scatter): the lower-id particle i of a pair resolves the contact and
-# keeps its own share, j's share waits in i's contact slot (``hj``) and j adds it in its
-# own loop; a wall's share goes to the rows of i's block of BLOCK particles (``wpart``),
+# keeps its own share, j's share waits in j's inbox at i's place in j's reverse list (a place
+# only i writes) and j adds its inbox up in its own loop; a wall's share goes to the rows of i's block of BLOCK particles (``wpart``),
 # summed in block order afterwards.  Every sum therefore runs in a fixed order: the results
 # do not depend on the number of threads, and differ from the serial driver's (which adds
 # in particle order) only by rounding.
@@ -800,23 +810,28 @@ def build_grid_parallel(xb: ti.template(), pint: ti.template(), cell_count: ti.t
 
 
 @ti.func
-def build_reverse(nbr: ti.template(), rev: ti.template(), gi: ti.template()):
-    """rev[j] = [count, the particles i < j whose neighbour list holds j, ascending]."""
+def build_reverse(nbr: ti.template(), rev: ti.template(), nrev: ti.template(), gi: ti.template()):
+    """rev[j] = [count, codes i * K + k of the list entries nbr[i, 1 + k] == j, ascending]
+    (K = the list capacity); nrev[i, k] = that entry's place in rev[j] (-1 when it has none):
+    i leaves j's share of their contact in j's inbox at that place."""
     cap = rev.shape[1] - 1
+    kn = nbr.shape[1] - 1
     for j in range(gi[I_N]):
         rev[j, 0] = 0
     for i in range(gi[I_N]):
         for k in range(nbr[i, 0]):
             j = nbr[i, 1 + k]
+            nrev[i, k] = -1
             if j >= 0:
                 slot = ti.atomic_add(rev[j, 0], 1)
                 if slot < cap:
-                    rev[j, 1 + slot] = i
+                    rev[j, 1 + slot] = i * kn + k
                 else:
                     gi[I_OVF_NBR] += 1
     for j in range(gi[I_N]):
         count = ti.min(rev[j, 0], cap)
         rev[j, 0] = count
+        ti.atomic_max(gi[I_REV_MAX], count)
         for s in range(2, count + 1):
             value = rev[j, s]
             t = s
@@ -824,23 +839,22 @@ def build_reverse(nbr: ti.template(), rev: ti.template(), gi: ti.template()):
                 rev[j, t] = rev[j, t - 1]
                 t -= 1
             rev[j, t] = value
+        for m in range(count):
+            code = rev[j, 1 + m]
+            nrev[code // kn, code % kn] = m
 
 
 @ti.func
 def gather_partners(j, x: ti.template(), f: ti.template(), tq: ti.template(), roll: ti.template(),
                     bst: ti.template(), bvec: ti.template(), brev: ti.template(),
-                    pint: ti.template(), rev: ti.template(), hid: ti.template(),
-                    hvec: ti.template(), hj: ti.template()):
-    """Add to particle j the shares its lower-id partners left for it (contacts, bonds)."""
+                    pint: ti.template(), rev: ti.template(), inbox: ti.template()):
+    """Add to particle j the shares its lower-id partners left for it: the contacts' in its
+    inbox (one place per partner, in ascending order), the bonds' from the bond rows."""
     f_j, tq_j, roll_j = f[j], tq[j], roll[j]
     for m in range(rev[j, 0]):
-        i = rev[j, 1 + m]
-        if present(pint[i, STATE]):
-            s = find_slot(hid, i, j)
-            if s >= 0:
-                f_j -= hvec[i, s, 2]
-                tq_j += ti.Vector([hj[i, s, 0], hj[i, s, 1], hj[i, s, 2]])
-                roll_j += hj[i, s, 3]
+        f_j += ti.Vector([inbox[j, m, 0], inbox[j, m, 1], inbox[j, m, 2]])
+        tq_j += ti.Vector([inbox[j, m, 3], inbox[j, m, 4], inbox[j, m, 5]])
+        roll_j += inbox[j, m, 6]
     bcap = bst.shape[1]
     for m in range(brev[j, 0]):
         code = brev[j, 1 + m]
@@ -879,30 +893,33 @@ def drift(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndi
 
 @ti.kernel
 def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-           rev: ND(ndim=2), cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1),
+           rev: ND(ndim=2), nrev: ND(ndim=2), cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1),
            wf: ND(ndim=2), tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
     """Parallel driver: grid, neighbour lists (the same as the serial driver's) and their
     reverse."""
     start_build(x, xb, wf, gi)
     build_grid_parallel(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
     build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
-    build_reverse(nbr, rev, gi)
+    gi[I_REV_MAX] = 0
+    build_reverse(nbr, rev, nrev, gi)
     gi[I_NEED_REBUILD] = 0
     gi[I_REBUILDS] += 1
 
 
 @ti.kernel
-def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), gi: ND(ndim=1)):
+def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), gi: ND(ndim=1)):
     """Parallel driver: the reverse lists of the current neighbour lists (on starting)."""
-    build_reverse(nbr, rev, gi)
+    gi[I_REV_MAX] = 0
+    build_reverse(nbr, rev, nrev, gi)
 
 
 @ti.kernel
 def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
                 roll: ND(ndim=1), xb: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
                 brad: ND(ndim=2), brev: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2),
-                nbr: ND(ndim=2), rev: ND(ndim=2), hid: ND(ndim=2), hflag: ND(ndim=2),
-                hvec: ND(ndim=3), hj: ND(ndim=3), pk: ND(ndim=2), pair: ND(ndim=3), wf: ND(ndim=2),
+                nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), hid: ND(ndim=2),
+                hflag: ND(ndim=2), hvec: ND(ndim=3), inbox: ND(ndim=3), pk: ND(ndim=2),
+                pair: ND(ndim=3), wf: ND(ndim=2),
                 wi: ND(ndim=2), wout: ND(ndim=2), wpart: ND(ndim=2), tv: ND(ndim=2),
                 tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1), mode: ti.i32):
     """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
@@ -917,13 +934,13 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: 
                 wpart[b * rows + r, k] = 0.0
         for i in range(b * BLOCK, ti.min(n, (b + 1) * BLOCK)):
             f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, tq, roll, bid, bst, bvec, brad,
-                                                prop, pint, nbr, hid, hflag, hvec, hj, pk, pair, wf,
-                                                wi, wpart, b * rows, tv, tinfo, gf, gi)
+                                                prop, pint, nbr, hid, hflag, hvec, inbox, nrev, pk,
+                                                pair, wf, wi, wpart, b * rows, tv, tinfo, gf, gi)
             f[i] = prop[i, MASS] * gravity + f_i
             tq[i] = tq_i
             roll[i] = roll_i
     for j in range(n):
-        gather_partners(j, x, f, tq, roll, bst, bvec, brev, pint, rev, hid, hvec, hj)
+        gather_partners(j, x, f, tq, roll, bst, bvec, brev, pint, rev, inbox)
         if mode >= 1:
             kick_fast(j, v, w, f, tq, roll, pk, pint, gf)
         if mode == 2:

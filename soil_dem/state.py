@@ -55,7 +55,8 @@ I_NEED_REBUILD = 15  # 1: rebuild the lists before the next force evaluation
 I_KN, I_KC = 16, 17  # neighbour-list and contact-history capacity per particle
 I_WCAP = 18  # wall rows: triangle t has the contact code -1 - I_WCAP - t
 I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
-I_SIZE = 24  # slots 19, 22, 23 unused
+I_REV_MAX = 22  # parallel driver: the longest reverse neighbour list of the last build
+I_SIZE = 24  # slots 19, 23 unused
 HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
 
 REAL, INT = "real", "int32"  # element types: the run's precision (f64 or f32), 32-bit integers
