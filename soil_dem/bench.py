@@ -24,8 +24,9 @@ Reported per run: particle-steps per second; stored contacts per grain (a pair o
 floor contact once) and the coordination number (contacts at both grains); ns per
 contact-step = wall time per step / stored contacts (x threads: "thread-ns", the cost of
 one contact on one core); bytes per grain of the engine arrays and the driver's own arrays,
-and the growth of the peak resident memory of the process by the run.  A benchmark prints
-figures; it is not a test.
+and the growth of the peak resident memory of the process by the run; the CPU time of the
+process (all threads), from which the table's "cpu-eff" compares thread counts independently
+of what else runs on the machine.  A benchmark prints figures; it is not a test.
 """
 from __future__ import annotations
 
@@ -216,7 +217,7 @@ def measure(*, state: str, particles: int, threads: int, steps: int | None = Non
     start = time.perf_counter()
     sim = sd.Simulation(sd.material_set(raw), positions_m=x, radii_m=r, material="soil",
                         walls=[sd.Plane("soil")], settings=settings, domain_min_m=lo, domain_max_m=hi)
-    sim.step(0)  # the first neighbour build and forces (compiles, or loads the cache)
+    sim.step(1)  # the first neighbour build, forces and step (compiles, or loads the cache)
     build_s = time.perf_counter() - start
     if warmup:
         sim.run(steps=warmup)
@@ -307,7 +308,7 @@ def format_table(result: dict) -> str:
     for t in threads:
         head += f" | {t} thread{'s' if t > 1 else ' '} {'p-steps/s':>10} {'ns/contact':>10}"
     if len(threads) > 1:
-        head += f" | {'speed-up':>8}"
+        head += f" | {'speed-up':>8} {'cpu-eff':>7}"
     lines = [head, "-" * len(head)]
     cases: dict = {}
     for run in runs:
@@ -327,7 +328,9 @@ def format_table(result: dict) -> str:
             line += (f" | {run['driver'][:8]:>9} {run['particle_steps_per_s']:>10.3g} "
                      f"{'-' if ns is None else format(ns, '.0f'):>10}")
         if len(threads) > 1 and all(t in by_threads for t in threads[:1] + threads[-1:]):
-            line += (f" | {by_threads[threads[-1]]['particle_steps_per_s'] / by_threads[threads[0]]['particle_steps_per_s']:>7.2f}x")
+            lo, hi = by_threads[threads[0]], by_threads[threads[-1]]
+            line += (f" | {hi['particle_steps_per_s'] / lo['particle_steps_per_s']:>7.2f}x "
+                     f"{(lo['cpu_s'] / lo['steps']) / (hi['cpu_s'] / hi['steps']):>7.2f}")
         lines.append(line)
     ref = result["reference"]
     some = runs[0]
@@ -338,6 +341,9 @@ def format_table(result: dict) -> str:
         + ", ".join(sorted({f"{run['particles']:,d}: {run['steps']}" for run in runs})),
         "contacts/grain: stored contacts (a pair once, a floor contact once) at the end; "
         "ns/contact: wall time per step / contacts; bytes/grain: engine + driver arrays",
+        "speed-up: wall-clock ratio of the last and first thread counts; cpu-eff: CPU seconds per "
+        "step (all threads) of the first over the last: 1.0 means the extra threads cost no "
+        "extra work, so the speed-up is what the free cores allow",
         "load average during the runs: "
         + ", ".join(sorted({f"{run['load_average'][0]:.1f}" for run in runs if run.get('load_average')})),
         f"reference ({ref['source']}): {ref['particle_steps_per_s_1_core']:.3g} particle-steps/s on "

@@ -21,8 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from .launch import BoundKernel
-from .state import HALT_NONE, I_HALT, I_NEED_REBUILD, I_REV_MAX, I_STEP, SPECS, host_dtype
-from .walls import MODE_SERVO, W_OMEGA, W_VEL, WI_MODE
+from .state import (HALT_NONE, I_HALT, I_NBR_MAX, I_NEED_REBUILD, I_NWALL, I_OVF_NBR, I_REBUILDS,
+                    I_REV_MAX, I_STEP, SPECS, host_dtype)
+from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WI_KIND, WI_MODE
 
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
 INBOX_MIN = 8  # places per particle inbox, grown in steps of this as the reverse lists need
@@ -43,8 +44,9 @@ def _arguments(kernel, arrays: dict) -> list:
 class SerialDriver:
     name = "serial"
 
-    def __init__(self, state, settings, raise_if_halted):
+    def __init__(self, state, settings, raise_if_halted, capacity: dict):
         self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
+        self.capacity = capacity
         from . import kernels
         self.k = kernels
         self._bound: dict = {}
@@ -52,6 +54,12 @@ class SerialDriver:
 
     def _kernel(self, name):
         if self._version != self.state.version:
+            # its lists cannot grow inside a launch: restore the worst-case capacities (a state
+            # the parallel driver left holds lists sized to what they held)
+            kn, kc = self.state["nbr"].shape[1] - 1, self.state["hid"].shape[1] - 1
+            if kn < self.capacity["neighbours"] or kc < self.capacity["contacts"]:
+                self.state.resize_lists(neighbours=max(kn, self.capacity["neighbours"]),
+                                        contacts=max(kc, self.capacity["contacts"]))
             self._bound, self._version = {}, self.state.version
         if name not in self._bound:
             kernel = getattr(self.k, name)
@@ -78,8 +86,9 @@ class SerialDriver:
 class ParallelDriver:
     name = "parallel"
 
-    def __init__(self, state, settings, raise_if_halted):
+    def __init__(self, state, settings, raise_if_halted, capacity: dict):
         self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
+        self.capacity = capacity
         from . import kernels
         self.k = kernels
         self._bound: dict = {}
@@ -136,8 +145,48 @@ class ParallelDriver:
             self._bind()
 
     def _relist(self) -> None:
-        self._bound["relist"]()
+        """Build the lists; grow them while they overflow, then size the lists and the
+        histories to what they hold (see :meth:`_fit_lists`)."""
+        gi = self.state["gi"]
+        while True:
+            self._bound["relist"]()
+            if int(gi[I_OVF_NBR]) == 0:
+                break
+            gi[I_OVF_NBR] = 0
+            gi[I_REBUILDS] = int(gi[I_REBUILDS]) - 1  # the build is done again
+            self._resize(neighbours=2 * (self.state["nbr"].shape[1] - 1) + 8)
+        self._fit_lists()
         self._fit_inbox()
+
+    def _fit_lists(self) -> None:
+        """Capacities to fit the lists just built, with room to spare: the neighbour lists
+        (and reverse lists) to the longest one, the contact histories to the longest list plus
+        the analytic walls (a particle's contacts until the next build are among those), shrunk
+        when they are more than twice that.  Compact lists keep what a step touches close
+        together in memory (the worst-case capacities the serial driver needs are several
+        times larger)."""
+        gi = self.state["gi"]
+        longest = max(int(gi[I_NBR_MAX]), int(gi[I_REV_MAX]))
+        kn = self.state["nbr"].shape[1] - 1
+        if kn > 2 * longest + 16:
+            self._resize(neighbours=longest + longest // 4 + 8)
+            self._bound["reverse"]()
+        n_walls = int(gi[I_NWALL])
+        walls = int(np.count_nonzero(self.state.read("wi")[:n_walls, WI_KIND] != MESH))
+        need = int(gi[I_NBR_MAX]) + walls + 2
+        kc = self.state["hid"].shape[1] - 1
+        if kc < need or kc > 2 * need + 8:
+            self._resize(contacts=need + need // 4 + 2)
+
+    def _resize(self, *, neighbours: int | None = None, contacts: int | None = None) -> None:
+        import taichi as ti
+        self.state.resize_lists(neighbours=neighbours, contacts=contacts)
+        if neighbours is not None:
+            n = self.state["x"].shape[0]
+            self.scratch["rev"] = ti.ndarray(ti.i32, (n, neighbours + 1))
+            self.scratch["nrev"] = ti.ndarray(ti.i32, (n, neighbours))
+        self._version = self.state.version
+        self._bind()
 
     def nbytes(self) -> int:
         return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self.scratch.values()))

@@ -35,7 +35,7 @@ from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TA
                     G_GRAV, G_HI, G_LO, G_REACH, G_ROLL_DAMP, G_SKIN, G_TIME, G_VMAX, HALT_NONE,
                     HALT_NONFINITE, HALT_OVERFLOW, HALT_SPEED, I_BAD, I_BROKEN_NORMAL,
                     I_BROKEN_SHEAR, I_CHECK_EVERY, I_DIMS, I_HALT, I_KC, I_KN, I_LOST, I_N,
-                    I_NEED_REBUILD, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS, I_REV_MAX,
+                    I_NEED_REBUILD, I_NBR_MAX, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS, I_REV_MAX,
                     I_ROLL_MODEL, I_STEP, I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE)
 
 TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh contacts
@@ -819,6 +819,7 @@ def build_reverse(nbr: ti.template(), rev: ti.template(), nrev: ti.template(), g
     for j in range(gi[I_N]):
         rev[j, 0] = 0
     for i in range(gi[I_N]):
+        ti.atomic_max(gi[I_NBR_MAX], nbr[i, 0])
         for k in range(nbr[i, 0]):
             j = nbr[i, 1 + k]
             nrev[i, k] = -1
@@ -901,6 +902,7 @@ def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nb
     build_grid_parallel(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
     build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
     gi[I_REV_MAX] = 0
+    gi[I_NBR_MAX] = 0
     build_reverse(nbr, rev, nrev, gi)
     gi[I_NEED_REBUILD] = 0
     gi[I_REBUILDS] += 1
@@ -910,6 +912,7 @@ def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nb
 def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), gi: ND(ndim=1)):
     """Parallel driver: the reverse lists of the current neighbour lists (on starting)."""
     gi[I_REV_MAX] = 0
+    gi[I_NBR_MAX] = 0
     build_reverse(nbr, rev, nrev, gi)
 
 

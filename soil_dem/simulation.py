@@ -93,7 +93,7 @@ class Simulation:
         self.parallel = bool(scalars["parallel"])
         self._started = bool(scalars["started"])
         self._driver = drivers.DRIVERS["parallel" if self.parallel else "serial"](
-            state, settings, self._raise_if_halted)
+            state, settings, self._raise_if_halted, self.capacity)
 
     def _scalars(self) -> dict:
         """What :meth:`_assemble` needs besides the pieces (for checkpoints)."""
@@ -408,7 +408,9 @@ class Simulation:
         gi = self.state.read("gi")
         return {"steps": int(gi[I_STEP]), "rebuilds": int(gi[I_REBUILDS]),
                 "lost": int(gi[I_LOST]), "contacts": self.contact_count(),
-                "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity)}
+                "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity),
+                "lists": {"neighbours": self.state["nbr"].shape[1] - 1,
+                          "contacts": self.state["hid"].shape[1] - 1}}
 
     # ------------------------------------------------------------------ checkpoints
 

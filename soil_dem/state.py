@@ -56,7 +56,8 @@ I_KN, I_KC = 16, 17  # neighbour-list and contact-history capacity per particle
 I_WCAP = 18  # wall rows: triangle t has the contact code -1 - I_WCAP - t
 I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
 I_REV_MAX = 22  # parallel driver: the longest reverse neighbour list of the last build
-I_SIZE = 24  # slots 19, 23 unused
+I_NBR_MAX = 23  # parallel driver: the longest neighbour list of the last build
+I_SIZE = 24  # slot 19 unused
 HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
 
 REAL, INT = "real", "int32"  # element types: the run's precision (f64 or f32), 32-bit integers
@@ -288,6 +289,26 @@ class EngineState:
         """Swap an array for one of another shape (e.g. more bond slots)."""
         self._arrays[name] = _to_device(SPECS[name], values)
         self.version += 1
+
+    def resize_lists(self, *, neighbours: int | None = None, contacts: int | None = None) -> None:
+        """Give the per-particle lists another capacity: the neighbour lists (``nbr``) and the
+        contact histories (``hid``, ``hflag``, ``hvec``); the used entries are kept (the caller
+        makes sure they fit), ``gi`` records the capacities."""
+        gi = self._arrays["gi"]
+        plans = []
+        if neighbours is not None:
+            plans.append((("nbr",), neighbours, I_KN))
+        if contacts is not None:
+            plans.append((("hid", "hflag", "hvec"), contacts, I_KC))
+        for names, capacity, slot in plans:
+            for name in names:
+                old = self.read(name)
+                extra = 1 if name in ("nbr", "hid") else 0
+                new = np.zeros((old.shape[0], capacity + extra, *old.shape[2:]), old.dtype)
+                keep = min(old.shape[1], capacity + extra)
+                new[:, :keep] = old[:, :keep]
+                self.replace(name, new)
+            gi[slot] = capacity
 
     def args(self, kernel) -> list:
         """The arrays ``kernel`` takes, in its parameter order."""

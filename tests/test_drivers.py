@@ -251,3 +251,16 @@ def test_run_every_seconds():
     with pytest.raises(ValueError, match="duration_s"):
         sim.run(duration_s=float("nan"))
     assert json.dumps(sim.stats())  # plain data
+
+
+@pytest.mark.parametrize("parallel", ["serial", "parallel"])
+def test_blow_up_is_diagnosed_by_either_driver(parallel):
+    mats = materials(shear_modulus_pa=1e9)
+    x = np.array([[0, 0, 0], [1.2e-3, 0, 0]])
+    settings = sd.SimulationSettings(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
+                                     gravity_m_s2=ZERO_G, check_every=10, parallel=parallel)
+    sim = sd.Simulation(mats, positions_m=x, radii_m=[1e-3, 1e-3], material="p", settings=settings,
+                        domain_min_m=(-0.2,) * 3, domain_max_m=(0.2,) * 3)
+    with pytest.raises(sd.SimulationBlowUp, match=r"step \d+.*particle \d.*Rayleigh.*overlap"):
+        sim.run(steps=2000)
+    assert sim.step_count < 2000
