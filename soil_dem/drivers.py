@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .launch import BoundKernel
-from .state import (HALT_NONE, I_HALT, I_NBR_MAX, I_NEED_REBUILD, I_NWALL, I_OVF_NBR, I_REBUILDS,
+from .state import (HALT_NONE, I_BLOCK, I_HALT, I_NBR_MAX, I_NEED_REBUILD, I_NWALL, I_OVF_NBR, I_REBUILDS,
                     I_REV_MAX, I_STEP, SPECS, host_dtype)
 from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WI_KIND, WI_MODE
 
@@ -107,7 +107,9 @@ class ParallelDriver:
         kn = st["nbr"].shape[1] - 1
         rows = st["wf"].shape[0]
         fp = ti.f64 if host_dtype(SPECS["x"]) == np.float64 else ti.f32
-        blocks = (n + self.k.BLOCK - 1) // self.k.BLOCK
+        block = self.k.block_size(n)
+        st["gi"][I_BLOCK] = block
+        blocks = (n + block - 1) // block
         brev = _reverse_bonds(st.read("bid"), st["bst"].shape[1])
         prop = st.read("prop").astype(np.float64)
         r, m, inertia = prop[:, 0], prop[:, 1], prop[:, 2]

@@ -33,7 +33,7 @@ from .walls import (MESH, W_RHO0, MODE_DISABLED, MODE_SERVO, W_CENTRE, W_DISP, W
                     triangle_closest, wall_velocity_at)
 from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, G_CELL, G_DT,
                     G_GRAV, G_HI, G_LO, G_REACH, G_ROLL_DAMP, G_SKIN, G_TIME, G_VMAX, HALT_NONE,
-                    HALT_NONFINITE, HALT_OVERFLOW, HALT_SPEED, I_BAD, I_BROKEN_NORMAL,
+                    HALT_NONFINITE, HALT_OVERFLOW, HALT_SPEED, I_BAD, I_BLOCK, I_BROKEN_NORMAL,
                     I_BROKEN_SHEAR, I_CHECK_EVERY, I_DIMS, I_HALT, I_KC, I_KN, I_LOST, I_N,
                     I_NEED_REBUILD, I_NBR_MAX, I_NTRI, I_NWALL, I_OVF_HIST, I_OVF_NBR, I_REBUILDS, I_REV_MAX,
                     I_ROLL_MODEL, I_STEP, I_WCAP, INERTIA, LOST, MASS, MAT, RADIUS, STATE)
@@ -769,12 +769,21 @@ def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), t
 # Every loop is a parallel loop, and no loop writes where another iteration reads or writes
 # (gather instead of scatter): the lower-id particle i of a pair resolves the contact and
 # keeps its own share, j's share waits in j's inbox at i's place in j's reverse list (a place
-# only i writes) and j adds its inbox up in its own loop; a wall's share goes to the rows of i's block of BLOCK particles (``wpart``),
-# summed in block order afterwards.  Every sum therefore runs in a fixed order: the results
+# only i writes) and j adds its inbox up in its own loop; a wall's share goes to the rows of
+# i's block of particles (``wpart``, see :func:`block_size`), summed in block order afterwards.
+# Every sum therefore runs in a fixed order: the results
 # do not depend on the number of threads, and differ from the serial driver's (which adds
 # in particle order) only by rounding.
 
-BLOCK = 128  # particles per block of the force loop (one set of wall rows each)
+BLOCK_MAX = 128  # particles per block of the force loop (one set of wall rows each), at most
+
+
+def block_size(particles: int) -> int:
+    """Particles per block: at least 4,096 blocks up to 512k particles, because Taichi's CPU
+    backend hands each thread at least 512 iterations of a loop (fewer blocks would leave
+    threads idle); it depends on the particle count only, so the wall sums, added block by
+    block, are the same on any number of threads."""
+    return max(1, min(BLOCK_MAX, particles // 4096))
 
 
 @ti.func
@@ -931,11 +940,12 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: 
     gravity = ti.Vector([gf[G_GRAV], gf[G_GRAV + 1], gf[G_GRAV + 2]])
     n = gi[I_N]
     rows = gi[I_WCAP]
-    for b in range((n + BLOCK - 1) // BLOCK):
+    block = gi[I_BLOCK]
+    for b in range((n + block - 1) // block):
         for r in range(gi[I_NWALL]):
             for k in ti.static(range(6)):
                 wpart[b * rows + r, k] = 0.0
-        for i in range(b * BLOCK, ti.min(n, (b + 1) * BLOCK)):
+        for i in range(b * block, ti.min(n, (b + 1) * block)):
             f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, tq, roll, bid, bst, bvec, brad,
                                                 prop, pint, nbr, hid, hflag, hvec, inbox, nrev, pk,
                                                 pair, wf, wi, wpart, b * rows, tv, tinfo, gf, gi)
@@ -950,7 +960,7 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: 
             kick_drift_fast(j, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
     for q in range(gi[I_NWALL] * 6):
         total = 0.0
-        for b in range((n + BLOCK - 1) // BLOCK):
+        for b in range((n + block - 1) // block):
             total += wpart[b * rows + q // 6, q % 6]
         wout[q // 6, q % 6] = total
     if mode >= 1:

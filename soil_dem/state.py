@@ -57,7 +57,8 @@ I_WCAP = 18  # wall rows: triangle t has the contact code -1 - I_WCAP - t
 I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
 I_REV_MAX = 22  # parallel driver: the longest reverse neighbour list of the last build
 I_NBR_MAX = 23  # parallel driver: the longest neighbour list of the last build
-I_SIZE = 24  # slot 19 unused
+I_BLOCK = 19  # parallel driver: particles per block of its force loop (one set of wall rows each)
+I_SIZE = 24
 HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
 
 REAL, INT = "real", "int32"  # element types: the run's precision (f64 or f32), 32-bit integers
