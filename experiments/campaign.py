@@ -369,9 +369,16 @@ def guarded(worker: Callable, spec: PlannedRun, *args) -> dict:
 
 # ---- execution -------------------------------------------------------------------------------------
 
-def _worker_start(parent_pid: int) -> None:
-    """In each worker process: Ctrl-C belongs to the main process, and the worker ends when
-    the main process is gone (killed with SIGKILL, say)."""
+def worker_threads(workers: int) -> int:
+    """CPU threads for each of ``workers`` local worker processes: the cores shared out, at least one."""
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+def _worker_start(parent_pid: int, threads: int) -> None:
+    """In each worker process: Ctrl-C belongs to the main process, the worker ends when the
+    main process is gone (killed with SIGKILL, say), and its simulations use ``threads`` CPU
+    threads (the cores shared among the workers; ``SOIL_DEM_THREADS`` set by the user wins)."""
+    os.environ.setdefault("SOIL_DEM_THREADS", str(threads))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -525,7 +532,8 @@ def _run_pool(pending, worker, args, log, workers, bar, max_attempts) -> None:
     queue = list(pending)
     while queue:
         pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=get_context("spawn"),
-                                   initializer=_worker_start, initargs=(os.getpid(),))
+                                   initializer=_worker_start,
+                                   initargs=(os.getpid(), worker_threads(workers)))
         futures = {pool.submit(tracked, str(status_dir), worker, s, *args): s for s in queue}
         queue = []
         broken = False

@@ -40,3 +40,8 @@ def pid_then_sleep(spec, folder):
     (Path(folder) / f"pid-{spec.run_id}").write_text(str(os.getpid()))
     time.sleep(60)
     return {"status": "ok", "response": 0.0}
+
+
+def threads_seen(spec):
+    """The CPU threads a worker's simulations would use (SOIL_DEM_THREADS as the worker sees it)."""
+    return {"status": "ok", "response": float(os.environ.get("SOIL_DEM_THREADS", "0"))}

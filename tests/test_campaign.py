@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from campaign_helpers import dies_once, flaky, square
+from campaign_helpers import dies_once, flaky, square, threads_seen
 from experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, PlannedRun, check_output_folder,
-                                  execute)
+                                  execute, worker_threads)
 
 TESTS_DIR = Path(__file__).parent
 
@@ -119,6 +119,16 @@ def test_output_folder_that_is_a_file_is_refused(tmp_path):
         check_output_folder(tmp_path / "f")
     with pytest.raises(ValueError, match="lies under the file"):
         check_output_folder(tmp_path / "f" / "sub")
+
+
+def test_workers_share_the_cores_out(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert [worker_threads(w) for w in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
+    monkeypatch.undo()
+    monkeypatch.delenv("SOIL_DEM_THREADS", raising=False)
+    log = RunLog.open(tmp_path, ["x"], [])
+    execute(_specs(2), threads_seen, (), log, workers=2, progress=False)
+    assert [float(r["response"]) for r in _csv(tmp_path)] == [float(worker_threads(2))] * 2
 
 
 @pytest.mark.slow
