@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "experiments.rsm_command",
     "experiments.lab",
     "experiments.bench_command",
+    "experiments.export_command",
 )
 
 
