@@ -2,11 +2,15 @@
 
 * **Column collapse** (the cross-check of NOTES): ``particles.count`` grains (5,000) of the
   paper's sizes on a jittered lattice (spacing 1.05 largest diameters) filling a square
-  column ``collapse.column_width_m`` (0.1 m) wide from the floor up, released at rest onto
-  an infinite floor plane of ``collapse.floor_material`` (the soil itself) and run for
+  column ``collapse.column_width_m`` (0.07 m, about 84 mm high) wide from the floor up,
+  released at rest onto an infinite floor plane of ``collapse.floor_material`` (the soil
+  itself) and run for
   ``collapse.steps`` (60,000) steps of the time step (1.2e-5 s), in a box
   ``collapse.domain_half_width_m`` (0.2 m) to each side of the axis.  The rolling model
-  defaults to EPSD here, the one LAMMPS's ``rolling sds`` stands for.
+  defaults to EPSD here, the one LAMMPS's ``rolling sds`` stands for.  The width matters:
+  in LAMMPS without cohesion a 0.07 m column gives a 14 deg heap 16.4 mm high, while a
+  0.05 m (175 mm high) and a 0.1 m (40 mm high) column spread into flat layers 10.2 and
+  10.8 mm high.
 * **Lifting cylinder** (:mod:`experiments.cylinder`, the ``repose`` test's default
   apparatus): the same soil_dem set-up (:func:`experiments.repose.build`: charge, glass
   cylinder, steel plate, symmetry walls of a quarter test), then in LAMMPS the fill settles
@@ -52,7 +56,7 @@ THERMO_EVERY_S = 0.05
 
 @dataclass(frozen=True)
 class CollapseSpec:
-    column_width_m: float = 0.1
+    column_width_m: float = 0.07  # aspect ~1.2: a measurable heap (0.05 and 0.1 m spread into flat layers)
     floor_material: str = "soil"
     steps: int = 60_000
     domain_half_width_m: float = 0.2
@@ -115,27 +119,32 @@ def build_collapse(test: CollapseSetup, mats, seed: int):
 
 def measure_collapse(sim, test: CollapseSetup) -> dict:
     """Heap of a collapsed column (either engine's state as a Simulation): angle, height,
-    R95 about the column axis, status."""
+    R95 about the column axis, status, and the mean of the sector readings also where the
+    status is ``flat`` (no angle of repose, but the flanks still compare)."""
     act = sim.active()
     x, r = sim.positions()[act], sim.radii()[act]
     m = test.measurement
     heap = measure_heap(x, r, plate_centre_xy=(0.0, 0.0), plate_radius_m=test.collapse.domain_half_width_m,
                         plate_top_z_m=0.0, n_sectors=m.n_sectors, lower_fraction=m.lower_fraction,
                         upper_fraction=m.upper_fraction, axis="centroid", refine_axis=True).to_dict()
+    readings = [a for a in heap["angles_deg"] if a is not None]
     return {"status": heap["status"], "message": heap["message"],
             "angle_of_repose_deg": heap["angle_of_repose_deg"], "angle_sd_deg": heap["angle_sd_deg"],
+            "flank_angle_deg": float(np.mean(readings)) if readings else None,
             "wall_angle_deg": heap["wall_angle_deg"], "heap_height_m": heap["heap_height_m"],
             "r95_m": _r95(x), "particles": int(act.sum())}
 
 
 def run_collapse(config: dict, *, progress: bool = False) -> dict:
-    """The collapse in soil_dem: measurement plus wall and CPU time of the run."""
+    """The collapse in soil_dem: measurement plus wall and CPU time of the time stepping (the
+    first step, which loads the kernels, left out of the times)."""
     test, mats = parse_collapse(config)
     sim = build_collapse(test, mats, int(config.get("seed", 1)))
+    sim.step(1)
     wall, cpu = time.perf_counter(), time.process_time()
-    sim.step(test.collapse.steps)
+    sim.step(test.collapse.steps - 1)
     return {**measure_collapse(sim, test), "wall_s": time.perf_counter() - wall,
-            "cpu_s": time.process_time() - cpu, "steps": test.collapse.steps}
+            "cpu_s": time.process_time() - cpu, "timed_steps": test.collapse.steps - 1}
 
 
 def _r95(positions_m: np.ndarray) -> float:

@@ -3,13 +3,15 @@
 The executables come from the environment that runs Python (``pip install lammps mpich``
 puts ``lmp`` and ``mpirun`` in its ``bin`` folder) or else from the PATH.  The run happens in
 the deck's folder (its scripts name their files relative to it), with one OpenMP thread per
-rank, writing ``log.<script>.<ranks>``; a failed run raises with the end of the log.
+rank, writing ``log.<script>.<ranks>``; a failed run raises with the end of the log, and an
+interrupted or timed-out one ends every process it started.
 """
 from __future__ import annotations
 
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -58,13 +60,20 @@ def run_script(folder: str | Path, script: str, *, ranks: int = 1, timeout_s: fl
     if ranks > 1:
         command = [executable("mpirun"), "-np", str(ranks)] + command
     start = time.perf_counter()
-    done = subprocess.run(command, cwd=folder, capture_output=True, text=True, timeout=timeout_s,
-                          env=dict(os.environ, OMP_NUM_THREADS="1"),
-                          preexec_fn=(lambda: os.nice(nice)) if nice else None)
+    # a session of its own, so that an interrupted or timed-out run ends mpirun and every rank
+    process = subprocess.Popen(command, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env=dict(os.environ, OMP_NUM_THREADS="1"), start_new_session=True,
+                               preexec_fn=(lambda: os.nice(nice)) if nice else None)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout_s)
+    except BaseException:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+        raise
     wall = time.perf_counter() - start
     text = log.read_text() if log.exists() else ""
-    if done.returncode != 0 or re.search(r"^ERROR", text, re.MULTILINE):
-        tail = "\n".join((done.stdout + done.stderr + text).splitlines()[-30:])
-        raise RuntimeError(f"LAMMPS failed on {folder / script} ({ranks} rank(s), exit {done.returncode}):\n{tail}")
+    if process.returncode != 0 or re.search(r"^ERROR", text, re.MULTILINE):
+        tail = "\n".join((stdout + stderr + text).splitlines()[-30:])
+        raise RuntimeError(f"LAMMPS failed on {folder / script} ({ranks} rank(s), exit {process.returncode}):\n{tail}")
     loops = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps", text)
     return LammpsRun(script, ranks, wall, sum(float(t) for t, _ in loops), sum(int(s) for _, s in loops), log)
