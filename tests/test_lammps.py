@@ -186,6 +186,7 @@ def _two_grains(tmp_path, **kw):
 def test_bad_input_to_the_export_is_refused_naming_the_key(tmp_path, change, key):
     with pytest.raises(ValueError, match=re.escape(key)):
         _two_grains(tmp_path, **change)
+    assert not (tmp_path / deck.MODEL_FILE).exists()  # refused before anything is written
 
 
 def test_a_missing_interaction_and_bad_options_are_named(tmp_path):
@@ -272,6 +273,24 @@ def test_normal_restitution_through_the_exported_deck(tmp_path, partner, damping
     v = read_dump(tmp_path / deck.FINAL_DUMP).vectors("vx", "vy", "vz")
     rebound = (v[1, 0] - v[0, 0]) / speed if partner == "grain" else v[0, 2] / speed
     assert rebound == pytest.approx(expected, rel=0.01)
+
+
+@needs_lammps
+def test_a_hertz_impact_is_the_same_in_both_engines_at_the_papers_time_step(tmp_path):
+    """At 1.2e-5 s the contact lasts ~23 steps and both integrators miss the input restitution
+    by ~4 %, by the same amount: soil_dem's law and the exported one are the same law."""
+    mats = _mats(surface_energy_j_m2=0.0)
+    kw = dict(positions_m=[[0, 0, 0], [2 * R_GRAIN + 1e-4, 0, 0]], radii_m=[R_GRAIN] * 2, material="soil",
+              velocities_m_s=[[0.25, 0, 0], [-0.25, 0, 0]], settings=NO_GRAVITY)
+    steps = int(2e-3 / NO_GRAVITY.time_step_s)
+    export_packing(tmp_path, mats, steps=steps, box_min_m=[-0.02] * 3, box_max_m=[0.02] * 3, **kw)
+    _run(tmp_path, "in.packing")
+    v_lammps = read_dump(tmp_path / deck.FINAL_DUMP).vectors("vx", "vy", "vz")
+    sim = sd.Simulation(mats, domain_min_m=(-0.02,) * 3, domain_max_m=(0.02,) * 3, **kw)
+    sim.step(steps)
+    v_ours = sim.velocities()
+    assert (v_lammps[1, 0] - v_lammps[0, 0]) / 0.5 == pytest.approx(0.2514, abs=1e-4)
+    np.testing.assert_allclose(v_lammps[:, 0], v_ours[:, 0], rtol=1e-9)
 
 
 @pytest.fixture(scope="module")

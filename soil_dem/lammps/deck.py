@@ -109,7 +109,7 @@ def wall_lines(wall, index: int, spec: ModelSpec, largest_radius_m: float,
     disks, cylinders) for soil_dem wall ``wall`` (``index``-th), one fix per atom type;
     ``move_z_variable`` names an equal-style variable that lifts a region wall along z."""
     name = _wall_name(wall, index)
-    geometry, region = _wall_geometry(wall, index, name, largest_radius_m, move_z_variable)
+    geometry, region = _wall_geometry(wall, index, f"wall_{name}", largest_radius_m, move_z_variable)
     lines = comment(f"wall {name} ({type(wall).__name__}, {wall.material})")
     if region:
         lines.append(region)
@@ -126,13 +126,19 @@ def wall_lines(wall, index: int, spec: ModelSpec, largest_radius_m: float,
     return WallFixes(lines, fix_ids)
 
 
+def check_walls(walls, largest_radius_m: float) -> None:
+    """Refuse, naming the wall, what :func:`wall_lines` cannot write (before any file is)."""
+    for k, wall in enumerate(walls):
+        _wall_geometry(wall, k, f"wall_{_wall_name(wall, k)}", largest_radius_m, None)
+
+
 def _wall_name(wall, index: int) -> str:
     raw = wall.name or f"{type(wall).__name__.lower()}{index}"
     return "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in raw)
 
 
 def _wall_geometry(wall, index: int, name: str, largest_radius_m: float, move_z_variable):
-    """(geometry arguments of the fix, region command or None)."""
+    """(geometry arguments of the fix, the command of region ``name`` or None)."""
     from ..walls import Cylinder, Disk, Plane
     where = f"walls[{index}] ({type(wall).__name__} {wall.name or '-'})"
     moving = any(v != 0 for v in (*wall.velocity_m_s, *wall.angular_velocity_rad_s)) or wall.servo is not None

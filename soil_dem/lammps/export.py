@@ -64,6 +64,7 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
     options = options or ExportOptions(rolling_damping_ratio=settings.rolling_damping_ratio)
     types = TypeTable.from_particles(material, r)
     _check_materials(materials, types, walls)
+    deck.check_walls(walls, float(r.max()))
     _check_time_step(materials, types, settings)
     spec = deck.ModelSpec(types=types, materials=materials, options=options,
                           time_step_s=settings.time_step_s, skin_m=settings.skin_fraction * float(r.min()))
