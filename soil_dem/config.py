@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import tomllib
 import typing
 from importlib import resources
@@ -105,6 +106,18 @@ def material_set(data: dict) -> MaterialSet:
         mats.add_interaction(from_dict(Interaction, {**table, "materials": tuple(names)},
                                        f"interactions.{pair}"))
     return mats
+
+
+def materials_toml(materials: MaterialSet, header: str = "") -> str:
+    """The ``[materials.*]`` and ``[interactions.*]`` tables of a material TOML: the inverse
+    of ``material_set(load_toml(...))``."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    tables = [(f"materials.{m.name}", to_dict(m), "name") for m in materials.materials.values()]
+    tables += [(f"interactions.{'-'.join(i.materials)}", to_dict(i), "materials") for i in materials.interactions.values()]
+    for title, table, own_key in tables:
+        lines += ["", f"[{title}]"]
+        lines += [f"{key} = {json.dumps(value)}" for key, value in table.items() if key != own_key and value is not None]
+    return "\n".join(lines).lstrip("\n") + "\n"
 
 
 def parse_value(text: str) -> Any:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import materials_toml
 from ..io_utils import atomic_write_json, atomic_write_text
 from ..materials import MaterialSet, rayleigh_time_step
 from ..settings import SimulationSettings
@@ -78,7 +79,9 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
                     angular_velocities_rad_s=angular_velocities_rad_s)
     atomic_write_text(folder / deck.MODEL_FILE, "\n".join(deck.model_lines(spec, title)) + "\n")
     types.write(folder / TYPES_FILE)
-    atomic_write_text(folder / MATERIALS_FILE, materials_toml(materials))
+    atomic_write_text(folder / MATERIALS_FILE, materials_toml(
+        materials, f"Materials and interactions of this deck ({title}); read them with\n"
+                   "soil_dem.material_set(soil_dem.load_toml(path)), or pass the file as --config."))
     warnings = ()
     if settings.rolling_model != "epsd":
         warnings = (f"simulation.rolling_model = {settings.rolling_model!r} has no LAMMPS counterpart; the deck "
@@ -163,27 +166,6 @@ def walls_lines(exported: DeckFolder, walls, largest_radius_m: float,
         lines += fixes.lines + [""]
         fix_ids.append(fixes.fix_ids)
     return lines, fix_ids
-
-
-def materials_toml(materials: MaterialSet) -> str:
-    """[materials.*] and [interactions.*] tables (the keys of a soil_dem material TOML)."""
-    from ..config import to_dict
-    lines = ["# Materials and interactions of this deck (soil_dem's keys: soil_dem.material_set(load_toml(...)))"]
-    for m in materials.materials.values():
-        lines += ["", f"[materials.{m.name}]"] + _toml_pairs(to_dict(m), skip=("name",))
-    for inter in materials.interactions.values():
-        lines += ["", f"[interactions.{'-'.join(inter.materials)}]"] + _toml_pairs(to_dict(inter), skip=("materials",))
-    return "\n".join(lines) + "\n"
-
-
-def _toml_pairs(table: dict, skip: tuple) -> list[str]:
-    import json
-    out = []
-    for key, value in table.items():
-        if key in skip or value is None:
-            continue
-        out.append(f"{key} = {json.dumps(value) if isinstance(value, str) else repr(float(value))}")
-    return out
 
 
 def _check_materials(materials: MaterialSet, types: TypeTable, walls) -> None:
