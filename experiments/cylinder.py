@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .common import SettleMonitor
+from .common import Progress, SettleMonitor
 from .specimen import fill_cylinder, random_velocities, settle, steps_of
 
 MIN_GRAIN_DIAMETERS = 3.0
@@ -172,9 +172,13 @@ def form_heap(sim, test, geometry: CylinderSpec, *, label: str, progress: bool, 
     standing = {"at_rim_m": None}
     still = SettleMonitor(test.fill.settle_speed_m_s, 0.0)
 
+    lift_s = (geometry.height_m + clear_at) / geometry.lift_speed_m_s
+    bar = Progress(lift_s, f"{label} lift", progress)
+
     def lift(s) -> bool:
         rim, top = float(s.wall_state()[WALL, 2]), _highest_top(s)
         curve.append((s.time_s, rim, top, float(s.wall_forces()[WALL, 2])))
+        bar.show(s.time_s - fill_end_s, f"rim {1e3 * rim:6.1f} mm, soil top {1e3 * top:6.1f} mm")
         if recorder is not None:
             recorder.frame(s, None)
         if rim > STANDING_RIM_DIAMETERS * geometry.diameter_m and still.update(s) and not _ran_out(s, geometry, d_max):
@@ -182,8 +186,10 @@ def form_heap(sim, test, geometry: CylinderSpec, *, label: str, progress: bool, 
             return True
         return rim > top + clear_at or rim > geometry.height_m
 
-    sim.run(duration_s=(geometry.height_m + clear_at) / geometry.lift_speed_m_s,
-            callback=lift, every=steps_of(sim, LIFT_CHECK_S))
+    try:
+        sim.run(duration_s=lift_s, callback=lift, every=steps_of(sim, LIFT_CHECK_S))
+    finally:
+        bar.done()
     sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, 0.0))
     cleared = standing["at_rim_m"] is not None or (curve[-1][1] > _highest_top(sim) + clear_at if curve else False)
     sim.set_wall_enabled(WALL, False)  # taken away
