@@ -8,6 +8,8 @@ from pathlib import Path
 
 from soil_dem import bench
 
+from .common import help_formatter
+
 __all__ = ["add_command", "add_arguments", "run_bench", "main"]
 
 
@@ -34,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="start from this state instead: columns x,y,z,radius_m (m), at rest")
     parser.add_argument("--driver", choices=("auto", "serial", "parallel"), default="auto",
                         help="engine driver (default auto)")
-    parser.add_argument("--precision", choices=("f64", "f32"), default="f64")
+    parser.add_argument("--precision", choices=("f64", "f32"), default="f64", help="floating-point precision of the engine arrays (default f64)")
     parser.add_argument("--no-jkr", action="store_true", help="surface energy 0 (Hertz-Mindlin)")
     parser.add_argument("--seed", type=int, default=1, help="column placement seed (default 1)")
     parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="FILE",
@@ -48,7 +50,7 @@ def add_command(subparsers) -> argparse.ArgumentParser:
     """Register ``bench`` on an ``argparse`` sub-parsers object."""
     parser = subparsers.add_parser(
         "bench", help="engine throughput on the formed heap and a collapsing column, 1 and 2 threads",
-        description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+        description=bench.__doc__, formatter_class=help_formatter())
     add_arguments(parser)
     parser.set_defaults(func=run_bench)
     return parser
@@ -57,7 +59,7 @@ def add_command(subparsers) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python tools/bench.py``)."""
     parser = argparse.ArgumentParser(prog="bench", description=bench.__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     formatter_class=help_formatter())
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

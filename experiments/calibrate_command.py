@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import seed_number
+from .common import help_formatter, seed_number
 from .pipeline import CORRECTION_BUDGET
 
 
@@ -14,7 +14,7 @@ def add_command(subparsers) -> None:
     known = ", ".join(f"{n} ({t} test)" for n, t in responses().items() if not t.startswith("synthetic"))
     p = subparsers.add_parser(
         "calibrate", help="calibrate contact parameters against a measured response",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=help_formatter(),
         description="Calibrate the soil-soil contact parameters so that a virtual test reproduces the "
                     "measured response.  --strategy pipeline (the default, the main job): screen the "
                     "factor box at the quick fidelity, search it with a Gaussian-process surrogate, "

@@ -15,7 +15,7 @@ import sys
 import threading
 
 from . import virtual_test
-from .common import add_test_arguments, command_config
+from .common import add_test_arguments, command_config, help_formatter
 
 # module (inside ``experiments``) -> the command(s) it provides besides the virtual tests
 COMMAND_MODULES = (
@@ -32,7 +32,7 @@ def add_test_command(subparsers, test: virtual_test.VirtualTest, name: str, fixe
     """``soil-dem NAME``: run ``test`` once (``fixed``: --set items of an alias)."""
     p = subparsers.add_parser(name, help=test.help if not fixed else f"soil-dem {test.name} with {', '.join(fixed)}",
                               description=test.description or test.help,
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=help_formatter())
     add_test_arguments(p, fidelity_help=test.fidelity_help or "quick or paper fidelity",
                        set_example=test.set_example, record_help=test.record_help)
     if test.add_arguments is not None and not fixed:

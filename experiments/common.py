@@ -70,7 +70,12 @@ def help_formatter():
     import argparse
 
     class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-        pass
+        def _get_help_string(self, action):
+            # an option whose help already names its default, or that has none, is left as it is
+            text = action.help or ""
+            if action.default is None or action.default is False or "default" in text:
+                return text
+            return super()._get_help_string(action)
     return Formatter
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from soil_dem.io_utils import atomic_write_json
 
-from .common import seed_number
+from .common import help_formatter, seed_number
 
 __all__ = ["add_command", "run_export", "run_import"]
 
@@ -30,10 +30,10 @@ def add_command(subparsers) -> None:
     from .lammps_decks import TESTS
     defaults = ExportOptions()
     export = subparsers.add_parser("export", help="write a virtual test as a deck of another engine (LAMMPS)",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                                   description=__doc__, formatter_class=help_formatter())
     engines = export.add_subparsers(dest="engine", required=True, metavar="ENGINE")
     p = engines.add_parser("lammps", help="LAMMPS 2025 deck (pair_style granular): data file, model, test script",
-                           description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                           description=__doc__, formatter_class=help_formatter())
     p.add_argument("--test", choices=TESTS, required=True, help="which virtual test")
     p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
     p.add_argument("--fidelity", choices=("quick", "paper"), default="quick",
@@ -56,7 +56,7 @@ def add_command(subparsers) -> None:
     p.set_defaults(func=run_export)
 
     back = subparsers.add_parser("import", help="read another engine's result back (a LAMMPS dump) and measure it",
-                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                                 description=__doc__, formatter_class=help_formatter())
     engines = back.add_subparsers(dest="engine", required=True, metavar="ENGINE")
     q = engines.add_parser("lammps", help="measure the heap of a LAMMPS dump of an exported test")
     q.add_argument("--dump", required=True, help="the dump (final.dump of an exported deck)")

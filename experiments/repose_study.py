@@ -24,7 +24,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_text
 
 from .calibrate import check_workers
-from .common import seed_number
+from .common import help_formatter, seed_number
 from .campaign import TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
@@ -273,7 +273,7 @@ def add_command(subparsers) -> None:
     import argparse
     p = subparsers.add_parser(
         "repose-study", help="clog map and size convergence of the angle-of-repose apparatus",
-        description=__doc__.split("\n\n")[1], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        description=__doc__.split("\n\n")[1], formatter_class=help_formatter())
     p.add_argument("study", choices=("clog-map", "convergence"), help="which study")
     p.add_argument("--out", required=True, help="study folder (resumed if it exists)")
     p.add_argument("--variants", default=None,
