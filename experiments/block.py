@@ -57,7 +57,7 @@ from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import BondSettings, SimulationSettings
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
+from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number, engine_info,
                      experiment_config, parse_sections)
 from .plotting import figure, save_png
 from .specimen import (ParticleSpec, PourSpec, SettleSpec, WallDrawing, fill_cylinder, fit_time_step,
@@ -540,6 +540,7 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
         "fidelity_note": FIDELITY_NOTE.get(fidelity, ""),
         "recording": str(record) if record else None,
         "config": copy.deepcopy(config),
+        "engine": engine_info(),
     }
     if out_dir is not None:
         out = Path(out_dir)

@@ -65,6 +65,12 @@ def add_test_arguments(p, *, fidelity_help: str, set_example: str, record_help: 
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
 
+def engine_info() -> dict:
+    """For a result file: what the engine ran on (:func:`soil_dem.runtime.describe`)."""
+    from soil_dem import runtime
+    return runtime.describe()
+
+
 def help_formatter():
     """An argparse formatter that keeps the description's layout and shows every default."""
     import argparse

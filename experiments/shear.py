@@ -69,7 +69,7 @@ from soil_dem.materials import MaterialSet, effective_youngs_modulus
 from soil_dem.settings import BondSettings, SimulationSettings
 from soil_dem.walls import Cylinder, Disk, Servo
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number,
+from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number, engine_info,
                      experiment_config, parse_sections)
 from .plotting import figure, save_png
 from .specimen import (InsertionSpec, ParticleSpec, PourRecording, SettleSpec, fill_cylinder,
@@ -945,6 +945,7 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
         "fidelity": fidelity,
         "fidelity_note": FIDELITY_NOTE.get(fidelity, ""),
         "config": copy.deepcopy(config),
+        "engine": engine_info(),
     }
     if out is not None:
         _plot_curves(runs, out / "curves.png")

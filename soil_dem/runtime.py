@@ -40,8 +40,29 @@ def init(arch: str | None = None, precision: str | None = None, threads: int = 0
     extra = {"cpu_max_num_threads": threads} if threads > 0 else {}
     ti.init(arch=getattr(ti, ARCHES[arch]), default_fp=fp, default_ip=ti.i32,
             offline_cache=True, log_level=ti.WARN, **extra)
-    _STATE.update(arch=arch, precision=precision)
+    _STATE.update(arch=arch, precision=precision, backend=_backend())
     return arch, precision
+
+
+def _backend() -> str:
+    """The backend Taichi actually runs on ("x64", "arm64", "cuda", ...): Taichi falls back to
+    the CPU, with a warning only, when the GPU asked for is not there."""
+    from taichi.lang import impl
+    return str(impl.current_cfg().arch).split(".")[-1]
+
+
+def describe() -> dict:
+    """What the engine of this process runs on, for a result file: the arch asked for, the
+    backend in use (``cpu`` when Taichi fell back to it), precision and CPU threads."""
+    if not _STATE:
+        return {"arch_requested": None, "arch": None, "backend": None, "precision": None, "threads": None}
+    backend = _STATE["backend"]
+    actual = "cpu" if backend in ("x64", "arm64") else backend
+    info = {"arch_requested": _STATE["arch"], "arch": actual, "backend": backend,
+            "precision": _STATE["precision"], "threads": threads()}
+    if _STATE["arch"] != actual and not (_STATE["arch"] == "gpu" and actual != "cpu"):
+        info["note"] = f"simulation.arch = {_STATE['arch']} is not available here; ran on {actual}"
+    return info
 
 
 def numpy_float():

@@ -250,3 +250,13 @@ def test_rayleigh_time_step_of_paper_soil():
     g, rho, nu = 5.74e6, 1622.5, 0.3
     assert dt == pytest.approx(math.pi * 1e-3 * math.sqrt(rho / g) / (0.1631 * nu + 0.8766))
     assert 1.2e-5 / dt < 0.25  # the paper's step is ~21 % of Rayleigh
+
+
+def test_the_engine_description_names_a_cpu_fallback(monkeypatch):
+    from soil_dem import runtime
+    runtime.init()  # the suite's process runs on the CPU
+    assert runtime.describe()["arch"] == "cpu" and runtime.describe()["backend"] in ("x64", "arm64")
+    monkeypatch.setitem(runtime._STATE, "arch", "cuda")  # as if cuda had been asked for, on a CPU-only machine
+    info = runtime.describe()
+    assert info["arch_requested"] == "cuda" and info["arch"] == "cpu"
+    assert "simulation.arch = cuda is not available here; ran on cpu" in info["note"]

@@ -46,6 +46,7 @@ def test_small_heap_forms_and_is_measured(small_heap):
                 "dimensionless"):
         assert key in on_disk
     assert on_disk["config"]["interactions"]["soil-soil"]["surface_energy_j_m2"] == 0
+    assert on_disk["engine"]["arch"] == "cpu" and on_disk["engine"]["precision"] == "f64"
     assert on_disk["geometry"]["outlet_diameter_m"] == 0.016  # given, not derived
     assert (out / "profile.csv").read_text().startswith("sector,")
     assert (out / "heap.png").stat().st_size > 1000
