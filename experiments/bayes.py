@@ -1,7 +1,7 @@
 """Sequential (Bayesian) calibration: ``soil-dem calibrate --strategy bayes``.
 
 The same factors, bounds, responses, targets, fidelity, workers, seeds and output folder as
-the CCD campaign (:mod:`experiments.calibrate`), but the runs are chosen one batch at a time:
+the CCD campaign (:mod:`soil_dem.experiments.calibrate`), but the runs are chosen one batch at a time:
 
 1. a space-filling start: a Latin hypercube (centred-discrepancy optimised) of ``initial``
    points in the box (log10 axis for ``:log`` factors), plus ``initial_replicates`` more
@@ -29,7 +29,7 @@ that batch and goes on with the same decisions.  Seeds: the n-th search/start ru
 proposal order) uses ``seed + n``; verification round r, seed j uses
 ``seed + 1000 + r * verification_seeds + j`` (round 0 = the CCD's verification seeds).
 
-Several responses: each response belongs to a virtual test (:mod:`experiments.virtual_test`), every point
+Several responses: each response belongs to a virtual test (:mod:`soil_dem.experiments.virtual_test`), every point
 runs each test involved once per seed, and all responses of one test come from the same run.
 The consistent set (every surrogate mean within its tolerance, P(feasible) >= 0.5) is
 reported with its size, per-factor ranges and the surrogate sd there; with several responses

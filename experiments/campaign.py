@@ -393,7 +393,7 @@ def _worker_start(parent_pid: int, threads: int) -> None:
 
 def tracked(status_dir: str, worker: Callable, spec: PlannedRun, *args) -> dict:
     """:func:`guarded` that leaves ``status_dir/<run_id>.json`` while it runs: the worker's pid
-    and its progress (see :func:`experiments.common.report_progress_to`)."""
+    and its progress (see :func:`soil_dem.experiments.common.report_progress_to`)."""
     from .common import report_progress_to
     marker = Path(status_dir) / f"{spec.run_id}.json"
     atomic_write_json(marker, {"pid": os.getpid(), "started": time.time()})

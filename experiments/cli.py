@@ -1,6 +1,6 @@
 """``soil-dem``: a thin command line over the experiments.
 
-Every registered virtual test (:mod:`experiments.virtual_test`) gets a command of its own
+Every registered virtual test (:mod:`soil_dem.experiments.virtual_test`) gets a command of its own
 name (and of each of its aliases) with the shared options (:func:`add_test_arguments`) and
 its own; the other commands live in their own modules, which expose
 ``add_command(subparsers)``.  The function a command registers with ``set_defaults(func=...)``
@@ -19,12 +19,12 @@ from .common import add_test_arguments, command_config, help_formatter
 
 # module (inside ``experiments``) -> the command(s) it provides besides the virtual tests
 COMMAND_MODULES = (
-    "experiments.calibrate_command",
-    "experiments.repose_study",
-    "experiments.rsm_command",
-    "experiments.lab",
-    "experiments.bench_command",
-    "experiments.export_command",
+    "soil_dem.experiments.calibrate_command",
+    "soil_dem.experiments.repose_study",
+    "soil_dem.experiments.rsm_command",
+    "soil_dem.experiments.lab",
+    "soil_dem.experiments.bench_command",
+    "soil_dem.experiments.export_command",
 )
 
 

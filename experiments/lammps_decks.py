@@ -11,8 +11,8 @@
   in LAMMPS without cohesion a 0.07 m column gives a 14 deg heap 16.4 mm high, while a
   0.05 m (175 mm high) and a 0.1 m (40 mm high) column spread into flat layers 10.2 and
   10.8 mm high.
-* **Lifting cylinder** (:mod:`experiments.cylinder`, the ``repose`` test's default
-  apparatus): the same soil_dem set-up (:func:`experiments.repose.build`: charge, glass
+* **Lifting cylinder** (:mod:`soil_dem.experiments.cylinder`, the ``repose`` test's default
+  apparatus): the same soil_dem set-up (:func:`soil_dem.experiments.repose.build`: charge, glass
   cylinder, steel plate, symmetry walls of a quarter test), then in LAMMPS the fill settles
   (``fill``: soil_dem's settle criterion as an input-script loop), the cylinder (a moving
   ``region cylinder ... open 1 open 2``) is lifted at ``cylinder.lift_speed_m_s`` until its
@@ -22,7 +22,7 @@
 
 Both decks write ``final.dump``; :func:`measure_dump` reads it back through a
 :class:`~soil_dem.simulation.Simulation` (:func:`soil_dem.lammps.simulation_from_dump`) and
-measures it with :func:`experiments.heap_angle.measure_heap`, as :func:`measure_collapse`
+measures it with :func:`soil_dem.experiments.heap_angle.measure_heap`, as :func:`measure_collapse`
 measures soil_dem's own run: angle of repose, heap height, R95 (the radius about the column
 axis within which 95 % of the grains lie).
 """

@@ -12,7 +12,7 @@ resumable campaign in ``DIR``:
    log-scaled factor's upper bound cut to one half-decade beyond the highest value that still
    gave a response (where plugs take over), so the target stays bracketed.
 2. **Search** (quick fidelity, ``DIR/search``): the sequential Bayesian calibration
-   (:mod:`experiments.bayes`) inside the search box, learning from the screen runs as well,
+   (:mod:`soil_dem.experiments.bayes`) inside the search box, learning from the screen runs as well,
    in batches that keep every worker busy, verified at the quick fidelity with fresh seeds.
 3. **Correct and verify** (reference fidelity, kind ``reference`` / ``verification``): the
    reference fidelity at the quick optimum with ``reference_seeds`` seeds not used before.  The
@@ -27,7 +27,7 @@ resumable campaign in ``DIR``:
    the preset with the calibrated values, which ``soil-dem repose --config`` and
    ``soil_dem.material_set(soil_dem.load_toml(...))`` load.
 
-Seeds: screen point i uses ``seed + i``; the search uses :mod:`experiments.bayes`'s seeds from
+Seeds: screen point i uses ``seed + i``; the search uses :mod:`soil_dem.experiments.bayes`'s seeds from
 ``seed + 100``; reference round r seed j uses ``seed + 2000 + 100 r + j``.
 """
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Virtual angle-of-repose test (the paper's calibration experiment), with two apparatus.
 
 ``repose.apparatus = "cylinder"`` (the default) fills a glass cylinder standing on the steel
-plate and lifts it (:mod:`experiments.cylinder`), which never clogs; ``"funnel"`` pours the
-soil through a glass funnel onto the plate (:mod:`experiments.funnel`, the paper's test).  Either way the
-heap is measured by :mod:`experiments.heap_angle` (8 sector readings, flank fit over 0.2-0.8
+plate and lifts it (:mod:`soil_dem.experiments.cylinder`), which never clogs; ``"funnel"`` pours the
+soil through a glass funnel onto the plate (:mod:`soil_dem.experiments.funnel`, the paper's test).  Either way the
+heap is measured by :mod:`soil_dem.experiments.heap_angle` (8 sector readings, flank fit over 0.2-0.8
 of the heap height).  ``soil-dem repose --apparatus funnel|cylinder``; ``soil-dem funnel``
 is the funnel case.
 

@@ -9,7 +9,7 @@
   apparatus variant, with the wall and CPU time of every run.  From it the quick and the
   reference (``paper``) fidelities are chosen.
 
-Every run is a row of ``DIR/runs.csv`` (:mod:`experiments.campaign`): a study killed part-way
+Every run is a row of ``DIR/runs.csv`` (:mod:`soil_dem.experiments.campaign`): a study killed part-way
 resumes where it stopped, and a larger one (more sizes, more seeds) reuses the runs it shares.
 ``DIR/summary.md`` and ``DIR/<study>.png`` are rewritten from the runs at the end.
 """

@@ -27,7 +27,7 @@ Measurements (stresses on the nominal area A = pi D^2 / 4, as in the lab):
   of shearing to the peak); the shear-plane normal stress (platen + ring friction + weight of the
   upper half) is reported too;
 - peak = maximum of the curve binned in ``shear.bin_width_m`` steps;
-- Mohr-Coulomb c, phi by ``experiments.lab.formulas.fit_mohr_coulomb`` on (normal, peak), beside
+- Mohr-Coulomb c, phi by ``soil_dem.experiments.lab.formulas.fit_mohr_coulomb`` on (normal, peak), beside
   the lab points (the paper's Table 1, ``lab.table_csv``).
 
 Checks, reported and warned about: box diameter and height against the largest particle
@@ -806,7 +806,7 @@ def bond_summary(sim, tracker: BondTracker, test: ShearSetup) -> dict:
 # ----------------------------------------------------------------------------- the series
 
 def lab_points(test: ShearSetup) -> dict | None:
-    """The lab's peak strengths and Mohr-Coulomb fit (``experiments.lab``), or None."""
+    """The lab's peak strengths and Mohr-Coulomb fit (``soil_dem.experiments.lab``), or None."""
     if test.lab.table_csv.lower() == "none":
         return None
     from .lab.tables import read_sheet, reduce_direct_shear

@@ -156,7 +156,7 @@ def synthetic_bayes_runs(seed: int, out: str | Path, target: float = 36.6, toler
 
 def synthetic_ccd_runs(seed: int, out: str | Path, target: float = 36.6, tolerance: float = 0.5,
                        noise: float = 1.0, design: str = "ccd", replicates: int = 1) -> dict:
-    """The real CCD campaign (:func:`experiments.calibrate.calibrate`) on the synthetic funnel;
+    """The real CCD campaign (:func:`soil_dem.experiments.calibrate.calibrate`) on the synthetic funnel;
     runs used and outcome."""
     from .calibrate import calibrate
     report = calibrate(factors=SYNTHETIC_FACTORS, design=design, response="synthetic_angle_deg",

@@ -3,7 +3,7 @@
 A *virtual test* turns a configuration into responses (numbers a calibration can match, such
 as ``angle_of_repose_deg``) and output files::
 
-    from experiments import virtual_test
+    from soil_dem.experiments import virtual_test
     test = virtual_test.get("repose")
     config = test.default_config("quick", "saline-soil", ["soil-soil.restitution=0.3"], seed=2)
     result = test.run(config, out_dir="out", progress=False)
@@ -24,11 +24,11 @@ from typing import Callable
 
 # the modules that define the built-in tests, in command-line order
 MODULES = (
-    "experiments.repose",
-    "experiments.density",
-    "experiments.shear",
-    "experiments.block",
-    "experiments.synthetic",
+    "soil_dem.experiments.repose",
+    "soil_dem.experiments.density",
+    "soil_dem.experiments.shear",
+    "soil_dem.experiments.block",
+    "soil_dem.experiments.synthetic",
 )
 
 

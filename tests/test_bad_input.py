@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from experiments.cli import main
+from soil_dem.experiments.cli import main
 
 CHEAP = ["--quiet"]
 

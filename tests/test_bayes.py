@@ -9,9 +9,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from experiments import synthetic, virtual_test
-from experiments.bayes import ResponseTarget, bayes_calibrate, parse_responses
-from experiments.synthetic import (SYNTHETIC_FACTORS, synthetic_angle, synthetic_bayes_runs, synthetic_ccd_runs,
+from soil_dem.experiments import synthetic, virtual_test
+from soil_dem.experiments.bayes import ResponseTarget, bayes_calibrate, parse_responses
+from soil_dem.experiments.synthetic import (SYNTHETIC_FACTORS, synthetic_angle, synthetic_bayes_runs, synthetic_ccd_runs,
                                    synthetic_cohesion, synthetic_density)
 
 ANGLE = [ResponseTarget("synthetic_angle_deg", 36.6, 0.5)]
@@ -158,8 +158,8 @@ def test_responses_come_from_the_registry_and_a_new_test_plugs_in(tmp_path, monk
                                   "cohesion_kpa=5:1,friction_angle_deg=30:1", budget=1, out=tmp_path / "z")
     # a module that registers a VirtualTest is reached through the generic worker
     (tmp_path / "fake_density_test.py").write_text(textwrap.dedent("""
-        from experiments.synthetic import synthetic_config, synthetic_density_test
-        from experiments.virtual_test import VirtualTest, register
+        from soil_dem.experiments.synthetic import synthetic_config, synthetic_density_test
+        from soil_dem.experiments.virtual_test import VirtualTest, register
 
         def run(config, out_dir=None, record=None, progress=False):
             out = synthetic_density_test(config)
@@ -187,7 +187,7 @@ def test_responses_come_from_the_registry_and_a_new_test_plugs_in(tmp_path, monk
 
 @pytest.mark.slow
 def test_cli_strategy_bayes_and_ccd_defaults_untouched(tmp_path, capsys):
-    from experiments.cli import main
+    from soil_dem.experiments.cli import main
     out = tmp_path / "cli"
     code = main(["calibrate", "--strategy", "bayes", "--factors", SYNTHETIC_FACTORS, "--preset", "synthetic",
                  "--responses", "synthetic_angle_deg=36.6:0.5", "--workers", "1", "--budget", "15", "--seed", "3",

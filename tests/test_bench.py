@@ -1,4 +1,4 @@
-"""Smoke test of ``soil-dem bench`` (soil_dem.bench, experiments.bench_command): tiny runs
+"""Smoke test of ``soil-dem bench`` (soil_dem.bench, soil_dem.experiments.bench_command): tiny runs
 through the command, checking the JSON it writes.  Not a timing test: only the sanity of
 the figures (positive throughput, contacts, memory per grain)."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.bench_command import add_command
+from soil_dem.experiments.bench_command import add_command
 from soil_dem.bench import (column_packing, default_column_width, default_steps, heap_state,
                             read_init_csv)
 

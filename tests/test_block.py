@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from experiments import block
-from experiments.cli import main
+from soil_dem.experiments import block
+from soil_dem.experiments.cli import main
 from soil_dem.recording import BOND_COLORS, read_component, read_recording, recording_times
 
 R = 1e-3
@@ -175,7 +175,7 @@ def test_block_command_prints_config_and_refuses_bad_input(tmp_path, capsys):
 def test_settling_ignores_clamped_grains():
     """A grip moving at its prescribed speed is not 'motion' of the packing."""
     import soil_dem as sd
-    from experiments.common import SettleMonitor
+    from soil_dem.experiments.common import SettleMonitor
     from physics_helpers import materials
     sim = sd.Simulation(materials(), positions_m=[[0, 0, 0.001], [0.01, 0, 0.001]], radii_m=[1e-3, 1e-3],
                         material="p", walls=[sd.Disk("w", radius_m=0.05)],

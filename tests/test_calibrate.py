@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from experiments.calibrate import calibrate, parse_factors
+from soil_dem.experiments.calibrate import calibrate, parse_factors
 
 TINY = ["repose.apparatus=cylinder", "particles.count=500", "particles.radii_m=[0.001]",
         "particles.mass_fractions=[1.0]", "fill.settle_hold_s=0.05", "run.max_time_s=1.0",
@@ -61,8 +61,8 @@ def test_unreachable_target_is_reported_not_calibrated(tiny_campaign, tmp_path):
         calibrate(factors=FACTORS, design="ccd", target=80.0, tolerance=0.5, replicates=1,
                   workers=1, out=out, overrides=TINY, verification_seeds=0, progress=False)
     # the analysis of its runs against that target
-    from experiments.calibrate import analyse_campaign, coded_design, factor_objects
-    from experiments.campaign import RunLog
+    from soil_dem.experiments.calibrate import analyse_campaign, coded_design, factor_objects
+    from soil_dem.experiments.campaign import RunLog
     specs = parse_factors(FACTORS)
     _, extreme, terms = coded_design("ccd", 2, 3)
     log = RunLog.open(out, [s.key for s in specs], [])

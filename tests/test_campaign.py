@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from campaign_helpers import dies_once, flaky, square, threads_seen
-from experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, PlannedRun, check_output_folder,
+from soil_dem.experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, PlannedRun, check_output_folder,
                                   execute, worker_threads)
 
 TESTS_DIR = Path(__file__).parent
@@ -96,7 +96,7 @@ def test_a_folder_in_use_is_refused(tmp_path):
     script = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(TESTS_DIR.parent)!r})
-        from experiments.campaign import CampaignFolder
+        from soil_dem.experiments.campaign import CampaignFolder
         with CampaignFolder({str(tmp_path)!r}, {{"a": 1}}):
             print("locked", flush=True)
             time.sleep(30)
@@ -162,7 +162,7 @@ def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_pat
         import sys
         sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
         from campaign_helpers import pid_then_sleep
-        from experiments.campaign import Interrupted, RunLog, PlannedRun, execute
+        from soil_dem.experiments.campaign import Interrupted, RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])
         specs = [PlannedRun(f"r{{k}}", "design", k, {{"x": float(k)}}) for k in range(4)]
         try:
@@ -195,7 +195,7 @@ def test_workers_end_when_the_main_process_is_killed(tmp_path):
         import sys
         sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
         from campaign_helpers import pid_then_sleep
-        from experiments.campaign import RunLog, PlannedRun, execute
+        from soil_dem.experiments.campaign import RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])
         execute([PlannedRun("r0", "design", 0, {{"x": 0.0}}), PlannedRun("r1", "design", 1, {{"x": 1.0}})],
                 pid_then_sleep, ({str(tmp_path)!r},), log, workers=2, progress=False)
@@ -216,7 +216,7 @@ def test_workers_end_when_the_main_process_is_killed(tmp_path):
 
 def test_progress_reports_runs_in_flight(tmp_path):
     import io
-    from experiments.campaign import _Bar
+    from soil_dem.experiments.campaign import _Bar
     stream = io.StringIO()
     bar = _Bar(10, 3, "runs", True, lambda: "best 35.1", stream=stream)
     bar.running = [(0.4, "fill"), (None, "starting")]

@@ -3,7 +3,7 @@ import argparse
 
 import pytest
 
-from experiments.cli import build_parser
+from soil_dem.experiments.cli import build_parser
 
 
 def _commands():

@@ -106,7 +106,7 @@ def test_every_test_command_takes_a_config_file_then_set(command, key, value, tm
     """--config FILE.toml (same keys as --print-config) is applied, then --set on top."""
     import json
 
-    from experiments.cli import main
+    from soil_dem.experiments.cli import main
     path = tmp_path / "values.toml"
     path.write_text(f"[{key[0]}]\n{key[1]} = {value}\n[interactions.soil-soil]\nrestitution = 0.4\n")
     args = [command, "--out", str(tmp_path), "--config", str(path), "--print-config"]

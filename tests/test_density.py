@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from experiments.cli import main as cli_main
-from experiments.density import (default_config, measure, next_particle_density, parse,
+from soil_dem.experiments.cli import main as cli_main
+from soil_dem.experiments.density import (default_config, measure, next_particle_density, parse,
                                  run_density, slab_volumes, RingSpec)
 
 # monodisperse 1 mm, cohesionless frictional spheres in a 16 mm x 12 mm ring: ~400 particles
@@ -106,7 +106,7 @@ def test_next_particle_density_fixed_point_then_secant():
 
 
 def _command(argv):
-    from experiments.cli import build_parser
+    from soil_dem.experiments.cli import build_parser
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -1,4 +1,4 @@
-"""Tests of the automatic angle-of-repose measurement (experiments.heap_angle).
+"""Tests of the automatic angle-of-repose measurement (soil_dem.experiments.heap_angle).
 
 Synthetic heaps: spheres with radii uniform in 1-2 mm (seeded).  The *surface layer* has
 its particle tops exactly on the cone ``z_top = H - rho tan(theta)`` (centre at
@@ -17,7 +17,7 @@ import os
 import numpy as np
 import pytest
 
-from experiments.heap_angle import (
+from soil_dem.experiments.heap_angle import (
     STATUS_FLAT,
     STATUS_HEAP,
     STATUS_NO_HEAP,

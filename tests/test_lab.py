@@ -9,8 +9,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from experiments import lab
-from experiments.lab import (LabDataError, classify_texture_international, fit_mohr_coulomb,
+from soil_dem.experiments import lab
+from soil_dem.experiments.lab import (LabDataError, classify_texture_international, fit_mohr_coulomb,
                              initial_shear_modulus_pa, k0_jaky, lump_sieve_classes,
                              mass_percentages, poisson_from_k0, proving_ring_stress_kpa,
                              reduce_lab, ring_cutter_density, shear_displacement_mm)

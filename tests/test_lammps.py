@@ -1,4 +1,4 @@
-"""soil_dem -> LAMMPS decks and back (soil_dem.lammps, experiments.lammps_decks).
+"""soil_dem -> LAMMPS decks and back (soil_dem.lammps, soil_dem.experiments.lammps_decks).
 
 The conversions, the dashpot matching, the files and the refusals are checked in Python; the
 checks *through* an exported deck (a two-grain JKR pull-off, normal restitution impacts, the
@@ -201,7 +201,7 @@ def test_a_missing_interaction_and_bad_options_are_named(tmp_path):
 
 
 def test_the_export_commands_refuse_bad_input_naming_it(tmp_path, capsys):
-    from experiments.cli import main
+    from soil_dem.experiments.cli import main
     cases = [(["--test", "collapse", "--set", "collapse.steps=0"], "collapse.steps = 0"),
              (["--test", "collapse", "--set", "collapse.floor_material=wood"], "collapse.floor_material = 'wood'"),
              (["--test", "cylinder", "--set", "repose.apparatus=funnel"], "repose.apparatus = 'funnel'"),
@@ -296,7 +296,7 @@ def test_a_hertz_impact_is_the_same_in_both_engines_at_the_papers_time_step(tmp_
 @pytest.fixture(scope="module")
 def small_decks(tmp_path_factory):
     """The two virtual tests, small and short, exported once."""
-    from experiments import lammps_decks, repose
+    from soil_dem.experiments import lammps_decks, repose
     root = tmp_path_factory.mktemp("decks")
     collapse = lammps_decks.collapse_config(overrides=["particles.count=300", "collapse.steps=400",
                                                         "soil-soil.surface_energy_j_m2=0.05"])
@@ -311,7 +311,7 @@ def small_decks(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["collapse", "cylinder"])
 def test_the_virtual_test_decks_run_unchanged_on_one_and_two_ranks(small_decks, name):
-    from experiments.lammps_decks import measure_dump
+    from soil_dem.experiments.lammps_decks import measure_dump
     exported, script = small_decks[name]
     for ranks in (1, 2):
         done = _run(exported.folder, script, ranks)
@@ -330,7 +330,7 @@ def test_the_virtual_test_decks_run_unchanged_on_one_and_two_ranks(small_decks, 
 def test_the_full_size_decks_parse_in_lammps(tmp_path):
     """The default 5,000-grain collapse and quick cylinder: LAMMPS reads the data file and
     every pair coefficient (``include model.lmp`` + ``run 0``)."""
-    from experiments import lammps_decks, repose
+    from soil_dem.experiments import lammps_decks, repose
     decks = {"collapse": lammps_decks.export_collapse(lammps_decks.collapse_config(), tmp_path / "collapse"),
              "cylinder": lammps_decks.export_cylinder(repose.default_config("quick"), tmp_path / "cylinder")}
     for name, exported in decks.items():

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.campaign import RunLog
-from experiments.pipeline import calibrate_pipeline
-from experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
+from soil_dem.experiments.campaign import RunLog
+from soil_dem.experiments.pipeline import calibrate_pipeline
+from soil_dem.experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
 
 FACTORS = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.05:0.25,"
            "synthetic.rolling_friction=0.10:0.30,synthetic.surface_energy_j_m2=1e-3:0.3:log")
@@ -76,7 +76,7 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     script = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(Path(__file__).parent.parent)!r})
-        from experiments.pipeline import calibrate_pipeline
+        from soil_dem.experiments.pipeline import calibrate_pipeline
         calibrate_pipeline(preset="synthetic", factors={FACTORS!r}, response="synthetic_angle_deg", target=36.6,
                            tolerance=0.5, out={str(out)!r}, seed=4, workers=2, progress=False,
                            overrides=["synthetic.plug=true", "synthetic.quick_offset_deg={OFFSET}",

@@ -7,9 +7,9 @@ import re
 import numpy as np
 import pytest
 
-from experiments import repose
-from experiments.cli import main
-from experiments.repose import default_config, parse, run_repose
+from soil_dem.experiments import repose
+from soil_dem.experiments.cli import main
+from soil_dem.experiments.repose import default_config, parse, run_repose
 from soil_dem.recording import read_recording, recording_times
 
 GRAINS = ["particles.radii_m=[0.001]", "particles.mass_fractions=[1.0]",
@@ -127,7 +127,7 @@ def test_quarter_cylinder_between_symmetry_walls_is_measured_as_the_whole_heap()
     geometry, plate = repose.resolve(test)
     whole, _ = repose.resolve(parse(default_config("quick", overrides=CYLINDER + ["particles.count=1600"]))[0])
     assert geometry.diameter_m == pytest.approx(whole.diameter_m)  # sized as the whole test
-    from experiments import cylinder
+    from soil_dem.experiments import cylinder
     sim, built, _ = repose.build(test, mats, seed=2)
     x, r = sim.positions(), sim.radii()
     assert np.all(x[:, 0] > r) and np.all(x[:, 1] > r)  # the charge lies in the quarter

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import rsm_command
+from soil_dem.experiments import rsm_command
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
 FACTORS = "restitution,static_friction,rolling_friction,surface_energy"

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from experiments.cli import main as cli_main
-from experiments.shear import (contact_estimate, default_config, jkr_overlap, mohr_coulomb, parse,
+from soil_dem.experiments.cli import main as cli_main
+from soil_dem.experiments.shear import (contact_estimate, default_config, jkr_overlap, mohr_coulomb, parse,
                                preflight, run_shear)
 from soil_dem.recording import read_recording
 
@@ -120,7 +120,7 @@ def test_contact_overlap_formulas():
 
 
 def _command(argv):
-    from experiments.cli import build_parser
+    from soil_dem.experiments.cli import build_parser
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -4,11 +4,11 @@
     python tools/lammps_crosscheck.py [--surface-energies 0,0.01,0.1] [--ranks 1,2] [--out DIR]
 
 For each surface energy (soil-soil ``surface_energy_j_m2``): export the collapse
-(:mod:`experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor),
+(:mod:`soil_dem.experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor),
 run it with LAMMPS on each rank count, run the same packing in soil_dem (serial driver, one
 thread; ``simulation.rolling_model`` = ``--rolling-model``, default epsd, the closest to
 LAMMPS's ``rolling sds``), and measure every final state with
-:func:`experiments.lammps_decks.measure_collapse`.  Prints one line per run as it finishes
+:func:`soil_dem.experiments.lammps_decks.measure_collapse`.  Prints one line per run as it finishes
 and the table at the end (angle, heap height, R95, wall time of the time stepping, load
 average at the start of the run); writes
 ``crosscheck.csv`` and ``crosscheck.json`` (and each deck with its dumps) to ``--out``.
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     if args.nice:
         os.nice(args.nice)
     signal.signal(signal.SIGTERM, _interrupt)  # a LAMMPS run in flight is ended with this process
-    from experiments import lammps_decks
+    from soil_dem.experiments import lammps_decks
     from soil_dem.lammps import runner
     if "lammps" in engines and runner.available():
         parser.error(f"LAMMPS: {runner.available()}")

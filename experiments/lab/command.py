@@ -157,7 +157,7 @@ def reduce_lab(density=None, shear=None, shear_curves=None, sieve=None, texture=
 
     ``particle_distribution``: ``"paper"`` (the paper's 27 / 48.4 / 24.6 % at 1.0 / 1.5 / 2.0 mm),
     ``"sieve"`` (sieve classes lumped onto ``particle_radii_m``, see
-    :func:`~experiments.lab.formulas.lump_sieve_classes`) or ``"auto"`` (sieve when a sieve file
+    :func:`~soil_dem.experiments.lab.formulas.lump_sieve_classes`) or ``"auto"`` (sieve when a sieve file
     was given, else paper).
     """
     if not ring_coefficient > 0:
@@ -418,7 +418,7 @@ def _radii(text: str) -> list[float]:
 
 def add_command(subparsers) -> argparse.ArgumentParser:
     """Register ``lab`` on an argparse sub-parser collection."""
-    import experiments.lab as pkg
+    import soil_dem.experiments.lab as pkg
 
     doc = pkg.__doc__ or ""
     epilog = doc[doc.find("Input files are CSV"):] if "Input files are CSV" in doc else doc

@@ -4,7 +4,7 @@ Every reader accepts a file path (or an ``importlib.resources`` traversable), sk
 lines starting with ``#`` (the first ``# source: ...`` comment is kept as the file's provenance),
 checks the columns (an error names the missing column and the columns found) and every value
 (an error names the data row, counted from 1 after the header, its file line, the column and the
-value). Column names and their units are listed in :mod:`experiments.lab`.
+value). Column names and their units are listed in :mod:`soil_dem.experiments.lab`.
 """
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ LAMMPS dump (``dump custom ... id type x y z radius``) comes back as a packing o
 * :mod:`.runner`: ``lmp`` / ``mpirun -np N lmp`` on a deck folder.
 
 The virtual tests (column collapse, lifting cylinder) are exported by
-:mod:`experiments.lammps_decks`; ``soil-dem export lammps`` is the command.
+:mod:`soil_dem.experiments.lammps_decks`; ``soil-dem export lammps`` is the command.
 """
 from .atom_types import AtomType, TypeTable
 from .coefficients import ContactCoefficients, ExportOptions, contact_coefficients

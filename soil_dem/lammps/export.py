@@ -7,7 +7,7 @@
 :func:`write_model` writes what every test script of the folder shares (``packing.data``,
 ``model.lmp``, ``types.json``, ``materials.toml``); :func:`write_script` writes a script and
 ``export.json`` (what was exported, with the coefficients of every type pair); a virtual
-test (:mod:`experiments.lammps_decks`) composes its script from :mod:`.deck` pieces.
+test (:mod:`soil_dem.experiments.lammps_decks`) composes its script from :mod:`.deck` pieces.
 Input is checked first, errors naming the key: the particles, every (material, partner)
 interaction, the walls, the time step against the Rayleigh limit soil_dem applies.
 """
