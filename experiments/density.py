@@ -40,7 +40,7 @@ from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import SimulationSettings
 
-from .common import check_materials, engine_info, experiment_config, parse_sections
+from .common import check_materials, experiment_config, parse_sections
 from .specimen import (ParticleSpec, PourRecording, PourSpec, SettleSpec, fill_cylinder, fit_time_step,
                        random_velocities, settle)
 from .virtual_test import VirtualTest, register
@@ -344,7 +344,6 @@ def run_density(config: dict, out_dir: str | Path | None = None, record: str | P
         "fidelity_note": FIDELITY_NOTE.get(fidelity, ""),
         "total_wall_s": time.perf_counter() - wall_start,
         "config": copy.deepcopy(config),
-        "engine": engine_info(),
     })
     if out_dir is not None:
         out = Path(out_dir)

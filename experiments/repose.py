@@ -45,7 +45,7 @@ from soil_dem.io_utils import atomic_write_json
 from soil_dem.settings import SimulationSettings
 
 from . import cylinder, funnel
-from .common import check_materials, engine_info, experiment_config, parse_sections
+from .common import check_materials, experiment_config, parse_sections
 from .heap_angle import cone_radius_height, measure_heap, plot_heap, write_profile_csv
 from .specimen import ParticleSpec, PourRecording, SettleSpec
 from .virtual_test import VirtualTest, register
@@ -267,7 +267,6 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         message = (f"the soil stood as a column when the cylinder was lifted (heap base radius "
                    f"{1e3 * md['base_radius_m']:.1f} mm, cylinder radius {500 * geometry.diameter_m:.1f} mm): "
                    f"a cohesive plug, not an angle of repose; the flanks read {md['message']}")
-    act = sim.active()
     result = {
         "angle_of_repose_deg": angle,
         "angles_deg": md["angles_deg"],
@@ -294,7 +293,6 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         **formed,
         "measurement": md,
         "config": copy.deepcopy(config),
-        "engine": engine_info(),
     }
     for key in ("bond_number", "opening_over_largest_diameter", "heap_radius_over_mean_diameter"):
         result[key] = result["dimensionless"][key]

@@ -406,7 +406,7 @@ class Simulation:
 
     def stats(self) -> dict:
         gi = self.state.read("gi")
-        return {"steps": int(gi[I_STEP]), "rebuilds": int(gi[I_REBUILDS]),
+        return {**runtime.describe(), "steps": int(gi[I_STEP]), "rebuilds": int(gi[I_REBUILDS]),
                 "lost": int(gi[I_LOST]), "contacts": self.contact_count(),
                 "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity),
                 "lists": {"neighbours": self.state["nbr"].shape[1] - 1,
