@@ -165,7 +165,7 @@ def check_workers(workers: int | None) -> int:
 
 
 def analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base) -> dict:
-    from .rsm_command import analyse
+    from .rsm_analysis import analyse
     from soil_dem.stats import diagnose_target
     rows = log.of_kind("design")
     x = np.array([[number(r[s.key]) for s in specs] for r in rows])

@@ -48,7 +48,8 @@ Table 2, and clearly labelled illustrative sheets where the paper prints no numb
 """
 from __future__ import annotations
 
-from .command import add_command, reduce_lab, run_lab, write_outputs, LabResult
+from .command import add_command, run_lab
+from .reduction import LabResult, reduce_lab, write_outputs
 from .formulas import (
     MohrCoulombFit,
     fit_mohr_coulomb,
