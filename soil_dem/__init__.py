@@ -1,6 +1,7 @@
 """soil_dem: discrete element simulation and calibration of agricultural soils."""
 import os as _os
 
+# the Taichi environment, set once for every process that imports soil_dem (before Taichi is)
 _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 _os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 from .config import apply_overrides, load_toml, material_set, preset

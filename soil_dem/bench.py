@@ -251,9 +251,8 @@ def measure(*, state: str, particles: int, threads: int, steps: int | None = Non
 
 def run_isolated(spec: dict, timeout_s: float | None = None) -> dict:
     """:func:`measure` in a fresh Python process (its own Taichi, its own thread count)."""
-    env = dict(os.environ, ENABLE_TAICHI_HEADER_PRINT="False", TI_SKIP_VERSION_CHECK="ON")
     done = subprocess.run([sys.executable, "-m", "soil_dem.bench", json.dumps(spec)],
-                          capture_output=True, text=True, env=env, timeout=timeout_s)
+                          capture_output=True, text=True, timeout=timeout_s)
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if done.returncode != 0 or not lines:
         raise RuntimeError(f"bench run {spec} failed (exit {done.returncode}): "

@@ -7,10 +7,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-
-import taichi as ti  # noqa: E402
+import taichi as ti  # the Taichi environment (no banner, no version check) is set in soil_dem/__init__
 
 _STATE: dict = {}
 

@@ -1,4 +1,2 @@
-import os
-
-os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+"""pytest set-up for the suite; the Taichi environment (no banner, no version check) is set by
+soil_dem itself when it is imported (soil_dem/__init__.py)."""
