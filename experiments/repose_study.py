@@ -250,6 +250,50 @@ def plot(study: str, summary: list, path: Path) -> None:
     save_png(fig, path, dpi=110)
 
 
+def read_study_rows(folder: str | Path) -> list[dict]:
+    """The finished runs of a study folder (its ``runs.csv``)."""
+    import csv
+    path = Path(folder) / "runs.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder}: no runs.csv (not a study folder, or nothing finished yet)")
+    with path.open(newline="", encoding="utf-8") as stream:
+        return list(csv.DictReader(stream))
+
+
+def convergence_report(folders, out: str | Path) -> list[dict]:
+    """One convergence table and plot from several study folders (e.g. the quarter and the whole
+    cylinder): ``out/convergence.md`` and ``out/convergence.png``.  Each row also gives the
+    difference of its mean from the mean at the largest size of the same apparatus and point,
+    with the standard error of that difference (the two means' standard errors combined)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r for folder in folders for r in read_study_rows(folder)]
+    summary = summarise("convergence", rows)
+    largest: dict = {}
+    for r in summary:
+        if r["angle_mean_deg"] is not None and r["count"] >= largest.get((r["variant"], r["point"]), {"count": 0})["count"]:
+            largest[(r["variant"], r["point"])] = r
+    for r in summary:
+        ref = largest.get((r["variant"], r["point"]))
+        r["vs_largest_deg"] = r["vs_largest_se_deg"] = None
+        if ref is not None and r is not ref and r["angle_mean_deg"] is not None:
+            r["vs_largest_deg"] = r["angle_mean_deg"] - ref["angle_mean_deg"]
+            se = [(x["angle_sd_deg"] or 0.0) ** 2 / max(x["n_angles"], 1) for x in (r, ref)]
+            r["vs_largest_se_deg"] = math.sqrt(sum(se))
+    head = ["apparatus", "point", "Bo", "particles (whole test)", "seeds (angles)", "angle mean (deg)", "sd (deg)",
+            "minus largest size (deg)", "heap radius / d", "wall per run (s)", "CPU per run (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in summary:
+        diff = ("-" if r["vs_largest_deg"] is None else f"{r['vs_largest_deg']:+.2f} +- {r['vs_largest_se_deg']:.2f}")
+        lines.append("| " + " | ".join([
+            r["variant"], r["point"], _fmt(r["bond_number"], ".2g"), f"{r['count']:,}", f"{r['runs']} ({r['n_angles']})",
+            _fmt(r["angle_mean_deg"], ".2f"), _fmt(r["angle_sd_deg"], ".2f"), diff,
+            _fmt(r["heap_radius_over_mean_diameter"]), _fmt(r["wall_s"], ".0f"), _fmt(r["cpu_s"], ".0f")]) + " |")
+    atomic_write_text(out / "convergence.md", "# convergence\n\n" + "\n".join(lines) + "\n")
+    plot("convergence", summary, out / "convergence.png")
+    return summary
+
+
 # ---- command line -----------------------------------------------------------------------------
 
 def _floats(text: str, option: str) -> list[float]:
