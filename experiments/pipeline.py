@@ -342,6 +342,14 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     else:
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
                              f"fidelity, outside the tolerance after {len(rounds)} verification round(s)")
+    coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
+              f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
+                                       if v["consistent_within_2se"] else "")
+              for n, v in final["reference"]["responses"].items() if v.get("se") is not None and v["se"] > v["tolerance"]]
+    if coarse:
+        report["resolution_note"] = ("the verification cannot resolve the tolerance (" + "; ".join(coarse)
+                                     + "): more reference seeds (--reference-seeds) or a larger heap would")
+        report["message"] += ". Note: " + report["resolution_note"]
 
 
 def _search_rows(job: _Job) -> list:
@@ -393,9 +401,12 @@ def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dic
         mean = float(np.mean(ok)) if ok else None
         sd = float(np.std(ok, ddof=1)) if len(ok) > 1 else None
         within = bool(len(ok) == seeds and mean is not None and abs(mean - t.target) <= t.tolerance)
+        se = sd / math.sqrt(len(ok)) if sd is not None else None
+        # the resolution of the verification: a mean this uncertain may miss or hit the tolerance by chance
+        consistent = bool(mean is not None and se is not None and abs(mean - t.target) <= t.tolerance + 2.0 * se)
         out["responses"][t.name] = {"values": [v if math.isfinite(v) else None for v in values], "mean": mean,
-                                    "sd": sd, "valid": len(ok), "target": t.target, "tolerance": t.tolerance,
-                                    "within_tolerance": within}
+                                    "sd": sd, "se": se, "valid": len(ok), "target": t.target, "tolerance": t.tolerance,
+                                    "within_tolerance": within, "consistent_within_2se": consistent}
         out["within_tolerance"] = out["within_tolerance"] and within
     return out
 
@@ -623,13 +634,13 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
         v = report["verification"]
         lines += ["## Verified parameters", "", "| factor | value |", "|---|---|"]
         lines += [f"| {k} | {val:.5g} |" for k, val in v["point"].items()]
-        lines += ["", "| response | quick mean (sd, n) | reference mean (sd, seeds) | offset reference - quick (se) | within |",
+        lines += ["", "| response | quick mean (sd, n) | reference mean (sd, seeds; se of the mean) | offset reference - quick (se) | within |",
                   "|---|---|---|---|---|"]
         for n, r in v["reference"]["responses"].items():
             q = v["quick"].get(n, {})
             o = v["offset"].get(n, {})
             lines.append(f"| {n} | {_f(q.get('mean'), '.3f')} ({_f(q.get('sd'), '.2f')}, {q.get('n') or q.get('source')}) | "
-                         f"{_f(r['mean'], '.3f')} ({_f(r['sd'], '.2f')}, {r['valid']}) | {_f(o.get('mean'), '+.2f')} "
+                         f"{_f(r['mean'], '.3f')} ({_f(r['sd'], '.2f')}, {r['valid']}; {_f(r.get('se'), '.2f')}) | {_f(o.get('mean'), '+.2f')} "
                          f"({_f(o.get('se'), '.2f')}) | {'yes' if r['within_tolerance'] else 'no'} |")
         for rnd in report.get("rounds", []):
             vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"])

@@ -46,6 +46,10 @@ def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_pat
     final = report["verification"]
     assert abs(final["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6) <= 0.5
     assert abs(_truth(final["point"]) - 36.6) < 1.0  # the true reference response there
+    # the verification's resolution: the mean's standard error, and a note when it exceeds the tolerance
+    verified = final["reference"]["responses"]["synthetic_angle_deg"]
+    assert verified["se"] == pytest.approx(verified["sd"] / np.sqrt(verified["valid"]))
+    assert ("resolution_note" in report) == (verified["se"] > 0.5)
     # the measured offset is the synthetic quick fidelity's (2.5 deg, +-10 % over the box)
     offset = report["rounds"][0]["offset"]["synthetic_angle_deg"]
     assert 1.0 < offset["mean"] < 4.0 and offset["se"] < 1.0
