@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .contact.convention import CONVENTIONS as JKR_CONVENTIONS
 from .contact.rolling import MODELS as ROLLING_MODELS
 
 
@@ -11,8 +12,15 @@ from .contact.rolling import MODELS as ROLLING_MODELS
 class SimulationSettings:
     time_step_s: float = 1.2e-5
     gravity_m_s2: tuple = (0.0, 0.0, -9.8)
-    rolling_model: str = "constant_torque"  # EDEM type A; "epsd" = type C
+    rolling_model: str = "constant_torque"  # EDEM type A; "epsd" = type C; "sds" = LAMMPS rolling sds
     rolling_damping_ratio: float = 0.3  # EPSD dashpot ratio (Ai et al. 2011)
+    # LAMMPS rolling sds (k_roll, gamma_roll of every pair): the defaults are the EPSD
+    # equivalents of two 1.5 mm paper grains (2.25 mu_r^2 S_n at a 0.5 m/s impact, ratio 0.3)
+    rolling_stiffness_n_m: float = 360.0
+    rolling_damping_n_s_m: float = 0.09
+    # which normal force caps friction and rolling, and where a JKR contact lets go
+    # (soil_dem.contact.convention): "edem" (default) or "lammps" (pair granular jkr)
+    jkr_convention: str = "edem"
     max_rayleigh_fraction: float = 0.5  # refuse a time step above this x Rayleigh ...
     force_time_step: bool = False  # ... unless forced
     skin_fraction: float = 0.25  # Verlet skin as a fraction of the smallest radius
@@ -36,6 +44,15 @@ class SimulationSettings:
                              f"{', '.join(ROLLING_MODELS)}")
         if not 0 <= self.rolling_damping_ratio <= 10:
             raise ValueError("simulation.rolling_damping_ratio must be in [0, 10]")
+        if self.jkr_convention not in JKR_CONVENTIONS:
+            raise ValueError(f"simulation.jkr_convention = {self.jkr_convention!r}: allowed "
+                             f"{', '.join(JKR_CONVENTIONS)}")
+        for key, low_open in (("rolling_stiffness_n_m", True), ("rolling_damping_n_s_m", False)):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                    and (value > 0 if low_open else value >= 0)):
+                raise ValueError(f"simulation.{key} = {value!r} must be a finite number "
+                                 f"{'> 0' if low_open else '>= 0'}")
         if not 0 < self.max_rayleigh_fraction <= 1:
             raise ValueError("simulation.max_rayleigh_fraction must be in (0, 1]")
         if not 0 < self.skin_fraction <= 2:

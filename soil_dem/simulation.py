@@ -56,7 +56,7 @@ class Simulation:
         x, r, mat_ids = _checked_particles(materials, positions_m, radii_m, material, walls)
         rayleigh = _checked_time_step(materials, r, mat_ids, settings)
         overlap = _max_overlap_ratio(x, r)
-        pairs = PairTable.from_materials(materials)
+        pairs = PairTable.from_materials(materials, settings)
         r_min, r_max = float(r.min()), float(r.max())
         reach = pairs.contact_reach_m(r_max)  # the largest R* of any contact: a wall's, r
         skin = settings.skin_fraction * r_min
@@ -84,7 +84,7 @@ class Simulation:
                   state: EngineState, scalars: dict) -> None:
         """Attach the pieces (construction and restart)."""
         self.materials, self.walls, self.settings, self.state = materials, walls, settings, state
-        self.pair_table = PairTable.from_materials(materials)
+        self.pair_table = PairTable.from_materials(materials, settings)
         self.n = int(scalars["n"])
         self.rayleigh_time_step_s = float(scalars["rayleigh_time_step_s"])
         self.initial_max_overlap_ratio = float(scalars["initial_max_overlap_ratio"])

@@ -1,20 +1,22 @@
 #!/usr/bin/env python
 """The column collapse in soil_dem and in LAMMPS (through the exported deck), same heap measurement.
 
-    python tools/lammps_crosscheck.py [--surface-energies 0,0.01,0.1] [--ranks 1,2] [--out DIR]
+    python tools/lammps_crosscheck.py [--surface-energies 0,0.01,0.1] [--ranks 1,2]
+        [--models lammps:sds,edem:constant_torque] [--out DIR]
 
 For each surface energy (soil-soil ``surface_energy_j_m2``): export the collapse
-(:mod:`experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor),
-run it with LAMMPS on each rank count, run the same packing in soil_dem (serial driver, one
-thread; ``simulation.rolling_model`` = ``--rolling-model``, default epsd, the closest to
-LAMMPS's ``rolling sds``), and measure every final state with
+(:mod:`experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor)
+with soil_dem's LAMMPS conventions (``simulation.jkr_convention = "lammps"``,
+``rolling_model = "sds"``: the deck is then the same model), run it with LAMMPS on each rank
+count, run the same packing in soil_dem (serial driver, one thread) for each
+``--models`` entry ``CONVENTION:ROLLING_MODEL`` (default: the LAMMPS conventions, then EDEM's
+defaults, edem + type A), and measure every final state with
 :func:`experiments.lammps_decks.measure_collapse`.  Prints one line per run as it finishes
 and the table at the end (angle, heap height, R95, wall time of the time stepping, load
 average at the start of the run); writes
 ``crosscheck.csv`` and ``crosscheck.json`` (and each deck with its dumps) to ``--out``.
 The whole process runs at ``--nice`` (default 10).  Needs ``pip install lammps mpich``.
-Not a test: the engines' conventions differ (see the deck's comments), and the table shows
-by how much.
+:func:`compare` is the agreement the test (tests/test_contact_conventions.py) asks for.
 """
 from __future__ import annotations
 
@@ -43,51 +45,87 @@ def main(argv=None) -> int:
     parser.add_argument("--engines", default="lammps,soil_dem", help="lammps, soil_dem or both")
     parser.add_argument("--particles", type=int, default=5000)
     parser.add_argument("--steps", type=int, default=60_000)
-    parser.add_argument("--rolling-model", default="epsd", help="soil_dem's simulation.rolling_model")
+    parser.add_argument("--models", default="lammps:sds,edem:constant_torque",
+                        help="soil_dem runs, comma-separated CONVENTION:ROLLING_MODEL (simulation.jkr_convention, "
+                             "simulation.rolling_model)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--nice", type=int, default=10, help="niceness of this process and LAMMPS (default 10)")
     parser.add_argument("--out", type=Path, default=None, help="keep decks, dumps and tables here")
     args = parser.parse_args(argv)
     energies = [float(v) for v in args.surface_energies.split(",")]
-    ranks = [int(v) for v in args.ranks.split(",")]
+    ranks = [int(v) for v in args.ranks.split(",") if v]
     engines = set(args.engines.split(","))
     if not engines <= {"lammps", "soil_dem"}:
         parser.error(f"--engines {args.engines}: allowed lammps, soil_dem")
+    models = [tuple(item.split(":")) for item in args.models.split(",") if item]
+    if any(len(m) != 2 for m in models):
+        parser.error(f"--models {args.models}: each entry is CONVENTION:ROLLING_MODEL")
     if args.nice:
         os.nice(args.nice)
     signal.signal(signal.SIGTERM, _interrupt)  # a LAMMPS run in flight is ended with this process
-    from experiments import lammps_decks
     from soil_dem.lammps import runner
     if "lammps" in engines and runner.available():
         parser.error(f"LAMMPS: {runner.available()}")
     out = args.out or Path(tempfile.mkdtemp(prefix="soil_dem_crosscheck_"))
     rows = []
     for gamma in energies:
-        config = lammps_decks.collapse_config(overrides=[
-            f"soil-soil.surface_energy_j_m2={gamma}", f"particles.count={args.particles}",
-            f"collapse.steps={args.steps}", f"simulation.rolling_model={args.rolling_model}"], seed=args.seed)
-        folder = out / f"gamma_{gamma:g}"
-        if "lammps" in engines:
-            lammps_decks.export_collapse(config, folder)
-            for n in ranks:
-                load = os.getloadavg()[0]
-                done = runner.run_script(folder, "in.collapse", ranks=n)
-                dump = (folder / "final.dump").rename(folder / f"final.{n}.dump")
-                rows.append(_row("LAMMPS 2025", f"{n} rank(s)", gamma, lammps_decks.measure_dump(dump, folder),
-                                 done.loop_s, done.steps, load, process_wall_s=round(done.wall_s, 1)))
-                print(_line(rows[-1]), flush=True)
-        if "soil_dem" in engines:
-            load = os.getloadavg()[0]
-            result = lammps_decks.run_collapse(config)
-            rows.append(_row(f"soil_dem ({args.rolling_model})", "1 thread", gamma, result, result["wall_s"],
-                             result["timed_steps"], load, cpu_s=round(result["cpu_s"], 1)))
-            print(_line(rows[-1]), flush=True)
+        rows += crosscheck(gamma, out / f"gamma_{gamma:g}", particles=args.particles, steps=args.steps,
+                           seed=args.seed, ranks=ranks if "lammps" in engines else [],
+                           models=models if "soil_dem" in engines else [],
+                           report=lambda row: print(_line(row), flush=True))
     table = _csv(rows)
     (out / "crosscheck.csv").write_text(table)
     (out / "crosscheck.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"\ncolumn collapse, {args.particles} grains, {args.steps} steps (-> {out})")
     print(_markdown(rows))
     return 0
+
+
+def collapse_config(gamma: float, particles: int, steps: int, seed: int, convention: str = "lammps",
+                    rolling_model: str = "sds") -> dict:
+    from experiments import lammps_decks
+    return lammps_decks.collapse_config(overrides=[
+        f"soil-soil.surface_energy_j_m2={gamma}", f"particles.count={particles}", f"collapse.steps={steps}",
+        f"simulation.jkr_convention={convention}", f"simulation.rolling_model={rolling_model}"], seed=seed)
+
+
+def crosscheck(gamma: float, folder: Path, *, particles: int, steps: int, seed: int, ranks, models,
+               report=None) -> list[dict]:
+    """The rows of one surface energy: LAMMPS on each of ``ranks`` (the deck exported with the
+    LAMMPS conventions), then soil_dem for each (convention, rolling model) of ``models``."""
+    from experiments import lammps_decks
+    from soil_dem.lammps import runner
+    rows = []
+    if ranks:
+        lammps_decks.export_collapse(collapse_config(gamma, particles, steps, seed), folder)
+        for n in ranks:
+            load = os.getloadavg()[0]
+            done = runner.run_script(folder, "in.collapse", ranks=n)
+            dump = (folder / "final.dump").rename(folder / f"final.{n}.dump")
+            rows.append(_row("LAMMPS 2025", f"{n} rank(s)", gamma, lammps_decks.measure_dump(dump, folder),
+                             done.loop_s, done.steps, load, process_wall_s=round(done.wall_s, 1)))
+            if report:
+                report(rows[-1])
+    for convention, rolling in models:
+        load = os.getloadavg()[0]
+        result = lammps_decks.run_collapse(collapse_config(gamma, particles, steps, seed, convention, rolling))
+        rows.append(_row(f"soil_dem ({convention}, {rolling})", "1 thread", gamma, result, result["wall_s"],
+                         result["timed_steps"], load, cpu_s=round(result["cpu_s"], 1)))
+        if report:
+            report(rows[-1])
+    return rows
+
+
+def compare(lammps_row: dict, soil_dem_row: dict) -> dict:
+    """Differences of soil_dem from LAMMPS: angle (deg; the flank mean where a heap is flat),
+    heap height and R95 (relative)."""
+    key = ("angle_of_repose_deg" if lammps_row["angle_of_repose_deg"] is not None
+           and soil_dem_row["angle_of_repose_deg"] is not None else "flank_angle_deg")
+    rel = (lambda k: None if not lammps_row[k] or soil_dem_row[k] is None
+           else soil_dem_row[k] / lammps_row[k] - 1.0)
+    angle = (None if lammps_row[key] is None or soil_dem_row[key] is None
+             else soil_dem_row[key] - lammps_row[key])
+    return {"angle": key, "angle_diff_deg": angle, "height_rel": rel("heap_height_mm"), "r95_rel": rel("r95_mm")}
 
 
 def _interrupt(signum, frame):

@@ -23,7 +23,8 @@ import numpy as np
 PI = math.pi
 
 __all__ = ["jkr_length_scale", "jkr_force_of_contact_radius", "jkr_overlap_of_contact_radius",
-           "jkr_cutoff_radius", "jkr_break_overlap", "jkr_pull_off_force", "jkr_overlap_of_force",
+           "jkr_cutoff_radius", "jkr_break_overlap", "jkr_pull_off_force", "jkr_pull_off_overlap",
+           "jkr_overlap_of_force",
            "jkr_force_of_overlap"]
 
 
@@ -62,6 +63,16 @@ def jkr_break_overlap(r_eff_m: float, e_eff_pa: float, gamma_j_m2: float) -> flo
 def jkr_pull_off_force(r_eff_m: float, gamma_j_m2: float) -> float:
     """Load-controlled pull-off 3 pi gamma R* (N): minus the minimum of F."""
     return 3.0 * PI * gamma_j_m2 * r_eff_m
+
+
+def jkr_pull_off_overlap(r_eff_m: float, e_eff_pa: float, gamma_j_m2: float) -> float:
+    """Overlap (m, <= 0) of the force minimum, d_po = d(a_po) with a_po = (9 pi gamma R*^2 /
+    (4 E*))^(1/3), = -cbrt(3 pi^2 / 16) (R* gamma^2 / E*^2)^(1/3) = -1.2277 in that unit:
+    where LAMMPS's pair granular jkr releases a contact (0 for Hertz)."""
+    if gamma_j_m2 <= 0.0:
+        return 0.0
+    a_po = _radius_at_force_minimum(r_eff_m, e_eff_pa, gamma_j_m2)
+    return jkr_overlap_of_contact_radius(a_po, r_eff_m, e_eff_pa, gamma_j_m2)
 
 
 def _radius_at_force_minimum(r_eff_m: float, e_eff_pa: float, gamma_j_m2: float) -> float:

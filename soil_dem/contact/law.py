@@ -6,7 +6,8 @@ so m* = m and R* = r there).  Choices where EDEM is silent:
   positive repulsive part of the JKR normal force", 4 E* a^3 / (3 R*); with gamma = 0 this
   is the Hertz force.  Cohesion therefore strengthens friction (at the JKR zero-force overlap
   the repulsive part is 12 pi gamma R*, four times the pull-off force).  LAMMPS uses
-  |F_el + 2 F_po| (Thornton) instead, 6 pi gamma R* there.
+  |F_el + 2 F_po| (Thornton) instead, 6 pi gamma R* there; ``simulation.jkr_convention =
+  "lammps"`` picks LAMMPS's force and release point for every pair (:mod:`.convention`).
 - The tangential dashpot is integrated implicitly over the contact point's own inertia
   (1/m_t = 1/m_i + 1/m_j + r_i^2/I_i + r_j^2/I_j): eta_eff = eta / (1 + eta dt / m_t).  At the
   paper's 1.2e-5 s a 1 mm grain with several cohesive contacts (overlaps ~30 um) is otherwise
@@ -21,7 +22,8 @@ import taichi as ti
 from .damping import damping_coefficient
 from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
-from .rolling import CONSTANT_TORQUE, epsd
+from .convention import LAMMPS, lammps_critical_normal_force
+from .rolling import CONSTANT_TORQUE, SDS, epsd, sds
 from .tangential import mindlin_tangential, mindlin_tangential_fast
 
 # the columns of pair[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
@@ -36,6 +38,9 @@ P_DC3 = column_index("jkr_break_overlap_cubed_m2_per_m")
 P_JKR_C = column_index("jkr_overlap_coefficient_sqrt_m")
 P_JKR_A = column_index("jkr_attraction_n_per_m1_5")
 P_T_DAMP = column_index("tangential_damping_ratio")
+P_CONVENTION = column_index("jkr_convention")
+P_K_ROLL = column_index("rolling_stiffness_n_m")
+P_GAMMA_ROLL = column_index("rolling_damping_n_s_m")
 
 
 @ti.func
@@ -48,8 +53,9 @@ def break_overlap(pair: ti.template(), ma, mb, r_eff):
 def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
                 spring_t, spring_r, omega_i, omega_j, inertia_roll, m_tangential, rolling_model,
                 rolling_damping, dt):
-    """Force on i, EPSD rolling torque on i (-it on j), the type A rolling-resistance
+    """Force on i, EPSD or SDS rolling torque on i (-it on j), the type A rolling-resistance
     force mu_r F (times each particle's radius = its torque magnitude), updated springs.
+    F is the convention's normal force (the pair's ``jkr_convention`` column).
 
     ``n`` points from the partner to particle i; ``v_rel`` is the velocity of i's contact
     point relative to the partner's.  For a wall pass omega_j = wall spin.
@@ -64,6 +70,8 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     v_n = v_rel.dot(n)
     f_n = f_el - damping_coefficient(beta, k_n, m_eff) * v_n
     coulomb_normal = 4.0 * e_eff * a * a * a / (3.0 * r_eff)  # repulsive part of F_JKR
+    if pair[ma, mb, P_CONVENTION] == LAMMPS:
+        coulomb_normal = lammps_critical_normal_force(f_el, f_n, gamma, r_eff)
     v_t = v_rel - v_n * n
     eta_t = damping_coefficient(beta, k_t, m_eff)
     eta_t = eta_t / (1.0 + eta_t * dt / m_tangential)
@@ -73,6 +81,9 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     if mu_r > 0.0:
         if rolling_model == CONSTANT_TORQUE:
             rolling_force = mu_r * coulomb_normal
+        elif rolling_model == SDS:
+            torque_i, spring_r = sds(spring_r, n, omega_i - omega_j, r_eff, pair[ma, mb, P_K_ROLL],
+                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, coulomb_normal, dt)
         else:
             torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
                                       k_n, inertia_roll, rolling_damping, dt)
@@ -109,6 +120,9 @@ def contact_law_fast(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff,
     v_n = v_rel.dot(n)
     eta_n = damping_coefficient(beta, k_n, m_eff)
     f_n = coulomb_normal - attraction - eta_n * v_n
+    if pair[ma, mb, P_CONVENTION] == LAMMPS:
+        coulomb_normal = lammps_critical_normal_force(coulomb_normal - attraction, f_n,
+                                                      pair[ma, mb, P_GAMMA], r_eff)
     v_t = v_rel - v_n * n
     eta_t = eta_n * pair[ma, mb, P_T_DAMP]  # sqrt(St m*) = sqrt(4 G* / E*) sqrt(Sn m*)
     eta_t = eta_t / (1.0 + eta_t * dt * inv_m_tangential)
@@ -119,6 +133,9 @@ def contact_law_fast(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff,
     if mu_r > 0.0:
         if rolling_model == CONSTANT_TORQUE:
             rolling_force = mu_r * coulomb_normal
+        elif rolling_model == SDS:
+            torque_i, spring_r = sds(spring_r, n, omega_i - omega_j, r_eff, pair[ma, mb, P_K_ROLL],
+                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, coulomb_normal, dt)
         else:
             torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
                                       k_n, 1.0 / inv_inertia_roll, rolling_damping, dt)

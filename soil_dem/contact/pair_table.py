@@ -17,13 +17,13 @@ import numpy as np
 
 from ..materials import (Interaction, Material, MaterialSet, damping_beta, effective_shear_modulus,
                          effective_youngs_modulus)
-from .jkr import jkr_break_overlap
+from .convention import CONVENTIONS, release_overlap_m
 
 
 @dataclass(frozen=True)
 class PairColumn:
     """One column: ``value(material_a, material_b, interaction, row)`` where ``row`` holds
-    the columns before it (by name)."""
+    the columns before it (by name) and the engine settings under ``"settings"``."""
 
     name: str
     unit: str
@@ -44,11 +44,18 @@ COLUMNS = (
                lambda a, b, inter, row: inter.rolling_friction),
     PairColumn("surface_energy_j_m2", "J/m^2", "JKR surface energy gamma (0: Hertz)",
                lambda a, b, inter, row: inter.surface_energy_j_m2),
+    PairColumn("jkr_convention", "1", "simulation.jkr_convention (convention.EDEM or LAMMPS): the "
+               "friction and rolling normal force and the release point",
+               lambda a, b, inter, row: CONVENTIONS[row["settings"].jkr_convention]),
     PairColumn("jkr_break_overlap_m_per_cbrt_m", "m^(2/3)",
-               "JKR release overlap d_c / R*^(1/3) (<= 0): a contact of effective radius R* "
-               "is released below d_c = this x R*^(1/3)",
-               lambda a, b, inter, row: jkr_break_overlap(1.0, row["youngs_modulus_pa"],
-                                                          row["surface_energy_j_m2"])),
+               "JKR release overlap d_c / R*^(1/3) (<= 0) of the convention: a contact of "
+               "effective radius R* is released below d_c = this x R*^(1/3)",
+               lambda a, b, inter, row: release_overlap_m(1.0, row["youngs_modulus_pa"], row["surface_energy_j_m2"],
+                                                          row["settings"].jkr_convention)),
+    PairColumn("rolling_stiffness_n_m", "N/m", "k_roll of rolling sds (simulation.rolling_stiffness_n_m)",
+               lambda a, b, inter, row: row["settings"].rolling_stiffness_n_m),
+    PairColumn("rolling_damping_n_s_m", "N s/m", "gamma_roll of rolling sds (simulation.rolling_damping_n_s_m)",
+               lambda a, b, inter, row: row["settings"].rolling_damping_n_s_m),
     # derived constants the parallel driver's law reads instead of recomputing them per contact
     PairColumn("jkr_break_overlap_cubed_m2_per_m", "m^2",
                "(d_c / R*^(1/3))^3 (<= 0): released where d^3 <= this x R* (no cube root)",
@@ -86,9 +93,15 @@ class PairTable:
     materials: tuple[str, ...]
     values: np.ndarray
     defined: np.ndarray
+    jkr_convention: str = "edem"
 
     @classmethod
-    def from_materials(cls, materials: MaterialSet) -> "PairTable":
+    def from_materials(cls, materials: MaterialSet, settings=None) -> "PairTable":
+        """The table of ``materials`` under ``settings`` (a SimulationSettings; default ones
+        if None: the JKR convention and the rolling sds constants)."""
+        if settings is None:
+            from ..settings import SimulationSettings
+            settings = SimulationSettings()
         mats = list(materials.materials.values())
         values = np.zeros((len(mats), len(mats), WIDTH))
         defined = np.zeros((len(mats), len(mats)), bool)
@@ -98,12 +111,12 @@ class PairTable:
                     inter = materials.interaction(ma.name, mb.name)
                 except ValueError:
                     continue
-                row: dict[str, float] = {}
+                row: dict = {"settings": settings}
                 for column in COLUMNS:
                     row[column.name] = float(column.value(ma, mb, inter, row))
                 values[a, b] = [row[column.name] for column in COLUMNS]
                 defined[a, b] = True
-        return cls(tuple(m.name for m in mats), values, defined)
+        return cls(tuple(m.name for m in mats), values, defined, settings.jkr_convention)
 
     def row(self, material_a: str, material_b: str) -> dict[str, float]:
         """The pair's parameters by column name."""
@@ -114,12 +127,14 @@ class PairTable:
 
     def contact_reach_m(self, radius_m: float) -> float:
         """How far apart (m, >= 0) two surfaces may be while a contact of effective radius up
-        to ``radius_m`` still holds (the deepest JKR release overlap over all pairs)."""
+        to ``radius_m`` still holds (the deepest JKR release overlap of the table's convention
+        over all pairs)."""
         reach = 0.0
         e_eff, gamma = (self.values[..., column_index(name)]
                         for name in ("youngs_modulus_pa", "surface_energy_j_m2"))
         for a, b in zip(*np.nonzero(self.defined)):
-            reach = max(reach, -jkr_break_overlap(radius_m, float(e_eff[a, b]), float(gamma[a, b])))
+            reach = max(reach, -release_overlap_m(radius_m, float(e_eff[a, b]), float(gamma[a, b]),
+                                                  self.jkr_convention))
         return reach
 
     def _material_index(self, name: str) -> int:

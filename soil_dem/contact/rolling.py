@@ -12,6 +12,13 @@ Type C (elastic-plastic spring-dashpot, Ai et al. 2011): a rotational spring
 k_r = 2.25 k_n mu_r^2 R_r^2 on the relative rolling rotation, capped at mu_r R_r F, with a
 dashpot C_r = 2 eta_r sqrt(I_r k_r) while the spring is below its cap; it holds a particle
 at rest on a slope below tan(theta) = mu_r.
+SDS (LAMMPS ``rolling sds k_roll gamma_roll mu_roll``, Luding 2008 / Wang et al. 2015): a
+spring-dashpot-slider on the relative rolling displacement xi (m), accumulated from the
+rolling velocity v_roll = R* (w_i - w_j) x n; F_r = -k_roll xi - gamma_roll v_roll, capped
+at mu_roll F_ncrit (the convention's normal force, :mod:`.convention`; on the cap xi is set
+back to the length that gives the capped force, as the tangential spring); torque on i
+R* n x F_r (minus that on j).  So a small rolling displacement gives |torque| =
+k_roll xi R*, and a sliding (rolling) contact mu_roll F_ncrit R*.
 """
 
 import taichi as ti
@@ -20,7 +27,8 @@ from .tangential import rotate_into_plane
 
 CONSTANT_TORQUE = 0  # EDEM type A
 EPSD = 1  # EDEM type C
-MODELS = {"constant_torque": CONSTANT_TORQUE, "epsd": EPSD}
+SDS = 2  # LAMMPS rolling sds
+MODELS = {"constant_torque": CONSTANT_TORQUE, "epsd": EPSD, "sds": SDS}
 
 _OMEGA_TINY = 1e-12  # rad/s: below this the direction of w is undefined
 
@@ -57,3 +65,24 @@ def epsd(spring, n, omega_rel, mu_r, normal_force, r_roll, k_n, inertia_roll, da
     else:
         torque = spring - 2.0 * damping_ratio * ti.sqrt(inertia_roll * k_r) * omega_roll
     return torque, spring
+
+
+@ti.func
+def sds(spring, n, omega_rel, r_eff, k_roll, gamma_roll, mu_r, normal_force, dt):
+    """(torque on particle i, updated rolling displacement xi) of LAMMPS's rolling sds.
+
+    ``spring`` is xi (m), ``omega_rel`` = w_i - w_j, ``n`` points from the partner to i,
+    ``normal_force`` the convention's F_ncrit (>= 0); k_roll > 0 (N/m), gamma_roll (N s/m).
+    """
+    v_roll = r_eff * omega_rel.cross(n)
+    spring = rotate_into_plane(spring, n) + v_roll * dt
+    force = -k_roll * spring - gamma_roll * v_roll
+    limit = mu_r * normal_force
+    magnitude = force.norm()
+    if magnitude > limit:
+        if spring.norm() > 0.0:
+            force = force * (limit / magnitude)
+            spring = -(force + gamma_roll * v_roll) / k_roll
+        else:
+            force = ti.Vector([0.0, 0.0, 0.0])
+    return r_eff * n.cross(force), spring

@@ -25,13 +25,20 @@ wall) (``fix wall/gran``).  The conversions, each also written into the deck:
   mu_s |F_ne + 2 F_pulloff| for JKR (soil_dem/EDEM: the repulsive part 4 E* a^3/(3 R*)).
 * **Rolling.**  ``rolling sds k_roll gamma_roll mu_r``: torque R* x (spring on the rolling
   displacement R* int(w_rel) dt + dashpot), capped at mu_r F_ncrit R* (F_ncrit as for the
-  Coulomb limit).  It stands for soil_dem's EPSD (type C, ``simulation.rolling_model =
-  "epsd"``): k_r = 2.25 S_n mu_r^2 R*^2 (N m/rad) gives k_roll = 2.25 mu_r^2 S_n(a_ref) with
+  Coulomb limit).  With ``simulation.rolling_model = "sds"`` (soil_dem's own copy of it,
+  :func:`soil_dem.contact.rolling.sds`) k_roll and gamma_roll are ``simulation.
+  rolling_stiffness_n_m`` and ``rolling_damping_n_s_m`` for every pair: the same model.
+  Otherwise it stands in for soil_dem's EPSD (type C, ``"epsd"``, and, with a warning, for
+  type A): k_r = 2.25 S_n mu_r^2 R*^2 (N m/rad) gives k_roll = 2.25 mu_r^2 S_n(a_ref) with
   S_n = 2 E* a at the reference contact radius a_ref (:func:`.restitution.
   reference_contact_radius_m`), and C_r = 2 eta_r sqrt(I_r k_r) gives gamma_roll = 2 eta_r
   sqrt(I_r k_roll) / R*, I_r = 1 / (1/(1.4 m_i r_i^2) + 1/(1.4 m_j r_j^2)) (a wall: 1.4 m_i
-  r_i^2).  soil_dem's limit is mu_r R* |F_repulsive|, and its default type A rolling
-  (constant torque mu_r F R_i, braking the absolute spin) has no LAMMPS counterpart.
+  r_i^2).  Type A rolling (constant torque mu_r F R_i, braking the absolute spin) has no
+  LAMMPS counterpart.
+* **Conventions.**  LAMMPS's Coulomb and rolling limits use F_ncrit = |F_ne + 2 F_pulloff|
+  (JKR) or |F_n,total| (Hertz) and it releases a JKR contact at the force minimum: soil_dem's
+  ``simulation.jkr_convention = "lammps"`` (:mod:`soil_dem.contact.convention`); the default
+  ``"edem"`` differs (repulsive part 4 E* a^3/(3 R*), release at d_c), and the export warns.
 * No twisting model (soil_dem has none).
 """
 from __future__ import annotations
@@ -56,11 +63,18 @@ class ExportOptions:
     dashpot of JKR pairs (and of every pair with ``damping = "viscoelastic"``) and the rolling
     stiffness; ``damping``: ``"auto"`` (coeff_restitution wherever LAMMPS allows it) or
     ``"viscoelastic"`` (one dashpot model for every pair); ``rolling_damping_ratio``: eta_r of
-    soil_dem's EPSD (``simulation.rolling_damping_ratio``)."""
+    soil_dem's EPSD (``simulation.rolling_damping_ratio``); the rest are soil_dem's
+    ``simulation`` settings of the same names."""
 
     reference_speed_m_s: float = 0.5
     damping: str = "auto"
     rolling_damping_ratio: float = 0.3
+    # soil_dem's settings the deck stands for (export.write_model copies them from the
+    # SimulationSettings): the rolling model, its sds constants, the JKR convention
+    rolling_model: str = "epsd"
+    rolling_stiffness_n_m: float = 360.0
+    rolling_damping_n_s_m: float = 0.09
+    jkr_convention: str = "edem"
 
     def __post_init__(self):
         v = self.reference_speed_m_s
@@ -71,6 +85,35 @@ class ExportOptions:
         eta = self.rolling_damping_ratio
         if not (isinstance(eta, (int, float)) and math.isfinite(eta) and 0 <= eta <= 10):
             raise ValueError(f"rolling_damping_ratio = {eta!r} must be in [0, 10]")
+        from ..settings import SimulationSettings
+        SimulationSettings(rolling_model=self.rolling_model, rolling_stiffness_n_m=self.rolling_stiffness_n_m,
+                           rolling_damping_n_s_m=self.rolling_damping_n_s_m, jkr_convention=self.jkr_convention)
+
+    @classmethod
+    def of_settings(cls, settings, **choices) -> "ExportOptions":
+        """The options of a deck for soil_dem ``settings`` (``choices``: reference_speed_m_s,
+        damping)."""
+        return cls(rolling_damping_ratio=settings.rolling_damping_ratio, rolling_model=settings.rolling_model,
+                   rolling_stiffness_n_m=settings.rolling_stiffness_n_m,
+                   rolling_damping_n_s_m=settings.rolling_damping_n_s_m, jkr_convention=settings.jkr_convention,
+                   **choices)
+
+    def warnings(self, cohesive: bool) -> tuple[str, ...]:
+        """Where the deck's LAMMPS model is not soil_dem's (``cohesive``: some pair is JKR)."""
+        out = []
+        if self.rolling_model == "constant_torque":
+            out.append("simulation.rolling_model = 'constant_torque' (EDEM type A) has no LAMMPS counterpart: the "
+                       "deck uses rolling sds with EPSD-equivalent constants; for the same model in both engines "
+                       "set simulation.rolling_model = 'sds'")
+        elif self.rolling_model == "epsd":
+            out.append("simulation.rolling_model = 'epsd' is only approximated by LAMMPS's rolling sds (stiffness "
+                       "matched at the reference contact, the dashpot and the cap differ); for the same model in "
+                       "both engines set simulation.rolling_model = 'sds'")
+        if self.jkr_convention != "lammps" and cohesive:
+            out.append(f"simulation.jkr_convention = {self.jkr_convention!r}: soil_dem caps friction and rolling "
+                       "with the repulsive JKR part and releases at d_c, LAMMPS's jkr with |F_ne + 2 F_pulloff| "
+                       "and at the force minimum; for the same model set simulation.jkr_convention = 'lammps'")
+        return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -149,8 +192,11 @@ def contact_coefficients(label: str, material_i: Material, radius_i_m: float, pa
     else:
         damping_model, damping_value = "coeff_restitution", e
     mu_r = float(interaction.rolling_friction)
-    k_roll = 2.25 * mu_r**2 * 2.0 * e_eff * a_ref
-    gamma_roll = 2.0 * options.rolling_damping_ratio * math.sqrt(inertia_roll * k_roll) / r_eff
+    if options.rolling_model == "sds":  # soil_dem's own rolling sds: the same constants
+        k_roll, gamma_roll = float(options.rolling_stiffness_n_m), float(options.rolling_damping_n_s_m)
+    else:  # EPSD's spring and dashpot at the reference contact
+        k_roll = 2.25 * mu_r**2 * 2.0 * e_eff * a_ref
+        gamma_roll = 2.0 * options.rolling_damping_ratio * math.sqrt(inertia_roll * k_roll) / r_eff
     return ContactCoefficients(
         label=label, r_eff_m=r_eff, m_eff_kg=m_eff, e_eff_pa=e_eff, g_eff_pa=g_eff,
         youngs_modulus_pa=2.0 * (1.0 - nu**2) * e_eff, poisson_ratio=nu, surface_energy_j_m2=gamma,

@@ -33,17 +33,19 @@ LAMMPS reads an explicit pair_coeff (and a wall) as one material on both sides, 
 nu = (nu_i + nu_j)/2 and E = 2 (1 - nu^2) E*, and the Mindlin stiffness k_t = 8 G* explicitly.
 - Normal: hertz/material (F = 4/3 E* sqrt(R*) d^1.5) at zero surface energy, else jkr with gamma = soil_dem's \
 surface energy (same JKR law, pull-off 3 pi gamma R*). LAMMPS releases a JKR contact at the force minimum, \
-d = -1.2277 (R* gamma^2/E*^2)^(1/3); soil_dem (EDEM) holds it to d_c = -2.5449 in the same unit.
+d = -1.2277 (R* gamma^2/E*^2)^(1/3) (soil_dem: simulation.jkr_convention = "lammps"); soil_dem's default "edem" \
+convention holds it to d_c = -2.5449 in the same unit.
 - Normal damping: coeff_restitution (= EDEM's 2 sqrt(5/6) beta sqrt(S_n m*), S_n = 2 E* sqrt(R* d), exactly) where \
 LAMMPS allows it; JKR pairs (LAMMPS refuses coeff_restitution with cohesion): viscoelastic, F = -eta_n0 m* a v_n, with \
 eta_n0 such that a Hertz impact at the reference speed rebounds with the interaction's restitution.
 - Tangential: mindlin, k_t = 8 G*, x_gamma = sqrt(4 G*/E*) (EDEM's dashpot with S_t = 8 G* sqrt(R* d)). Coulomb \
-limit: LAMMPS mu |F_n| (Hertz; soil_dem the elastic part) and mu |F_ne + 2 F_pulloff| (JKR, Thornton; soil_dem/EDEM \
-the repulsive part 4 E* a^3 / (3 R*), twice LAMMPS's at the JKR equilibrium).
-- Rolling: sds = soil_dem's EPSD (simulation.rolling_model = "epsd"): k_roll = 2.25 mu_r^2 S_n(a_ref), \
-gamma_roll = 2 eta_r sqrt(I_r k_roll) / R*, torque limit mu_r F_ncrit R* (F_ncrit as for the Coulomb limit; \
-soil_dem: mu_r |F_repulsive| R*). soil_dem's default type A rolling (constant torque mu_r F R_i against the \
-absolute spin) has no LAMMPS counterpart. No twisting model (soil_dem has none).
+limit: LAMMPS mu |F_n,total| (Hertz) and mu |F_ne + 2 F_pulloff| (JKR, Thornton) = soil_dem's "lammps" convention; \
+soil_dem's "edem" convention uses the repulsive part 4 E* a^3 / (3 R*) (twice LAMMPS's at the JKR equilibrium).
+- Rolling: sds, torque limit mu_r F_ncrit R* (F_ncrit as for the Coulomb limit). soil_dem's rolling_model = "sds" \
+is the same model with the same k_roll, gamma_roll (simulation.rolling_stiffness_n_m, rolling_damping_n_s_m). \
+For "epsd" the deck stands in with k_roll = 2.25 mu_r^2 S_n(a_ref), gamma_roll = 2 eta_r sqrt(I_r k_roll) / R*; \
+soil_dem's default type A rolling (constant torque mu_r F R_i against the absolute spin) has no LAMMPS counterpart. \
+No twisting model (soil_dem has none).
 - Walls: the same laws with the wall material's interaction, R* = r, m* = m (LAMMPS and soil_dem alike); one \
 fix per wall and atom type. soil_dem's walls are two-sided thin shells; a LAMMPS region wall acts on its inside \
 (cylinder) or outside (disk: a puck one largest grain thick) only."""
@@ -77,8 +79,14 @@ def model_lines(spec: ModelSpec, title: str) -> list[str]:
     lines = comment(f"{title}\nWritten by soil_dem (soil_dem.lammps); LAMMPS 2025 (GRANULAR), units si. "
                     f"Include it from a test script run in this folder.") + [""]
     lines += comment(CONVENTIONS) + [""]
-    lines += comment(f"Reference impact speed {spec.options.reference_speed_m_s:g} m/s; rolling damping ratio "
-                     f"eta_r {spec.options.rolling_damping_ratio:g}.") + [""]
+    o = spec.options
+    lines += comment(f"soil_dem settings: jkr_convention {o.jkr_convention!r}, rolling_model {o.rolling_model!r}"
+                     + (f" (k_roll {o.rolling_stiffness_n_m:g} N/m, gamma_roll {o.rolling_damping_n_s_m:g} N s/m)"
+                        if o.rolling_model == "sds" else f", rolling damping ratio eta_r {o.rolling_damping_ratio:g}")
+                     + f"; reference impact speed {o.reference_speed_m_s:g} m/s.") + [""]
+    for warning in model_warnings(spec):
+        lines += comment(f"WARNING: {warning}")
+    lines += [""]
     lines += ["units           si", "atom_style      sphere", "atom_modify     map array",
               "boundary        f f f", "comm_modify     vel yes", f"read_data       {DATA_FILE}", ""]
     lines += [f"group           {group_name(t.type_id)} type {t.type_id}  # {t.label}" for t in spec.types.types]
@@ -88,6 +96,12 @@ def model_lines(spec: ModelSpec, title: str) -> list[str]:
     lines += ["", f"neighbor        {number(spec.skin_m)} bin", "neigh_modify    delay 0 every 1 check yes",
               f"timestep        {number(spec.time_step_s)}"]
     return lines
+
+
+def model_warnings(spec: ModelSpec) -> tuple[str, ...]:
+    """Where the deck's LAMMPS model is not the one soil_dem runs with these settings."""
+    cohesive = any(c.surface_energy_j_m2 > 0 for _, _, c in pair_coefficients(spec))
+    return spec.options.warnings(cohesive)
 
 
 def group_name(type_id: int) -> str:

@@ -62,7 +62,10 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
     if not np.all(np.isfinite(r) & (r > 0)):
         bad = int(np.flatnonzero(~(np.isfinite(r) & (r > 0)))[0])
         raise ValueError(f"radii_m[{bad}] = {r[bad]!r}: particle radii must be > 0")
-    options = options or ExportOptions(rolling_damping_ratio=settings.rolling_damping_ratio)
+    # the settings the deck stands for always come from ``settings``; ``options`` only picks
+    # how the laws LAMMPS cannot express exactly are matched
+    options = ExportOptions.of_settings(settings, **({} if options is None else {
+        "reference_speed_m_s": options.reference_speed_m_s, "damping": options.damping}))
     types = TypeTable.from_particles(material, r)
     _check_materials(materials, types, walls)
     deck.check_walls(walls, float(r.max()))
@@ -82,10 +85,7 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
     atomic_write_text(folder / MATERIALS_FILE, materials_toml(
         materials, f"Materials and interactions of this deck ({title}); read them with\n"
                    "soil_dem.material_set(soil_dem.load_toml(path)), or pass the file as --config."))
-    warnings = ()
-    if settings.rolling_model != "epsd":
-        warnings = (f"simulation.rolling_model = {settings.rolling_model!r} has no LAMMPS counterpart; the deck "
-                    "uses rolling sds, which stands for soil_dem's 'epsd'",)
+    warnings = deck.model_warnings(spec)
     return DeckFolder(folder, spec, (deck.DATA_FILE, deck.MODEL_FILE, TYPES_FILE, MATERIALS_FILE), warnings)
 
 

@@ -1,0 +1,306 @@
+"""The JKR conventions (simulation.jkr_convention) and LAMMPS's rolling sds against analytic results.
+
+* pull-off and release point of a quasi-static JKR separation in both conventions (EDEM:
+  released at d_c = -2.5449, LAMMPS: at the force minimum d = -1.2277, unit
+  (R* gamma^2 / E*^2)^(1/3); the extremum -3 pi gamma R* in both);
+* the sliding limit mu_s F_ncrit of a JKR contact at its zero-force overlap (EDEM: the
+  repulsive part, 12 pi gamma R*; LAMMPS: |F_ne + 2 F_pulloff| = 6 pi gamma R*);
+* rolling sds: a small rolling displacement xi gives a torque k_roll xi R* (+ the dashpot
+  gamma_roll v_roll R*), a larger one saturates at mu_r F_ncrit R* (R* = r on a plane,
+  r/2 between two equal grains);
+* the parallel driver's law equals the reference law on the new paths, both drivers;
+* the column collapse in both engines (slow, needs LAMMPS).
+"""
+
+import importlib
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import soil_dem as sd
+from physics_helpers import materials
+
+ZERO_G = (0.0, 0.0, 0.0)
+G_SOIL, NU, RHO = 5.74e6, 0.3, 1622.5
+E_PAIR = 2 * G_SOIL * (1 + NU) / (2 * (1 - NU**2))  # E* of two soil grains
+E_WALL = 2 * G_SOIL * (1 + NU) / (1 - NU**2)  # against a rigid wall
+DRIVERS = ["serial", "parallel"]
+
+
+def _unit(r_eff, e_eff, gamma):
+    return (r_eff * gamma**2 / e_eff**2) ** (1 / 3)
+
+
+def test_settings_name_the_field_and_the_allowed_values():
+    with pytest.raises(ValueError, match=r"simulation\.jkr_convention = 'ansys': allowed edem, lammps"):
+        sd.SimulationSettings(jkr_convention="ansys")
+    with pytest.raises(ValueError, match=r"simulation\.rolling_model = 'x': allowed constant_torque, epsd, sds"):
+        sd.SimulationSettings(rolling_model="x")
+    with pytest.raises(ValueError, match=r"simulation\.rolling_stiffness_n_m = 0\.0 must be a finite number > 0"):
+        sd.SimulationSettings(rolling_stiffness_n_m=0.0)
+    with pytest.raises(ValueError, match=r"simulation\.rolling_damping_n_s_m = -1\.0 must be a finite number >= 0"):
+        sd.SimulationSettings(rolling_damping_n_s_m=-1.0)
+    assert sd.SimulationSettings().jkr_convention == "edem"  # EDEM stays the default
+
+
+def test_host_side_release_points_are_the_analytic_ones():
+    from soil_dem.contact.convention import release_overlap_m
+    from soil_dem.contact.jkr import jkr_cutoff_radius, jkr_force_of_contact_radius
+    r_eff, gamma = 0.75e-3, 10.0
+    unit = _unit(r_eff, E_PAIR, gamma)
+    assert release_overlap_m(r_eff, E_PAIR, gamma, "edem") / unit == pytest.approx(-2.5449, abs=1e-4)
+    # LAMMPS: -cbrt(3 pi^2 / 16) (gran_normal_jkr_pulloff_distance)
+    assert release_overlap_m(r_eff, E_PAIR, gamma, "lammps") / unit == pytest.approx(
+        -(3 * math.pi**2 / 16) ** (1 / 3), rel=1e-12)
+    assert release_overlap_m(r_eff, E_PAIR, 0.0, "lammps") == 0.0
+    # EDEM's documented "pull-out force" 1.5 pi gamma R* is F(a_c) on the small-a branch
+    a_c = jkr_cutoff_radius(r_eff, E_PAIR, gamma)
+    assert jkr_force_of_contact_radius(a_c, r_eff, E_PAIR, gamma) == pytest.approx(
+        -1.5 * math.pi * gamma * r_eff, rel=1e-9)
+
+
+@pytest.mark.parametrize("driver", DRIVERS)
+@pytest.mark.parametrize("convention", ["edem", "lammps"])
+def test_quasi_static_pull_off_and_release_point(convention, driver):
+    """Displacement-controlled separation of two 1.5 mm grains: the force minimum is the
+    pull-off -3 pi gamma R* at d = -1.2277 units in both conventions; the contact lets go at
+    the convention's release point (EDEM d_c, LAMMPS the force minimum)."""
+    gamma, radius = 10.0, 1.5e-3
+    r_eff = radius / 2
+    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.5, surface_energy=gamma)
+    sim = sd.Simulation(mats, positions_m=[[-radius, 0, 0], [radius, 0, 0]], radii_m=[radius, radius],
+                        material="p", settings=sd.SimulationSettings(
+                            time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention, parallel=driver),
+                        domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
+    assert sim.driver == driver
+    unit = _unit(r_eff, E_PAIR, gamma)
+    step = 1 / 1000
+    speed = step * unit / 1e-6
+    d_values = np.concatenate([np.linspace(-0.5, 1.0, 30), np.arange(1.0, -3.0, -step)]) * unit
+    overlaps, forces = [], []
+    for d in d_values:
+        gap = 2 * radius - d
+        sim.set_state(positions_m=[[-gap / 2, 0, 0], [gap / 2, 0, 0]],
+                      velocities_m_s=[[-speed / 2, 0, 0], [speed / 2, 0, 0]])
+        sim.step(1)
+        x = sim.positions()
+        overlaps.append(2 * radius - (x[1, 0] - x[0, 0]))
+        forces.append(sim.forces()[1, 0])
+    f_pull, d_pull = np.array(forces[30:]), np.array(overlaps[30:])
+    attached = f_pull != 0.0
+    pull_off = 3 * math.pi * gamma * r_eff
+    assert -f_pull.min() == pytest.approx(pull_off, rel=0.005)
+    assert d_pull[np.argmin(f_pull)] / unit == pytest.approx(-1.2277, abs=0.01)
+    from soil_dem.contact.convention import release_overlap_m
+    release = release_overlap_m(r_eff, E_PAIR, gamma, convention)
+    assert release / unit == pytest.approx({"edem": -2.5449, "lammps": -1.2277}[convention], abs=1e-4)
+    last = np.flatnonzero(attached)[-1]
+    assert not attached[last + 1:].any()
+    assert release < d_pull[last] < release + 1.5 * step * unit
+    assert d_pull[last + 1] <= release + 1e-3 * step * unit
+    at_release = -f_pull[last] / (math.pi * gamma * r_eff)
+    assert at_release == pytest.approx({"edem": 1.832, "lammps": 3.0}[convention], rel=0.01)
+
+
+def _on_plate(mats, radius, overlap, settings, spin=(0.0, 0.0, 0.0), slide=(0.0, 0.0, 0.0)):
+    """A grain clamped at ``overlap`` on a plane, sliding at ``slide`` and spinning at ``spin``."""
+    sim = sd.Simulation(mats, positions_m=[[0, 0, radius - overlap]], radii_m=[radius], material="p",
+                        walls=[sd.Plane("w")], settings=settings,
+                        domain_min_m=(-0.05, -0.05, -0.01), domain_max_m=(0.05, 0.05, 0.02))
+    sim.set_fixed([0], velocity_m_s=slide)
+    sim.set_state(angular_velocities_rad_s=[spin])
+    return sim
+
+
+def _jkr_zero_force(r_eff, e_eff, gamma):
+    """(contact radius, overlap) where the JKR force is zero (stable branch)."""
+    a0 = (9 * math.pi * gamma * r_eff**2 / e_eff) ** (1 / 3)
+    return a0, a0**2 / (3 * r_eff)
+
+
+@pytest.mark.parametrize("driver", DRIVERS)
+@pytest.mark.parametrize("convention", ["edem", "lammps"])
+def test_sliding_limit_uses_the_conventions_normal_force(convention, driver):
+    """A JKR grain held at its zero-force overlap slides on a plate: the friction force is
+    mu_s x (EDEM: 4 E* a0^3 / (3 R*) = 12 pi gamma R*; LAMMPS: |0 + 2 F_po| = 6 pi gamma R*)."""
+    gamma, radius, mu_s = 0.5, 1.5e-3, 0.3
+    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.3, friction=mu_s,
+                     surface_energy=gamma)
+    a0, d0 = _jkr_zero_force(radius, E_WALL, gamma)
+    settings = sd.SimulationSettings(time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention,
+                                     parallel=driver)
+    sim = _on_plate(mats, radius, d0, settings, slide=(0.01, 0.0, 0.0))
+    sim.step(2000)  # 20 um of sliding, ~5 x the tangential spring's reach
+    f = sim.forces()[0]
+    assert abs(f[2]) < 1e-3 * math.pi * gamma * radius  # held at the zero-force overlap
+    normal = {"edem": 4 * E_WALL * a0**3 / (3 * radius), "lammps": 6 * math.pi * gamma * radius}[convention]
+    assert -f[0] == pytest.approx(mu_s * normal, rel=1e-3)
+    expected = {"edem": 12.0, "lammps": 6.0}[convention]
+    assert normal / (math.pi * gamma * radius) == pytest.approx(expected, rel=1e-9)
+
+
+def _sds_settings(convention, driver, k_roll, gamma_roll):
+    return sd.SimulationSettings(time_step_s=1e-6, gravity_m_s2=ZERO_G, rolling_model="sds",
+                                 jkr_convention=convention, rolling_stiffness_n_m=k_roll,
+                                 rolling_damping_n_s_m=gamma_roll, parallel=driver)
+
+
+@pytest.mark.parametrize("driver", DRIVERS)
+@pytest.mark.parametrize("gamma_roll", [0.0, 0.05])
+def test_sds_spring_regime_torque_is_k_roll_xi_r_star(gamma_roll, driver):
+    """A Hertz grain pressed on a plate spins slowly about y: after n steps the rolling
+    displacement is xi = r w n dt and the torque -(k_roll xi + gamma_roll r w) r (no sliding
+    friction, so no other torque), below the cap mu_r F_n r."""
+    radius, overlap, omega, k_roll, mu_r = 1.5e-3, 2e-6, 0.2, 360.0, 0.3
+    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.3, friction=0.0, rolling=mu_r)
+    sim = _on_plate(mats, radius, overlap, _sds_settings("lammps", driver, k_roll, gamma_roll),
+                    spin=(0.0, omega, 0.0))
+    f_n = 4 / 3 * E_WALL * math.sqrt(radius) * overlap**1.5
+    done = 0
+    for steps in (10, 60):
+        sim.step(steps - done)
+        done = steps
+        xi = radius * omega * steps * 1e-6
+        expected = (k_roll * xi + gamma_roll * radius * omega) * radius
+        assert expected < 0.5 * mu_r * f_n * radius  # the spring regime
+        torque = sim.torques()[0]
+        assert torque[1] == pytest.approx(-expected, rel=1e-6)
+        assert abs(torque[0]) + abs(torque[2]) < 1e-9 * expected
+
+
+@pytest.mark.parametrize("driver", DRIVERS)
+@pytest.mark.parametrize("convention", ["edem", "lammps"])
+@pytest.mark.parametrize("pair", [False, True], ids=["grain-plane", "grain-grain"])
+def test_sds_torque_saturates_at_mu_r_f_ncrit_r_star(pair, convention, driver):
+    """A JKR contact at its zero-force overlap keeps spinning: the rolling torque saturates at
+    mu_r F_ncrit R* with the convention's F_ncrit (R* = r on a plane, r/2 between equal grains)."""
+    gamma, radius, omega, mu_r = 0.5, 1.5e-3, 20.0, 0.2
+    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.3, friction=0.0, rolling=mu_r,
+                     surface_energy=gamma)
+    settings = _sds_settings(convention, driver, 360.0, 0.02)
+    if pair:
+        r_eff, e_eff = radius / 2, E_PAIR
+        a0, d0 = _jkr_zero_force(r_eff, e_eff, gamma)
+        gap = 2 * radius - d0
+        sim = sd.Simulation(mats, positions_m=[[0, 0, 0], [0, 0, gap]], radii_m=[radius, radius], material="p",
+                            settings=settings, domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
+        sim.set_fixed([0, 1])
+        sim.set_state(angular_velocities_rad_s=[[0, 0, 0], [0, omega, 0]])  # the upper grain spins
+    else:
+        r_eff, e_eff = radius, E_WALL
+        a0, d0 = _jkr_zero_force(r_eff, e_eff, gamma)
+        sim = _on_plate(mats, radius, d0, settings, spin=(0.0, omega, 0.0))
+    f_ncrit = {"edem": 4 * e_eff * a0**3 / (3 * r_eff), "lammps": 6 * math.pi * gamma * r_eff}[convention]
+    cap = mu_r * f_ncrit * r_eff
+    xi_cap = mu_r * f_ncrit / 360.0
+    steps = int(3 * xi_cap / (r_eff * omega * 1e-6)) + 10
+    sim.step(steps)
+    spinning = 1 if pair else 0
+    torque = sim.torques()[spinning]
+    assert torque[1] == pytest.approx(-cap, rel=1e-6)
+    if pair:  # the partner feels the opposite torque
+        assert sim.torques()[0][1] == pytest.approx(cap, rel=1e-6)
+
+
+def test_the_parallel_law_equals_the_reference_law_with_the_lammps_convention_and_sds():
+    """contact_law_fast against contact_law on random contacts (Hertz and JKR, sticking and
+    sliding) with the LAMMPS convention and rolling sds (model 2)."""
+    from soil_dem import runtime
+    runtime.init()
+    import taichi as ti
+
+    from soil_dem.contact.law import contact_law, contact_law_fast
+    from soil_dem.contact.pair_table import PairTable
+    from soil_dem.contact.rolling import MODELS
+
+    mats = materials(restitution=0.26, friction=0.3, rolling=0.2, surface_energy=10.0)
+    mats.add_interaction(sd.Interaction(("w", "w"), 0.5, 0.4, 0.1, 0.0))  # a Hertz pair
+    nd = ti.types.ndarray
+
+    @ti.kernel
+    def compare(pair: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
+        for k in range(inp.shape[0]):
+            d, r, m = inp[k, 0], inp[k, 1], inp[k, 2]
+            n = ti.Vector([inp[k, 3], inp[k, 4], inp[k, 5]]).normalized()
+            v = ti.Vector([inp[k, 6], inp[k, 7], inp[k, 8]])
+            st = ti.Vector([inp[k, 9], inp[k, 10], inp[k, 11]])
+            sr = ti.Vector([inp[k, 12], inp[k, 13], inp[k, 14]])
+            wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
+            wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
+            f1, t1, rf1, s1, q1 = contact_law(pair, mat, mat, d, n, v, r, m, st, sr, wi, wj,
+                                              inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
+            f2, t2, rf2, s2, q2 = contact_law_fast(pair, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
+                                                   wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
+                                                   model, 0.3, 1.2e-5)
+            for c in ti.static(range(3)):
+                out[k, c], out[k, 3 + c] = f1[c], f2[c]
+                out[k, 6 + c], out[k, 9 + c] = s1[c], s2[c]
+                out[k, 12 + c], out[k, 15 + c] = t1[c], t2[c]
+                out[k, 18 + c], out[k, 21 + c] = q1[c], q2[c]
+            out[k, 24], out[k, 25] = rf1, rf2
+
+    count = 2000
+    rng = np.random.default_rng(2)
+    inp = np.zeros((count, 23))
+    inp[:, 0] = rng.uniform(-2e-6, 6e-5, count)
+    inp[:, 1] = rng.uniform(0.5e-3, 1.0e-3, count)
+    inp[:, 2] = rng.uniform(5e-6, 5e-5, count)
+    inp[:, 3:6] = rng.normal(size=(count, 3))
+    inp[:, 6:9] = rng.normal(size=(count, 3)) * rng.choice([1e-3, 0.05, 1.0], (count, 1))
+    inp[:, 9:15] = rng.normal(size=(count, 6)) * np.array([1e-6] * 3 + [1e-7] * 3)
+    inp[:, 15:21] = rng.normal(size=(count, 6)) * 5
+    inp[:, 21] = rng.uniform(1e-11, 1e-10, count)
+    inp[:, 22] = rng.uniform(1e-6, 1e-5, count)
+    sliding = 0
+    for convention in ("lammps", "edem"):
+        table = PairTable.from_materials(mats, sd.SimulationSettings(jkr_convention=convention)).values
+        for model in (MODELS["sds"], MODELS["constant_torque"]):
+            for mat in (0, 1):
+                out = np.zeros((count, 26))
+                compare(table, inp, out, model, mat)
+                for a, b in ((slice(0, 3), slice(3, 6)), (slice(6, 9), slice(9, 12)),
+                             (slice(12, 15), slice(15, 18)), (slice(18, 21), slice(21, 24)),
+                             (slice(24, 25), slice(25, 26))):
+                    scale = np.abs(out[:, a]).max(axis=1, keepdims=True) + 1e-300
+                    assert np.all(np.abs(out[:, a] - out[:, b]) <= 1e-11 * scale)
+                if model == MODELS["sds"]:  # some rolling springs on the cap, some below
+                    capped = np.abs(np.linalg.norm(out[:, 18:21], axis=1)
+                                    - np.linalg.norm(inp[:, 12:15], axis=1)) > 1e-3 * np.linalg.norm(
+                                        inp[:, 12:15], axis=1)
+                    sliding += int(capped.sum())
+    assert sliding > 100
+
+
+# ------------------------------------------------------------------ the collapse in both engines
+
+try:
+    importlib.import_module("lammps")
+    from soil_dem.lammps import runner as _runner
+    _WHY = _runner.available()
+except ImportError:
+    _WHY = "the lammps module is not importable"
+needs_lammps = pytest.mark.skipif(_WHY is not None, reason=f"LAMMPS is not installed ({_WHY}; pip install lammps "
+                                  "mpich): the column collapse cross-check needs both engines")
+
+# A smaller column than the closing note's 5,000 grains x 60,000 steps (tools/lammps_crosscheck.py
+# runs that), so the test takes minutes, not an hour
+CROSSCHECK_PARTICLES, CROSSCHECK_STEPS = 1500, 40_000
+
+
+@pytest.mark.slow
+@needs_lammps
+@pytest.mark.parametrize("gamma", [0.0, 0.01, 0.1])
+def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, tmp_path):
+    """Same column, same measurement: heap angle within 2 deg, height and R95 within 5 %."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import lammps_crosscheck as xc
+    rows = xc.crosscheck(gamma, tmp_path, particles=CROSSCHECK_PARTICLES, steps=CROSSCHECK_STEPS, seed=1,
+                         ranks=[1], models=[("lammps", "sds")])
+    lammps_row, soil_dem_row = rows
+    diff = xc.compare(lammps_row, soil_dem_row)
+    assert abs(diff["angle_diff_deg"]) <= 2.0, (lammps_row, soil_dem_row)
+    assert abs(diff["height_rel"]) <= 0.05, (lammps_row, soil_dem_row)
+    assert abs(diff["r95_rel"]) <= 0.05, (lammps_row, soil_dem_row)
