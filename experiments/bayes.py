@@ -55,12 +55,20 @@ from pathlib import Path
 
 import numpy as np
 
-from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
 from .calibrate import check_target, check_workers
-from .campaign import (TEST_KEY, CampaignFolder, RunLog, PlannedRun, check_output_folder, execute, number, plan_tests,
-                       test_worker)
+from .campaign import (
+    TEST_KEY,
+    CampaignFolder,
+    PlannedRun,
+    RunLog,
+    check_output_folder,
+    execute,
+    number,
+    plan_tests,
+    test_worker,
+)
 
 DEFAULT_BUDGET_PER_TEST = 15
 MIN_LAST_VERIFY = 0.01  # below this P(verified), the last runs search rather than verify
@@ -146,6 +154,7 @@ def bayes_calibrate(*, preset: str = "saline-soil", factors: str | None = None,
     design).  ``report_files=False`` leaves report.md, optimum.json and verification.csv unwritten
     (a caller that reports the whole calibration)."""
     from soil_dem.stats import Box
+
     from .calibrate import PAPER_FACTORS, parse_factors
     start_wall = time.perf_counter()
     out = Path(out)
@@ -442,6 +451,7 @@ def _final_report(p: _Plan, log: RunLog, proposals: list, success, out: Path, pr
                   start_wall: float, report_files: bool = True) -> dict:
     from soil_dem.stats import diagnose_target
     from soil_dem.stats.gp import consistent_set, narrowing, pareto_front
+
     from .calibrate import factor_objects
     per_response, per_test, rows = _data(p, log)
     statuses = {}

@@ -57,11 +57,28 @@ from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
 from soil_dem.settings import BondSettings, SimulationSettings
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number, engine_info,
-                     experiment_config, parse_sections)
+from .common import (
+    BondTracker,
+    Progress,
+    SettleMonitor,
+    check_materials,
+    check_number,
+    engine_info,
+    experiment_config,
+    parse_sections,
+)
 from .plotting import figure, save_png
-from .specimen import (ParticleSpec, PourSpec, SettleSpec, WallDrawing, fill_cylinder, fit_time_step,
-                       random_velocities, settle, steps_of)
+from .specimen import (
+    ParticleSpec,
+    PourSpec,
+    SettleSpec,
+    WallDrawing,
+    fill_cylinder,
+    fit_time_step,
+    random_velocities,
+    settle,
+    steps_of,
+)
 from .virtual_test import VirtualTest, register
 
 MODES = ("compression", "tension")

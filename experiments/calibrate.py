@@ -26,14 +26,32 @@ from pathlib import Path
 
 import numpy as np
 
-from soil_dem.config import apply_overrides, get_value
+from soil_dem.config import get_value
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
-from soil_dem.stats import (Factor, box_behnken, central_composite, evaluate_point,
-                            interaction_terms, linear_terms, plackett_burman, quadratic_terms,
-                            rotatable_alpha, two_level_factorial)
+from soil_dem.stats import (
+    Factor,
+    box_behnken,
+    central_composite,
+    evaluate_point,
+    interaction_terms,
+    linear_terms,
+    plackett_burman,
+    quadratic_terms,
+    rotatable_alpha,
+    two_level_factorial,
+)
 
-from .campaign import (TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, default_workers, execute, number,
-                       plan_tests, test_worker)
+from .campaign import (
+    TEST_KEY,
+    CampaignFolder,
+    PlannedRun,
+    check_output_folder,
+    default_workers,
+    execute,
+    number,
+    plan_tests,
+    test_worker,
+)
 from .plotting import figure, save_png
 
 PAPER_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
@@ -165,8 +183,9 @@ def check_workers(workers: int | None) -> int:
 
 
 def analyse_campaign(log, specs, fac, terms, response, target, tolerance, alpha, out, base) -> dict:
-    from .rsm_analysis import analyse
     from soil_dem.stats import diagnose_target
+
+    from .rsm_analysis import analyse
     rows = log.of_kind("design")
     x = np.array([[number(r[s.key]) for s in specs] for r in rows])
     y = np.array([number(r["response"]) if r["status"] == "ok" else math.nan for r in rows])

@@ -1,8 +1,6 @@
 """``soil-dem calibrate``: calibrate contact parameters against measured responses."""
 from __future__ import annotations
 
-import argparse
-
 from .common import help_formatter, seed_number
 from .pipeline import CORRECTION_BUDGET
 

@@ -585,7 +585,8 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 def _run_dask(pending, worker, args, log, scheduler, bar, max_attempts) -> None:
     try:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
+        from distributed import as_completed as dask_completed
         client = Client(scheduler, timeout="10s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise ValueError(f"--scheduler {scheduler}: cannot reach a dask scheduler there ({exc})") from None

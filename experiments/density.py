@@ -41,8 +41,16 @@ from soil_dem.materials import MaterialSet
 from soil_dem.settings import SimulationSettings
 
 from .common import check_materials, experiment_config, parse_sections
-from .specimen import (ParticleSpec, PourRecording, PourSpec, SettleSpec, fill_cylinder, fit_time_step,
-                       random_velocities, settle)
+from .specimen import (
+    ParticleSpec,
+    PourRecording,
+    PourSpec,
+    SettleSpec,
+    fill_cylinder,
+    fit_time_step,
+    random_velocities,
+    settle,
+)
 from .virtual_test import VirtualTest, register
 
 #: inner diameter and height of the standard 100 cm^3 ring cutter [m]

@@ -13,7 +13,6 @@ the coefficients of every type pair.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -27,6 +26,7 @@ __all__ = ["add_command", "run_export", "run_import"]
 
 def add_command(subparsers) -> None:
     from soil_dem.lammps.coefficients import DAMPING_CHOICES, ExportOptions
+
     from .lammps_decks import TESTS
     defaults = ExportOptions()
     export = subparsers.add_parser("export", help="write a virtual test as a deck of another engine (LAMMPS)",
@@ -67,6 +67,7 @@ def add_command(subparsers) -> None:
 
 def run_export(args) -> int:
     from soil_dem.lammps.coefficients import ExportOptions
+
     from . import lammps_decks, repose
     from .campaign import check_output_folder
     if args.test == "collapse":

@@ -41,12 +41,20 @@ from pathlib import Path
 
 import numpy as np
 
-from soil_dem.config import get_value
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 
 from .bayes import ResponseTarget, bayes_calibrate, parse_responses
 from .calibrate import FactorRange, check_target, check_workers, parse_factors
-from .campaign import TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, execute, number, plan_tests, test_worker
+from .campaign import (
+    TEST_KEY,
+    CampaignFolder,
+    PlannedRun,
+    check_output_folder,
+    execute,
+    number,
+    plan_tests,
+    test_worker,
+)
 from .plotting import figure, save_png
 
 DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
@@ -249,6 +257,7 @@ def _extra_factor_hint(job: _Job, t, rows: list) -> str:
 def _model_range(job: _Job, x: np.ndarray, y: np.ndarray):
     """Range of a surrogate's mean over the part of the box likely to give a response."""
     from scipy.stats import qmc
+
     from soil_dem.stats.gp import Feasibility, Surrogate
     ok = np.isfinite(y)
     if ok.sum() < 4:
@@ -452,6 +461,7 @@ def factor_effects(job: _Job, point: dict | None) -> dict:
     search interval with the others at the optimum, and the share of the variance over the box
     each factor explains alone (first-order Sobol index, by binning 8,192 Sobol samples)."""
     from scipy.stats import qmc
+
     from soil_dem.stats.gp import Surrogate
     rows = _search_rows(job) + job_rows_screen(job)
     first = job.targets[0]
@@ -664,7 +674,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                   f"(plus {se.get('prior_runs')} screen runs as prior data): {se.get('message')}"]
     if report.get("corrected_search"):
         se = report["corrected_search"]
-        lines += ["", f"Corrected search for the quick targets " + ", ".join(
+        lines += ["", "Corrected search for the quick targets " + ", ".join(
             f"{t['name']} {t['target']:.3f}" for t in se["targets"]) + f": {se.get('runs')} runs; {se.get('message')}"]
     cs = report.get("consistent_set")
     if cs:

@@ -24,8 +24,17 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_text
 
 from .calibrate import check_workers
+from .campaign import (
+    TEST_KEY,
+    CampaignFolder,
+    PlannedRun,
+    check_output_folder,
+    execute,
+    number,
+    plan_tests,
+    test_worker,
+)
 from .common import help_formatter, seed_number
-from .campaign import TEST_KEY, CampaignFolder, PlannedRun, check_output_folder, execute, number, plan_tests, test_worker
 from .plotting import figure, save_png
 
 ENERGY_KEY = "soil-soil.surface_energy_j_m2"
@@ -133,6 +142,7 @@ def _without(config: dict, keys) -> dict:
     """``config`` without the dotted ``keys`` the study sets run by run (they are not part of
     its identity: a study with more points or sizes resumes the same folder)."""
     import copy
+
     from soil_dem.config import _resolve
     out = copy.deepcopy(config)
     for key in keys:
@@ -314,7 +324,6 @@ def _points(text: str) -> dict:
 
 
 def add_command(subparsers) -> None:
-    import argparse
     p = subparsers.add_parser(
         "repose-study", help="clog map and size convergence of the angle-of-repose apparatus",
         description=__doc__.split("\n\n")[1], formatter_class=help_formatter())

@@ -69,11 +69,26 @@ from soil_dem.materials import MaterialSet, effective_youngs_modulus
 from soil_dem.settings import BondSettings, SimulationSettings
 from soil_dem.walls import Cylinder, Disk, Servo
 
-from .common import (BondTracker, Progress, SettleMonitor, check_materials, check_number, engine_info,
-                     experiment_config, parse_sections)
+from .common import (
+    BondTracker,
+    Progress,
+    check_materials,
+    check_number,
+    engine_info,
+    experiment_config,
+    parse_sections,
+)
 from .plotting import figure, save_png
-from .specimen import (InsertionSpec, ParticleSpec, PourRecording, SettleSpec, fill_cylinder,
-                       fit_time_step, random_velocities, settle)
+from .specimen import (
+    InsertionSpec,
+    ParticleSpec,
+    PourRecording,
+    SettleSpec,
+    fill_cylinder,
+    fit_time_step,
+    random_velocities,
+    settle,
+)
 from .virtual_test import VirtualTest, register
 
 DATA_DIR = Path(__file__).parent / "data"

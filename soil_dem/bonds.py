@@ -12,8 +12,7 @@ import math
 import numpy as np
 
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT
-from .state import (ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, MASS, MAT,
-                    RADIUS, STATE, used_slots)
+from .state import ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, MASS, MAT, RADIUS, STATE, used_slots
 
 BOND_ARRAYS = ("bid", "bst", "bvec", "brad")
 

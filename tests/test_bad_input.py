@@ -1,7 +1,6 @@
 """No traceback for user error: a table of bad values across every command's options, config
 keys and input files.  Each must end in a clean exit 2 naming the key, option or file (before
 any simulation runs), or in a correct run."""
-import math
 import re
 
 import pytest

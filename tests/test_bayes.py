@@ -11,8 +11,14 @@ import pytest
 
 from soil_dem.experiments import synthetic, virtual_test
 from soil_dem.experiments.bayes import ResponseTarget, bayes_calibrate, parse_responses
-from soil_dem.experiments.synthetic import (SYNTHETIC_FACTORS, synthetic_angle, synthetic_bayes_runs, synthetic_ccd_runs,
-                                   synthetic_cohesion, synthetic_density)
+from soil_dem.experiments.synthetic import (
+    SYNTHETIC_FACTORS,
+    synthetic_angle,
+    synthetic_bayes_runs,
+    synthetic_ccd_runs,
+    synthetic_cohesion,
+    synthetic_density,
+)
 
 ANGLE = [ResponseTarget("synthetic_angle_deg", 36.6, 0.5)]
 

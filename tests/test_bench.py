@@ -9,9 +9,8 @@ import json
 import numpy as np
 import pytest
 
+from soil_dem.bench import column_packing, default_column_width, default_steps, heap_state, read_init_csv
 from soil_dem.experiments.bench_command import add_command
-from soil_dem.bench import (column_packing, default_column_width, default_steps, heap_state,
-                            read_init_csv)
 
 pytest.importorskip("taichi")
 

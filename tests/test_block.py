@@ -174,9 +174,10 @@ def test_block_command_prints_config_and_refuses_bad_input(tmp_path, capsys):
 
 def test_settling_ignores_clamped_grains():
     """A grip moving at its prescribed speed is not 'motion' of the packing."""
+    from physics_helpers import materials
+
     import soil_dem as sd
     from soil_dem.experiments.common import SettleMonitor
-    from physics_helpers import materials
     sim = sd.Simulation(materials(), positions_m=[[0, 0, 0.001], [0.01, 0, 0.001]], radii_m=[1e-3, 1e-3],
                         material="p", walls=[sd.Disk("w", radius_m=0.05)],
                         settings=sd.SimulationSettings(time_step_s=1e-5))

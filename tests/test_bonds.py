@@ -3,9 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 
 R = 1e-3  # particle radius
 RB = 1e-3  # bond radius

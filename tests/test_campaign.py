@@ -11,10 +11,18 @@ import time
 from pathlib import Path
 
 import pytest
-
 from campaign_helpers import dies_once, flaky, square, threads_seen
-from soil_dem.experiments.campaign import (MAX_ATTEMPTS, CampaignFolder, Interrupted, RunLog, PlannedRun, check_output_folder,
-                                  execute, worker_threads)
+
+from soil_dem.experiments.campaign import (
+    MAX_ATTEMPTS,
+    CampaignFolder,
+    Interrupted,
+    PlannedRun,
+    RunLog,
+    check_output_folder,
+    execute,
+    worker_threads,
+)
 
 TESTS_DIR = Path(__file__).parent
 
@@ -216,6 +224,7 @@ def test_workers_end_when_the_main_process_is_killed(tmp_path):
 
 def test_progress_reports_runs_in_flight(tmp_path):
     import io
+
     from soil_dem.experiments.campaign import _Bar
     stream = io.StringIO()
     bar = _Bar(10, 3, "runs", True, lambda: "best 35.1", stream=stream)

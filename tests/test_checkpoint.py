@@ -7,9 +7,9 @@ import zipfile
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 from soil_dem import checkpoint
 from soil_dem.state import ARRAYS
 from soil_dem.stl import write_stl

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 
 ZERO_G = (0.0, 0.0, 0.0)
 G_SOIL, NU, RHO = 5.74e6, 0.3, 1622.5

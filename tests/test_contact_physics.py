@@ -3,9 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from physics_helpers import crossing, hertz_impact, materials
 
 import soil_dem as sd
-from physics_helpers import crossing, hertz_impact, materials
 
 ZERO_G = (0.0, 0.0, 0.0)
 

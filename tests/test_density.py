@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from soil_dem.experiments.cli import main as cli_main
-from soil_dem.experiments.density import (default_config, measure, next_particle_density, parse,
-                                 run_density, slab_volumes, RingSpec)
+from soil_dem.experiments.density import (
+    RingSpec,
+    default_config,
+    measure,
+    next_particle_density,
+    parse,
+    run_density,
+    slab_volumes,
+)
 
 # monodisperse 1 mm, cohesionless frictional spheres in a 16 mm x 12 mm ring: ~400 particles
 SMALL = [

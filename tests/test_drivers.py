@@ -9,9 +9,9 @@ import sys
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 from soil_dem.simulation import PARALLEL_THRESHOLD
 
 ZERO_G = (0.0, 0.0, 0.0)

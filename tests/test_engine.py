@@ -3,9 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 from soil_dem.stl import write_stl
 
 ZERO_G = (0.0, 0.0, 0.0)

@@ -10,10 +10,20 @@ import numpy as np
 import pytest
 
 from soil_dem.experiments import lab
-from soil_dem.experiments.lab import (LabDataError, classify_texture_international, fit_mohr_coulomb,
-                             initial_shear_modulus_pa, k0_jaky, lump_sieve_classes,
-                             mass_percentages, poisson_from_k0, proving_ring_stress_kpa,
-                             reduce_lab, ring_cutter_density, shear_displacement_mm)
+from soil_dem.experiments.lab import (
+    LabDataError,
+    classify_texture_international,
+    fit_mohr_coulomb,
+    initial_shear_modulus_pa,
+    k0_jaky,
+    lump_sieve_classes,
+    mass_percentages,
+    poisson_from_k0,
+    proving_ring_stress_kpa,
+    reduce_lab,
+    ring_cutter_density,
+    shear_displacement_mm,
+)
 
 # Table 1 of the paper: vertical stress [kPa] and maximum proving-ring reading [0.01 mm]
 SIGMA = [100.0, 200.0, 300.0, 400.0]

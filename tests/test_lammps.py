@@ -16,8 +16,17 @@ import numpy as np
 import pytest
 
 import soil_dem as sd
-from soil_dem.lammps import ExportOptions, TypeTable, export_packing, packing_from_dump, read_dump
-from soil_dem.lammps import coefficients, deck, restitution, runner
+from soil_dem.lammps import (
+    ExportOptions,
+    TypeTable,
+    coefficients,
+    deck,
+    export_packing,
+    packing_from_dump,
+    read_dump,
+    restitution,
+    runner,
+)
 
 try:
     importlib.import_module("lammps")  # the package that brings lmp and mpirun

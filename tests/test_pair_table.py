@@ -3,9 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 from soil_dem.contact import jkr
 from soil_dem.contact.pair_table import COLUMNS, PairTable, column_index
 from soil_dem.materials import damping_beta, effective_shear_modulus, effective_youngs_modulus

@@ -2,8 +2,6 @@
 synthetic funnel, whose quick fidelity reads low by a known offset and which stands as a plug
 in a cohesive corner: it recovers the known answer, says when the target is out of reach, and
 resumes after a kill without redoing or losing runs."""
-import json
-import os
 import signal
 import subprocess
 import sys

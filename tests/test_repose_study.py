@@ -4,8 +4,7 @@ import math
 
 import pytest
 
-from soil_dem.experiments.repose_study import (convergence_report, convergence_specs, summarise,
-                                               variant_overrides)
+from soil_dem.experiments.repose_study import convergence_report, convergence_specs, summarise, variant_overrides
 
 
 def test_variants_name_the_apparatus_and_refuse_others():

@@ -5,8 +5,15 @@ import math
 import pytest
 
 from soil_dem.experiments.cli import main as cli_main
-from soil_dem.experiments.shear import (contact_estimate, default_config, jkr_overlap, mohr_coulomb, parse,
-                               preflight, run_shear)
+from soil_dem.experiments.shear import (
+    contact_estimate,
+    default_config,
+    jkr_overlap,
+    mohr_coulomb,
+    parse,
+    preflight,
+    run_shear,
+)
 from soil_dem.recording import read_recording
 
 # monodisperse 1 mm, cohesionless spheres in a 20 mm x 10 mm box (~450 particles), stiff enough

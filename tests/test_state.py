@@ -1,9 +1,9 @@
 """The engine-state table, the kernels' arguments, and the domain and grid sizing."""
 import numpy as np
 import pytest
+from physics_helpers import materials
 
 import soil_dem as sd
-from physics_helpers import materials
 from soil_dem import grid
 from soil_dem.state import ARRAYS, SPECS, Sizes, check_indices, host_shape, kernel_arrays, sizes_of, zeros
 

@@ -6,9 +6,20 @@ from scipy import integrate
 from scipy.stats import norm
 
 from soil_dem.stats import Box
-from soil_dem.stats.gp import (Feasibility, Surrogate, consistent_set, maximin_points, narrowing,
-                               normalised_score, pareto_front, probability_within, propose_batch,
-                               replicate_variance, space_filling, target_improvement)
+from soil_dem.stats.gp import (
+    Feasibility,
+    Surrogate,
+    consistent_set,
+    maximin_points,
+    narrowing,
+    normalised_score,
+    pareto_front,
+    probability_within,
+    propose_batch,
+    replicate_variance,
+    space_filling,
+    target_improvement,
+)
 
 
 def test_replicate_variance_pools_repeated_points_only():

@@ -18,7 +18,6 @@ from soil_dem.stats import (
     parse_term,
     two_level_factorial,
 )
-
 from soil_dem.stats.terms import is_contained
 
 LETTERS = "ABCD"

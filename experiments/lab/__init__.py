@@ -49,7 +49,6 @@ Table 2, and clearly labelled illustrative sheets where the paper prints no numb
 from __future__ import annotations
 
 from .command import add_command, run_lab
-from .reduction import LabResult, reduce_lab, write_outputs
 from .formulas import (
     MohrCoulombFit,
     fit_mohr_coulomb,
@@ -62,6 +61,7 @@ from .formulas import (
     ring_cutter_density,
     shear_displacement_mm,
 )
+from .reduction import LabResult, reduce_lab, write_outputs
 from .tables import LabDataError, read_sheet
 from .texture import INTERNATIONAL_TEXTURE_CLASSES, classify_texture_international
 

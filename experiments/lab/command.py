@@ -9,6 +9,7 @@ from ..common import help_formatter
 from . import formulas as F
 from .reduction import format_table, reduce_lab, write_outputs
 
+
 def _radii(text: str) -> list[float]:
     try:
         vals = [float(x) * 1e-3 for x in text.split(",") if x.strip()]

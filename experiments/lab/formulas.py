@@ -5,7 +5,7 @@ Equation numbers are those of "Calibration and testing of saline soil parameters
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, asdict
+from dataclasses import asdict, dataclass
 from typing import Sequence
 
 import numpy as np

@@ -17,8 +17,15 @@ from soil_dem.io_utils import atomic_write_text
 
 from ..plotting import figure, save_png
 from . import formulas as F
-from .tables import (LabDataError, read_sheet, reduce_density, reduce_direct_shear,
-                     reduce_shear_curves, reduce_sieve, reduce_texture)
+from .tables import (
+    LabDataError,
+    read_sheet,
+    reduce_density,
+    reduce_direct_shear,
+    reduce_shear_curves,
+    reduce_sieve,
+    reduce_texture,
+)
 
 #: Shipped example inputs (``experiments/data``), per input kind.
 EXAMPLE_FILES = {

@@ -19,10 +19,10 @@ so m* = m and R* = r there).  Choices where EDEM is silent:
 
 import taichi as ti
 
+from .convention import LAMMPS, lammps_critical_normal_force
 from .damping import damping_coefficient
 from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
-from .convention import LAMMPS, lammps_critical_normal_force
 from .rolling import CONSTANT_TORQUE, SDS, epsd, sds
 from .tangential import mindlin_tangential, mindlin_tangential_fast
 

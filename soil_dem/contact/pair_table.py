@@ -15,8 +15,14 @@ from typing import Callable
 
 import numpy as np
 
-from ..materials import (Interaction, Material, MaterialSet, damping_beta, effective_shear_modulus,
-                         effective_youngs_modulus)
+from ..materials import (
+    Interaction,
+    Material,
+    MaterialSet,
+    damping_beta,
+    effective_shear_modulus,
+    effective_youngs_modulus,
+)
 from .convention import CONVENTIONS, release_overlap_m
 
 
