@@ -50,7 +50,7 @@ def variant_overrides(variant: str) -> dict:
     ``cylinder:90``, a quarter of it between symmetry walls."""
     name, _, outlet = variant.partition(":")
     if name == "cylinder" and outlet in ("", "360", "90"):
-        return {"repose.apparatus": "cylinder", **({"cylinder.sector_deg": 90.0} if outlet == "90" else {})}
+        return {"repose.apparatus": "cylinder", "cylinder.sector_deg": 90.0 if outlet == "90" else 360.0}
     if name == "funnel":
         try:
             k = float(outlet) if outlet else 10.0

@@ -6,7 +6,7 @@ import pytest
 
 from soil_dem.experiments.calibrate import calibrate, parse_factors
 
-TINY = ["repose.apparatus=cylinder", "particles.count=500", "particles.radii_m=[0.001]",
+TINY = ["repose.apparatus=cylinder", "cylinder.sector_deg=360", "particles.count=500", "particles.radii_m=[0.001]",
         "particles.mass_fractions=[1.0]", "fill.settle_hold_s=0.05", "run.max_time_s=1.0",
         "run.settle_hold_s=0.1", "soil-soil.surface_energy_j_m2=0", "soil-steel.static_friction=0.8",
         "simulation.time_step_s=2e-5"]

@@ -217,7 +217,7 @@ def test_each_apparatus_hands_its_heap_to_the_measurement(apparatus, angle, monk
 
     monkeypatch.setattr(module, "form_heap", place_cone)
     config = default_config("quick", overrides=GRAINS + [f"repose.apparatus={apparatus}", "particles.count=4000",
-                                                          "plate.diameter_m=0.1"])
+                                                          "plate.diameter_m=0.1", "cylinder.sector_deg=360"])
     result = run_repose(config, progress=False)
     assert result["status"] == "heap"
     assert result["angle_of_repose_deg"] == pytest.approx(angle, abs=1.0)

@@ -9,6 +9,7 @@ from soil_dem.experiments.repose_study import convergence_report, convergence_sp
 
 def test_variants_name_the_apparatus_and_refuse_others():
     assert variant_overrides("cylinder:90") == {"repose.apparatus": "cylinder", "cylinder.sector_deg": 90.0}
+    assert variant_overrides("cylinder")["cylinder.sector_deg"] == 360.0  # whole, whatever the fidelity
     assert variant_overrides("funnel:5")["funnel.outlet_grain_diameters"] == 5.0
     with pytest.raises(ValueError, match="cylinder:90"):
         variant_overrides("hopper")

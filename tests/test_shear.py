@@ -19,7 +19,7 @@ from soil_dem.recording import read_recording
 # monodisperse 1 mm, cohesionless spheres in a 20 mm x 10 mm box (~450 particles), stiff enough
 # for overlaps of ~2 % at 20 / 40 kPa, a time step of 0.2 x Rayleigh (no step-to-step wall force
 # alternation), 1.2 mm of shear at the quasi-static limit I = 1e-3; phi ~ 21 deg (mu = 0.1) and
-# ~ 30 deg (mu = 0.5), |c| < 1 kPa
+# ~ 24-30 deg (mu = 0.5; seed to seed), |c| a few kPa (the intercept of two points)
 SMALL = [
     "box.diameter_m=0.020", "box.height_m=0.010", "box.flange_width_m=0.004",
     "particles.radii_m=[0.001]", "particles.mass_fractions=[1.0]",
@@ -41,6 +41,14 @@ def series(tmp_path_factory):
     return out, low, high
 
 
+@pytest.fixture(scope="module")
+def high_seed_2():
+    """mu = 0.5 again with another packing: one ~450-grain box reads phi within about +-3 deg
+    (measured: 24.0, 29.3, 29.8 deg for seeds 1-3), so the rise with friction is judged on a mean."""
+    return run_shear(default_config("quick", overrides=SMALL + ["soil-soil.static_friction=0.5"], seed=2),
+                     progress=False, workers=2)
+
+
 @pytest.mark.slow
 def test_servo_holds_the_target_stress(series):
     _, low, high = series
@@ -55,11 +63,12 @@ def test_servo_holds_the_target_stress(series):
 
 
 @pytest.mark.slow
-def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series):
+def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series, high_seed_2):
     _, low, high = series
-    assert high["friction_angle_deg"] > low["friction_angle_deg"] + 3
-    assert 5 < low["friction_angle_deg"] < high["friction_angle_deg"] < 50
-    for result in (low, high):
+    high_mean = 0.5 * (high["friction_angle_deg"] + high_seed_2["friction_angle_deg"])
+    assert high_mean > low["friction_angle_deg"] + 3
+    assert 5 < low["friction_angle_deg"] < high_mean < 50
+    for result in (low, high, high_seed_2):
         assert abs(result["cohesion_kpa"]) < 0.2 * 40  # small next to the stresses
         for run in result["stresses"]:
             # a quasi-static measurement: the fixed and the moving half carry the same force
