@@ -374,33 +374,59 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
                 wout[wall, 3 + k] += moment[k]
 
 
+OwnValues = ti.types.struct(x=ti.types.vector(3, float), v=ti.types.vector(3, float),
+                            w=ti.types.vector(3, float), r=float, inv_r=float, inv_m=float,
+                            inv_mt=float, inv_j=float, mat=ti.i32, kc=ti.i32, roll_model=ti.i32,
+                            roll_damp=float, dt=float, reach=float)
+"""What the parallel driver's contacts of one particle read of it and of the globals: read
+into registers once per particle, not once per contact (every store into an ndarray makes
+the compiled code load the other arrays' elements again, since it cannot rule out aliasing)."""
+
+
 @ti.func
-def gather_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
-                   inv_mt_j, inv_j_j, mat_j, v: ti.template(), w: ti.template(), pk: ti.template(),
-                   prop: ti.template(), pint: ti.template(), hid: ti.template(), hflag: ti.template(),
+def own_values(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
+               prop: ti.template(), pint: ti.template(), pk: ti.template(), gf: ti.template(),
+               gi: ti.template()):
+    """:data:`OwnValues` of particle i (the reciprocals only in gather mode, where ``pk`` is
+    the parallel driver's array)."""
+    own = OwnValues(x=x[i], v=v[i], w=w[i], r=prop[i, RADIUS], inv_r=0.0, inv_m=0.0, inv_mt=0.0,
+                    inv_j=0.0, mat=pint[i, MAT], kc=gi[I_KC], roll_model=gi[I_ROLL_MODEL],
+                    roll_damp=gf[G_ROLL_DAMP], dt=gf[G_DT], reach=gf[G_REACH])
+    if ti.static(gather):
+        own.inv_r = pk[i, K_INV_R]
+        own.inv_m = pk[i, K_INV_M]
+        own.inv_mt = pk[i, K_INV_MT]
+        own.inv_j = pk[i, K_INV_J]
+    return own
+
+
+@ti.func
+def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
+                   inv_mt_j, inv_j_j, mat_j, hid: ti.template(), hflag: ti.template(),
                    hvec: ti.template(), pair: ti.template(), wf: ti.template(),
-                   wout: ti.template(), wrow, guess, gf: ti.template(), gi: ti.template()):
+                   wout: ti.template(), wrow, guess, gi: ti.template()):
     """:func:`apply_contact` for the parallel driver: the same contact, with the partner's
     reciprocal constants (all 0 for a wall: infinite mass and radius of curvature), returning
     i's share (force, torque, rolling resistance), j's torque and rolling resistance (its force
-    is minus i's) for the caller to leave in j's inbox, and the slot.  The wall's share goes to
-    row ``wrow + wall`` of ``wout`` (the rows of i's block); nothing else outside i's rows is
-    written."""
+    is minus i's) for the caller to leave in j's inbox, and the slot.  ``own`` holds what the
+    contact needs of particle i and of the globals (:func:`own_values`, read once per
+    particle).  The wall's share goes to row ``wrow + wall`` of ``wout`` (the rows of i's
+    block); nothing else outside i's rows is written."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
     tq_j = ti.Vector([0.0, 0.0, 0.0])
     roll_i = 0.0
     roll_j = 0.0
-    mat_i = pint[i, MAT]
-    r_i = prop[i, RADIUS]
-    inv_r_eff = pk[i, K_INV_R] + inv_r_j
+    mat_i = own.mat
+    r_i = own.r
+    inv_r_eff = own.inv_r + inv_r_j
     slot = find_slot_near(hid, i, code, guess)
     fresh = False
     if slot >= 0:
         if released(pair, mat_i, mat_j, d, inv_r_eff):
             slot = -1
     elif d >= 0.0:
-        if hid[i, 0] < gi[I_KC]:
+        if hid[i, 0] < own.kc:
             slot = hid[i, 0]
             hid[i, 0] += 1
             hid[i, 1 + slot] = code
@@ -413,14 +439,14 @@ def gather_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r
         if not fresh:
             spring_t, spring_r = hvec[i, slot, 0], hvec[i, slot, 1]
         arm_i = -(r_i - 0.5 * d) * n
-        v_rel = v[i] + w[i].cross(arm_i) - v_partner
+        v_rel = own.v + own.w.cross(arm_i) - v_partner
         arm_j = (r_j - 0.5 * d) * n
         if j >= 0:
             v_rel -= omega_j.cross(arm_j)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
-            pair, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (pk[i, K_INV_M] + inv_m_j),
-            spring_t, spring_r, w[i], omega_j, pk[i, K_INV_J] + inv_j_j, pk[i, K_INV_MT] + inv_mt_j,
-            gi[I_ROLL_MODEL], gf[G_ROLL_DAMP], gf[G_DT])
+            pair, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (own.inv_m + inv_m_j),
+            spring_t, spring_r, own.w, omega_j, own.inv_j + inv_j_j, own.inv_mt + inv_mt_j,
+            own.roll_model, own.roll_damp, own.dt)
         hflag[i, slot] = 1
         hvec[i, slot, 0] = spring_t
         hvec[i, slot, 1] = spring_r
@@ -505,22 +531,8 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
     if present(pint[i, STATE]):
         for k in range(hid[i, 0]):
             hflag[i, k] = 0
-        r_i = prop[i, RADIUS]
-        # mesh triangles touched on their face: an edge or vertex contact that belongs
-        # to one of them (or repeats an edge/vertex already taken) is the same contact
-        faces = ti.Vector([-1] * TRI_LOCAL)
-        n_faces = 0
-        for k in range(nbr[i, 0] if gi[I_NTRI] > 0 else 0):
-            e = nbr[i, 1 + k]
-            if e < 0:
-                t = -1 - gi[I_WCAP] - e
-                q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
-                if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
-                    faces[n_faces] = t
-                    n_faces += 1
-        taken = ti.Vector([-1] * TRI_LOCAL)  # edges (a * 2^16 + b style pairs) / vertices
-        taken_b = ti.Vector([-1] * TRI_LOCAL)
-        n_taken = 0
+        own = own_values(gather, i, x, v, w, prop, pint, pk, gf, gi)
+        r_i = own.r
         guess = 0
         for k in range(nbr[i, 0]):
             e = nbr[i, 1 + k]
@@ -530,18 +542,19 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                 share_t = ti.Vector([0.0, 0.0, 0.0])
                 share_r = 0.0
                 if present(pint[j, STATE]):
-                    diff = x[i] - x[j]
+                    diff = own.x - x[j]
                     dist = diff.norm()
                     d = r_i + prop[j, RADIUS] - dist
-                    if d > -gf[G_REACH] and dist > 0.0:
+                    if d > -own.reach and dist > 0.0:
                         n = diff / dist
-                        point = x[i] - (r_i - 0.5 * d) * n
+                        if ti.static(gather):
+                            n = diff * (1.0 / dist)  # one division, not three (equal to rounding)
+                        point = own.x - (r_i - 0.5 * d) * n
                         if ti.static(gather):
                             df, dtq, dr, tq_j, roll_j, slot = gather_contact(
-                                i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, K_INV_R],
-                                pk[j, K_INV_M], pk[j, K_INV_MT], pk[j, K_INV_J], pint[j, MAT], v, w,
-                                pk, prop, pint, hid, hflag, hvec, pair, wf, wout, wrow, guess,
-                                gf, gi)
+                                i, own, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, K_INV_R],
+                                pk[j, K_INV_M], pk[j, K_INV_MT], pk[j, K_INV_J], pint[j, MAT],
+                                hid, hflag, hvec, pair, wf, wout, wrow, guess, gi)
                             if slot >= 0:
                                 guess = slot + 1
                             f_i += df
@@ -560,74 +573,92 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                             inbox[j, m, c] = share_f[c]
                             inbox[j, m, 3 + c] = share_t[c]
                         inbox[j, m, 6] = share_r
-            else:
-                t = -1 - gi[I_WCAP] - e
-                q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
-                diff = x[i] - q
-                dist = diff.norm()
-                if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WI_MODE] != MODE_DISABLED:
-                    keep = True
-                    va, vb = -1, -1
-                    if feature >= 1 and feature <= 3:
-                        va = tinfo[t, feature]
-                        vb = tinfo[t, 1 + feature % 3]
-                        if va > vb:
-                            va, vb = vb, va
-                    elif feature >= 4:
-                        va = tinfo[t, feature - 3]
-                    if feature > 0:
-                        for s in range(n_faces):
-                            tf = faces[s]
-                            has_a = False
-                            has_b = vb < 0
-                            for c in ti.static(range(1, 4)):
-                                if tinfo[tf, c] == va:
-                                    has_a = True
-                                if tinfo[tf, c] == vb:
-                                    has_b = True
-                            if has_a and has_b:
-                                keep = False
-                        for s in range(n_taken):
-                            if vb >= 0 and taken[s] == va and taken_b[s] == vb:
-                                keep = False  # the same edge again
-                            if vb < 0 and (taken[s] == va or taken_b[s] == va):
-                                keep = False  # a vertex of an edge (or the vertex) taken
-                        if keep and n_taken < TRI_LOCAL:
-                            taken[n_taken] = va
-                            taken_b[n_taken] = vb
-                            n_taken += 1
-                    if keep:
-                        wall = tinfo[t, 0]
-                        d = r_i - dist
-                        n = diff / dist
-                        v_wall = wall_velocity_at(wf, wall, q)
-                        omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
-                        if ti.static(gather):
-                            df, dtq, dr, tq_w, roll_w, slot = gather_contact(
-                                i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
-                                0.0, 0.0, 0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag,
-                                hvec, pair, wf, wout, wrow, 0, gf, gi)
-                            f_i += df
-                            tq_i += dtq
-                            roll_i += dr
-                        else:
-                            apply_contact(i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall,
-                                          0.0, 0.0, 0.0, wi[wall, WI_MAT],
-                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                          wout, gf, gi)
+        # mesh triangles (listed after the particles, so the contacts are taken in list order)
+        if gi[I_NTRI] > 0:
+            # mesh triangles touched on their face: an edge or vertex contact that belongs
+            # to one of them (or repeats an edge/vertex already taken) is the same contact
+            faces = ti.Vector([-1] * TRI_LOCAL)
+            n_faces = 0
+            for k in range(nbr[i, 0]):
+                e = nbr[i, 1 + k]
+                if e < 0:
+                    t = -1 - gi[I_WCAP] - e
+                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                    if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
+                        faces[n_faces] = t
+                        n_faces += 1
+            taken = ti.Vector([-1] * TRI_LOCAL)  # edges (a * 2^16 + b style pairs) / vertices
+            taken_b = ti.Vector([-1] * TRI_LOCAL)
+            n_taken = 0
+            for k in range(nbr[i, 0]):
+                e = nbr[i, 1 + k]
+                if e < 0:
+                    t = -1 - gi[I_WCAP] - e
+                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                    diff = x[i] - q
+                    dist = diff.norm()
+                    if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WI_MODE] != MODE_DISABLED:
+                        keep = True
+                        va, vb = -1, -1
+                        if feature >= 1 and feature <= 3:
+                            va = tinfo[t, feature]
+                            vb = tinfo[t, 1 + feature % 3]
+                            if va > vb:
+                                va, vb = vb, va
+                        elif feature >= 4:
+                            va = tinfo[t, feature - 3]
+                        if feature > 0:
+                            for s in range(n_faces):
+                                tf = faces[s]
+                                has_a = False
+                                has_b = vb < 0
+                                for c in ti.static(range(1, 4)):
+                                    if tinfo[tf, c] == va:
+                                        has_a = True
+                                    if tinfo[tf, c] == vb:
+                                        has_b = True
+                                if has_a and has_b:
+                                    keep = False
+                            for s in range(n_taken):
+                                if vb >= 0 and taken[s] == va and taken_b[s] == vb:
+                                    keep = False  # the same edge again
+                                if vb < 0 and (taken[s] == va or taken_b[s] == va):
+                                    keep = False  # a vertex of an edge (or the vertex) taken
+                            if keep and n_taken < TRI_LOCAL:
+                                taken[n_taken] = va
+                                taken_b[n_taken] = vb
+                                n_taken += 1
+                        if keep:
+                            wall = tinfo[t, 0]
+                            d = r_i - dist
+                            n = diff / dist
+                            v_wall = wall_velocity_at(wf, wall, q)
+                            omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
+                            if ti.static(gather):
+                                df, dtq, dr, tq_w, roll_w, slot = gather_contact(
+                                    i, own, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
+                                    0.0, 0.0, 0.0, wi[wall, WI_MAT], hid, hflag, hvec, pair, wf, wout,
+                                    wrow, 0, gi)
+                                f_i += df
+                                tq_i += dtq
+                                roll_i += dr
+                            else:
+                                apply_contact(i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall,
+                                              0.0, 0.0, 0.0, wi[wall, WI_MAT],
+                                              x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
+                                              wout, gf, gi)
         for wall in range(gi[I_NWALL]):
             kind = wi[wall, WI_KIND]
             if kind != MESH and wi[wall, WI_MODE] != MODE_DISABLED:
-                dist, n, q = analytic_closest(wf, wi, wall, x[i])
+                dist, n, q = analytic_closest(wf, wi, wall, own.x)
                 d = r_i - dist
-                if d > -gf[G_REACH] and d < 2.0 * r_i:
+                if d > -own.reach and d < 2.0 * r_i:
                     v_wall = wall_velocity_at(wf, wall, q)
                     omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
                     if ti.static(gather):
                         df, dtq, dr, tq_w, roll_w, slot = gather_contact(
-                            i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0, 0.0,
-                            0.0, wi[wall, WI_MAT], v, w, pk, prop, pint, hid, hflag, hvec, pair,
-                            wf, wout, wrow, 0, gf, gi)
+                            i, own, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0,
+                            0.0, 0.0, wi[wall, WI_MAT], hid, hflag, hvec, pair, wf, wout, wrow, 0, gi)
                         f_i += df
                         tq_i += dtq
                         roll_i += dr
