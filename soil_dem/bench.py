@@ -200,8 +200,9 @@ def measure(*, state: str, particles: int, threads: int, steps: int | None = Non
             driver: str = "auto", precision: str = "f64", arch: str = "cpu") -> dict:
     """One run in this process (Taichi must not have started yet when ``threads`` is to
     apply): the figures described in the module docstring."""
-    from . import runtime
     import soil_dem as sd
+
+    from . import runtime
     x, r = state_of(state, particles, seed, init)
     n = len(x)
     d_steps, d_warm = default_steps(n)

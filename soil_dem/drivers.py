@@ -21,8 +21,20 @@ from __future__ import annotations
 import numpy as np
 
 from .launch import BoundKernel
-from .state import (HALT_NONE, I_BLOCK, I_HALT, I_NBR_MAX, I_NEED_REBUILD, I_NWALL, I_OVF_NBR, I_REBUILDS,
-                    I_REV_MAX, I_STEP, SPECS, host_dtype)
+from .state import (
+    HALT_NONE,
+    I_BLOCK,
+    I_HALT,
+    I_NBR_MAX,
+    I_NEED_REBUILD,
+    I_NWALL,
+    I_OVF_NBR,
+    I_REBUILDS,
+    I_REV_MAX,
+    I_STEP,
+    SPECS,
+    host_dtype,
+)
 from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WI_KIND, WI_MODE
 
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
