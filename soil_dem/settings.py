@@ -26,7 +26,7 @@ class SimulationSettings:
     skin_fraction: float = 0.25  # Verlet skin as a fraction of the smallest radius
     max_speed_m_s: float = 100.0  # a particle faster than this is a blow-up
     check_every: int = 100  # steps between health checks
-    parallel: str = "auto"  # "serial", "parallel" or "auto" (parallel from PARALLEL_THRESHOLD grains)
+    parallel: str = "auto"  # "serial", "parallel" or "auto" (parallel from PARALLEL_THRESHOLD grains on > 1 thread)
     arch: str = "cpu"
     precision: str = "f64"
     threads: int = 0  # CPU threads of the process (0: all cores); fixed by its first simulation

@@ -87,10 +87,18 @@ from .walls import (
     triangle_count,
 )
 
-# particles; from here on "auto" takes the parallel driver (measured on 2 cores: it is faster
-# than the serial driver from a few hundred grains, on one thread or two; below, launching its
-# kernels every step costs more than the step)
-PARALLEL_THRESHOLD = 1000
+# particles; from here on, and with more than one CPU thread, "auto" takes the parallel driver.
+# Measured on 2 cores: on one thread the parallel driver is never faster (equal on the formed
+# 5,000-grain heap; 75 s against 40 s CPU for a 1,250-grain lifting-cylinder run, whose filling
+# phase makes its per-step launches count); on two threads it gains 1.41x at 5,000 grains and
+# 1.87x at 20,000 on the heap.
+PARALLEL_THRESHOLD = 5000
+
+
+def uses_parallel_driver(choice: str, particles: int, threads: int) -> bool:
+    """``simulation.parallel`` = ``choice`` ("auto", "serial", "parallel") for ``particles``
+    grains on ``threads`` CPU threads: whether the parallel driver runs."""
+    return choice == "parallel" or (choice == "auto" and threads > 1 and particles >= PARALLEL_THRESHOLD)
 
 
 class SimulationBlowUp(RuntimeError):
@@ -128,8 +136,7 @@ class Simulation:
         self._assemble(materials, walls, settings, EngineState.from_host(host), {
             "n": n, "started": False, "rayleigh_time_step_s": rayleigh,
             "initial_max_overlap_ratio": overlap, "domain_m": (lo, hi), "capacity": capacity,
-            "parallel": settings.parallel == "parallel" or (
-                settings.parallel == "auto" and n >= PARALLEL_THRESHOLD)})
+            "parallel": uses_parallel_driver(settings.parallel, n, runtime.threads())})
 
     def _assemble(self, materials: MaterialSet, walls: list[Wall], settings: SimulationSettings,
                   state: EngineState, scalars: dict) -> None:

@@ -12,7 +12,7 @@ import pytest
 from physics_helpers import materials
 
 import soil_dem as sd
-from soil_dem.simulation import PARALLEL_THRESHOLD
+from soil_dem.simulation import PARALLEL_THRESHOLD, uses_parallel_driver
 
 ZERO_G = (0.0, 0.0, 0.0)
 
@@ -38,10 +38,18 @@ def test_driver_choice():
     small = _heap("auto", n=20)
     assert small.driver == "serial" and not small.parallel
     assert _heap("parallel", n=20).driver == "parallel"
-    x = np.stack(np.meshgrid(*[np.arange(11) * 3e-3] * 3, indexing="ij"), -1).reshape(-1, 3)[:PARALLEL_THRESHOLD]
+    side = int(np.ceil(PARALLEL_THRESHOLD ** (1 / 3)))
+    x = np.stack(np.meshgrid(*[np.arange(side) * 3e-3] * 3, indexing="ij"), -1).reshape(-1, 3)[:PARALLEL_THRESHOLD]
     big = sd.Simulation(materials(), positions_m=x, radii_m=np.full(len(x), 1e-3), material="p",
                         settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G))
-    assert big.driver == "parallel" and big.stats()["driver"] == "parallel"
+    from soil_dem import runtime
+    expected = "parallel" if runtime.threads() > 1 else "serial"
+    assert big.driver == expected and big.stats()["driver"] == expected
+    # the rule: parallel from PARALLEL_THRESHOLD grains and only on more than one thread
+    assert uses_parallel_driver("auto", PARALLEL_THRESHOLD, 2)
+    assert not uses_parallel_driver("auto", PARALLEL_THRESHOLD - 1, 2)
+    assert not uses_parallel_driver("auto", 10 ** 6, 1)
+    assert uses_parallel_driver("parallel", 10, 1) and not uses_parallel_driver("serial", 10 ** 6, 8)
     with pytest.raises(ValueError, match="simulation.threads"):
         sd.SimulationSettings(threads=-1)
 
