@@ -59,7 +59,7 @@ from .plotting import figure, save_png
 
 DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
                    "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=1e-4:1:log")
-SCREEN_MARGIN_DEG = 1.0  # the quick fidelity reads within this of the converged angle (README)
+SCREEN_MARGIN_DEG = 5.0  # the quick fidelity reads up to about this much below the reference (README: size convergence)
 SEARCH_BUDGET = 12  # quick runs of the search, its quick verification included
 CORRECTION_BUDGET = 6  # quick runs of the corrected search
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen

@@ -54,10 +54,10 @@ APPARATUS = {"funnel": funnel, "cylinder": cylinder}
 NOMINAL_PACKING = 0.55  # packing fraction assumed when sizing the apparatus from the charge
 PLATE_ANGLE_DEG = 15.0  # the plate holds a cone of the charge this flat
 # The fidelities, chosen from the size-convergence study (README, studies/convergence.md): the
-# lifting cylinder simulated as a quarter (cylinder.sector_deg = 90), charged with
-QUICK_COUNT = 5000  # grains for the whole test (1,250 simulated): the search's workhorse
-PAPER_COUNT = 10000  # grains for the whole test (2,500 simulated): the reference fidelity
-FIDELITY_SECTOR_DEG = 90.0
+# whole lifting cylinder (a quarter between frictionless symmetry walls reads 3-6 deg lower than
+# the whole test of the same charge, so the fidelities do not use it), charged with
+QUICK_COUNT = 2500  # grains: the search's workhorse (about 70-100 s CPU)
+PAPER_COUNT = 5000  # grains: the reference fidelity (about 160-250 s CPU)
 
 
 @dataclass(frozen=True)
@@ -122,10 +122,9 @@ class ReposeSetup:
 
 
 FIDELITIES = {
-    # same physics, time step and apparatus rules; only the charge (and so the size) differs,
-    # and a cylinder is simulated as a quarter between frictionless symmetry walls
-    "quick": {"particles": {"count": QUICK_COUNT}, "cylinder": {"sector_deg": FIDELITY_SECTOR_DEG}},
-    "paper": {"particles": {"count": PAPER_COUNT}, "cylinder": {"sector_deg": FIDELITY_SECTOR_DEG}},
+    # same physics, time step and apparatus rules; only the charge (and so the size) differs
+    "quick": {"particles": {"count": QUICK_COUNT}},
+    "paper": {"particles": {"count": PAPER_COUNT}},
 }
 
 
@@ -377,7 +376,7 @@ TEST = register(VirtualTest(
                 "paper's test) or by lifting a filled cylinder, and measure its angle of repose.",
     responses=("angle_of_repose_deg",), default_config=default_config, parse=parse, run=run_repose,
     fidelity_help=(f"quick: a {QUICK_COUNT:,}-grain charge; paper (the reference): {PAPER_COUNT:,}; the "
-                   "apparatus is sized from the charge, a cylinder simulated as a quarter (README)"),
+                   "apparatus is sized from the charge (README: size convergence)"),
     set_example="soil-soil.restitution=0.3 or cylinder.lift_speed_m_s=0.02",
     add_arguments=_add_arguments, overrides_from=_overrides_from, report=_report,
     aliases={"funnel": ("repose.apparatus=funnel",)},
