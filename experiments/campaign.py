@@ -429,7 +429,11 @@ class _Bar:
         filled = int(width * progress / max(self.total, 1))
         new = progress - self.start_done
         elapsed = now - self.start
-        eta = elapsed / new * (self.total - progress) if new > 0.05 else math.nan
+        finished = self.done - self.start_done
+        if finished >= 1:  # from the pace of finished runs: a run's phases report their own percent
+            eta = elapsed / finished * (self.total - self.done)
+        else:  # before the first run ends, from the runs in flight
+            eta = elapsed / new * (self.total - progress) if new > 0.05 else math.nan
         text = f"[{'#' * filled}{'-' * (width - filled)}] {self.done}/{self.total} {self.label}"
         if self.running:
             text += f", {len(self.running)} running (" + ", ".join(

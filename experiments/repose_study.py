@@ -239,7 +239,7 @@ def plot(study: str, summary: list, path: Path) -> None:
         else:
             x = np.array([r["count"] for r in rows], float)
             ax.set_xscale("log")
-            ax.set_xlabel("particles")
+            ax.set_xlabel("particles (the whole test's charge)")
         y = np.array([r["angle_mean_deg"] if r["angle_mean_deg"] is not None else np.nan for r in rows])
         sd = np.array([r["angle_sd_deg"] if r["angle_sd_deg"] is not None else 0.0 for r in rows])
         xs += list(x)
