@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from physics_helpers import materials
+from physics_helpers import assert_laws_agree, compare_laws, materials, random_contacts
 
 import soil_dem as sd
 
@@ -208,64 +208,19 @@ def test_sds_torque_saturates_at_mu_r_f_ncrit_r_star(pair, convention, driver):
 def test_the_parallel_law_equals_the_reference_law_with_the_lammps_convention_and_sds():
     """contact_law_fast against contact_law on random contacts (Hertz and JKR, sticking and
     sliding) with the LAMMPS convention and rolling sds (model 2)."""
-    from soil_dem import runtime
-    runtime.init()
-    import taichi as ti
-
-    from soil_dem.contact.law import contact_law, contact_law_fast
     from soil_dem.contact.pair_table import PairTable
     from soil_dem.contact.rolling import MODELS
 
     mats = materials(restitution=0.26, friction=0.3, rolling=0.2, surface_energy=10.0)
     mats.add_interaction(sd.Interaction(("w", "w"), 0.5, 0.4, 0.1, 0.0))  # a Hertz pair
-    nd = ti.types.ndarray
-
-    @ti.kernel
-    def compare(pair: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
-        for k in range(inp.shape[0]):
-            d, r, m = inp[k, 0], inp[k, 1], inp[k, 2]
-            n = ti.Vector([inp[k, 3], inp[k, 4], inp[k, 5]]).normalized()
-            v = ti.Vector([inp[k, 6], inp[k, 7], inp[k, 8]])
-            st = ti.Vector([inp[k, 9], inp[k, 10], inp[k, 11]])
-            sr = ti.Vector([inp[k, 12], inp[k, 13], inp[k, 14]])
-            wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
-            wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
-            f1, t1, rf1, s1, q1 = contact_law(pair, mat, mat, d, n, v, r, m, st, sr, wi, wj,
-                                              inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
-            f2, t2, rf2, s2, q2 = contact_law_fast(pair, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
-                                                   wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
-                                                   model, 0.3, 1.2e-5)
-            for c in ti.static(range(3)):
-                out[k, c], out[k, 3 + c] = f1[c], f2[c]
-                out[k, 6 + c], out[k, 9 + c] = s1[c], s2[c]
-                out[k, 12 + c], out[k, 15 + c] = t1[c], t2[c]
-                out[k, 18 + c], out[k, 21 + c] = q1[c], q2[c]
-            out[k, 24], out[k, 25] = rf1, rf2
-
-    count = 2000
-    rng = np.random.default_rng(2)
-    inp = np.zeros((count, 23))
-    inp[:, 0] = rng.uniform(-2e-6, 6e-5, count)
-    inp[:, 1] = rng.uniform(0.5e-3, 1.0e-3, count)
-    inp[:, 2] = rng.uniform(5e-6, 5e-5, count)
-    inp[:, 3:6] = rng.normal(size=(count, 3))
-    inp[:, 6:9] = rng.normal(size=(count, 3)) * rng.choice([1e-3, 0.05, 1.0], (count, 1))
-    inp[:, 9:15] = rng.normal(size=(count, 6)) * np.array([1e-6] * 3 + [1e-7] * 3)
-    inp[:, 15:21] = rng.normal(size=(count, 6)) * 5
-    inp[:, 21] = rng.uniform(1e-11, 1e-10, count)
-    inp[:, 22] = rng.uniform(1e-6, 1e-5, count)
+    inp = random_contacts(2000, seed=2, rolling_spring_scale=1e-7)
     sliding = 0
     for convention in ("lammps", "edem"):
         table = PairTable.from_materials(mats, sd.SimulationSettings(jkr_convention=convention)).values
         for model in (MODELS["sds"], MODELS["constant_torque"]):
             for mat in (0, 1):
-                out = np.zeros((count, 26))
-                compare(table, inp, out, model, mat)
-                for a, b in ((slice(0, 3), slice(3, 6)), (slice(6, 9), slice(9, 12)),
-                             (slice(12, 15), slice(15, 18)), (slice(18, 21), slice(21, 24)),
-                             (slice(24, 25), slice(25, 26))):
-                    scale = np.abs(out[:, a]).max(axis=1, keepdims=True) + 1e-300
-                    assert np.all(np.abs(out[:, a] - out[:, b]) <= 1e-11 * scale)
+                out = compare_laws(table, inp, model, mat)
+                assert_laws_agree(out)
                 if model == MODELS["sds"]:  # some rolling springs on the cap, some below
                     capped = np.abs(np.linalg.norm(out[:, 18:21], axis=1)
                                     - np.linalg.norm(inp[:, 12:15], axis=1)) > 1e-3 * np.linalg.norm(

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from physics_helpers import materials
+from physics_helpers import assert_laws_agree, compare_laws, materials, random_contacts
 
 import soil_dem as sd
 from soil_dem.simulation import PARALLEL_THRESHOLD, uses_parallel_driver
@@ -165,65 +165,31 @@ def test_parallel_law_equals_the_reference_law():
     runtime.init()
     import taichi as ti
 
-    from soil_dem.contact.law import contact_law, contact_law_fast
     from soil_dem.contact.normal import jkr_contact_radius, jkr_root
     from soil_dem.contact.pair_table import PairTable, column_index
 
     mats = materials(restitution=0.26, friction=0.3, rolling=0.2, surface_energy=10.0)
     mats.add_interaction(sd.Interaction(("w", "w"), 0.5, 0.4, 0.1, 0.0))  # a Hertz pair
     table = PairTable.from_materials(mats).values
-    nd = ti.types.ndarray
-
-    @ti.kernel
-    def compare(pair: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
-        for k in range(inp.shape[0]):
-            d, r, m = inp[k, 0], inp[k, 1], inp[k, 2]
-            n = ti.Vector([inp[k, 3], inp[k, 4], inp[k, 5]]).normalized()
-            v = ti.Vector([inp[k, 6], inp[k, 7], inp[k, 8]])
-            st = ti.Vector([inp[k, 9], inp[k, 10], inp[k, 11]])
-            sr = ti.Vector([inp[k, 12], inp[k, 13], inp[k, 14]])
-            wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
-            wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
-            f1, t1, rf1, s1, q1 = contact_law(pair, mat, mat, d, n, v, r, m, st, sr, wi, wj,
-                                              inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
-            f2, t2, rf2, s2, q2 = contact_law_fast(pair, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
-                                                   wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
-                                                   model, 0.3, 1.2e-5)
-            for c in ti.static(range(3)):
-                out[k, c], out[k, 3 + c] = f1[c], f2[c]
-                out[k, 6 + c], out[k, 9 + c] = s1[c], s2[c]
-                out[k, 12 + c], out[k, 15 + c] = t1[c], t2[c]
-                out[k, 18 + c], out[k, 21 + c] = q1[c], q2[c]
-            out[k, 24], out[k, 25] = rf1, rf2
-            e = pair[0, 0, 0]
-            c_ = ti.sqrt(4.0 * 3.141592653589793 * 10.0 / e)
-            root = jkr_root(d, r, c_)
-            out[k, 26], out[k, 27] = jkr_contact_radius(d, r, e, 10.0), root * root
-
-    count = 4000
-    rng = np.random.default_rng(1)
-    inp = np.zeros((count, 23))
-    inp[:, 0] = rng.uniform(-2e-6, 6e-5, count)  # stretched JKR necks too
-    inp[:, 1] = rng.uniform(0.5e-3, 1.0e-3, count)
-    inp[:, 2] = rng.uniform(5e-6, 5e-5, count)
-    inp[:, 3:6] = rng.normal(size=(count, 3))
-    inp[:, 6:9] = rng.normal(size=(count, 3)) * rng.choice([1e-3, 0.05, 1.0], (count, 1))
-    inp[:, 9:15] = rng.normal(size=(count, 6)) * np.array([1e-6] * 3 + [1e-8] * 3)
-    inp[:, 15:21] = rng.normal(size=(count, 6)) * 5
-    inp[:, 21] = rng.uniform(1e-11, 1e-10, count)
-    inp[:, 22] = rng.uniform(1e-6, 1e-5, count)
+    inp = random_contacts(4000, seed=1)
     assert column_index("static_friction") < table.shape[2]
     for model in (0, 1):
         for mat in (0, 1):
-            out = np.zeros((count, 28))
-            compare(table, inp, out, model, mat)
-            for a, b in ((slice(0, 3), slice(3, 6)), (slice(6, 9), slice(9, 12)),
-                         (slice(12, 15), slice(15, 18)), (slice(18, 21), slice(21, 24)),
-                         (slice(24, 25), slice(25, 26))):
-                scale = np.abs(out[:, a]).max(axis=1, keepdims=True) + 1e-300
-                assert np.all(np.abs(out[:, a] - out[:, b]) <= 1e-11 * scale)
-            jkr = inp[:, 0] > -1e-6  # away from the end of the branch
-            np.testing.assert_allclose(out[jkr, 27], out[jkr, 26], rtol=1e-13)
+            assert_laws_agree(compare_laws(table, inp, model, mat))
+
+    # the JKR contact radius: the parallel law's closed-form root against the reference's
+    @ti.kernel
+    def roots(pair: ti.types.ndarray(ndim=3), inp: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2)):
+        for k in range(inp.shape[0]):
+            d, r = inp[k, 0], inp[k, 1]
+            e = pair[0, 0, 0]
+            root = jkr_root(d, r, ti.sqrt(4.0 * 3.141592653589793 * 10.0 / e))
+            out[k, 0], out[k, 1] = jkr_contact_radius(d, r, e, 10.0), root * root
+
+    out = np.zeros((len(inp), 2))
+    roots(table, inp, out)
+    jkr = inp[:, 0] > -1e-6  # away from the end of the branch
+    np.testing.assert_allclose(out[jkr, 1], out[jkr, 0], rtol=1e-13)
 
 
 def test_bound_kernels_take_the_fast_path():
