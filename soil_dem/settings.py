@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from .contact.convention import CONVENTIONS as JKR_CONVENTIONS
 from .contact.rolling import MODELS as ROLLING_MODELS
+from .runtime import ARCHES, PRECISIONS
 
 
 @dataclass(frozen=True)
@@ -63,10 +64,10 @@ class SimulationSettings:
             raise ValueError("simulation.check_every must be an integer >= 1")
         if self.parallel not in ("auto", "serial", "parallel"):
             raise ValueError("simulation.parallel must be auto, serial or parallel")
-        if self.arch not in ("cpu", "gpu", "cuda", "vulkan", "metal"):
-            raise ValueError("simulation.arch must be cpu, gpu, cuda, vulkan or metal")
-        if self.precision not in ("f64", "f32"):
-            raise ValueError("simulation.precision must be f64 or f32")
+        if self.arch not in ARCHES:
+            raise ValueError(f"simulation.arch = {self.arch!r}: allowed {', '.join(ARCHES)}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"simulation.precision = {self.precision!r}: allowed {', '.join(PRECISIONS)}")
         if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
                 and self.threads >= 0):
             raise ValueError(f"simulation.threads = {self.threads!r} must be an integer >= 0 "
