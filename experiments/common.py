@@ -17,6 +17,7 @@ import numpy as np
 
 from soil_dem.config import apply_overrides, flatten, from_dict, load_toml, preset, to_dict
 from soil_dem.materials import MaterialSet
+from soil_dem.validation import check_number  # noqa: F401 - the experiments import it from here
 
 # top-level configuration keys that are not test sections
 META_KEYS = ("materials", "interactions", "preset", "fidelity", "seed")
@@ -134,18 +135,6 @@ def check_materials(mats: MaterialSet, **uses: str) -> None:
         if name not in mats.materials:
             raise ValueError(f"{key} = {name!r}: material not defined in [materials] "
                              f"(known: {', '.join(sorted(mats.materials))})")
-
-
-def check_number(value, key: str, *, low: float = 0.0, low_open: bool = True, high: float = math.inf):
-    """A finite number above ``low`` (or at it, ``low_open=False``) and at most ``high``, as
-    a float; else an error naming ``key`` and the allowed range."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (value <= low if low_open else value < low) or value > high:
-        bound = f"> {low}" if low_open else f">= {low}"
-        if high < math.inf:
-            bound += f" and <= {high}"
-        raise ValueError(f"{key} = {value!r} must be {bound}")
-    return float(value)
 
 
 @dataclass

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from .contact.convention import CONVENTIONS as JKR_CONVENTIONS
 from .contact.rolling import MODELS as ROLLING_MODELS
 from .runtime import ARCHES, PRECISIONS
+from .validation import check_choice, check_integer, check_number
 
 
 @dataclass(frozen=True)
@@ -33,45 +34,26 @@ class SimulationSettings:
     threads: int = 0  # CPU threads of the process (0: all cores); fixed by its first simulation
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.time_step_s) and self.time_step_s > 0):
-            raise ValueError(f"simulation.time_step_s = {self.time_step_s} must be > 0")
+        k = "simulation."
+        check_number(self.time_step_s, k + "time_step_s")
         if len(self.gravity_m_s2) != 3:
-            raise ValueError("simulation.gravity_m_s2 must have 3 components")
+            raise ValueError(f"simulation.gravity_m_s2 must have 3 components, not {list(self.gravity_m_s2)!r}")
         if not all(isinstance(g, (int, float)) and math.isfinite(g) and abs(g) <= 1e4 for g in self.gravity_m_s2):
             raise ValueError(f"simulation.gravity_m_s2 = {list(self.gravity_m_s2)!r}: every component must be a "
                              "finite number of magnitude <= 1e4 m/s^2")
-        if self.rolling_model not in ROLLING_MODELS:
-            raise ValueError(f"simulation.rolling_model = {self.rolling_model!r}: allowed "
-                             f"{', '.join(ROLLING_MODELS)}")
-        if not 0 <= self.rolling_damping_ratio <= 10:
-            raise ValueError("simulation.rolling_damping_ratio must be in [0, 10]")
-        if self.jkr_convention not in JKR_CONVENTIONS:
-            raise ValueError(f"simulation.jkr_convention = {self.jkr_convention!r}: allowed "
-                             f"{', '.join(JKR_CONVENTIONS)}")
-        for key, low_open in (("rolling_stiffness_n_m", True), ("rolling_damping_n_s_m", False)):
-            value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-                    and (value > 0 if low_open else value >= 0)):
-                raise ValueError(f"simulation.{key} = {value!r} must be a finite number "
-                                 f"{'> 0' if low_open else '>= 0'}")
-        if not 0 < self.max_rayleigh_fraction <= 1:
-            raise ValueError("simulation.max_rayleigh_fraction must be in (0, 1]")
-        if not 0 < self.skin_fraction <= 2:
-            raise ValueError("simulation.skin_fraction must be in (0, 2]")
-        if not self.max_speed_m_s > 0:
-            raise ValueError("simulation.max_speed_m_s must be > 0")
-        if not (isinstance(self.check_every, int) and self.check_every >= 1):
-            raise ValueError("simulation.check_every must be an integer >= 1")
-        if self.parallel not in ("auto", "serial", "parallel"):
-            raise ValueError("simulation.parallel must be auto, serial or parallel")
-        if self.arch not in ARCHES:
-            raise ValueError(f"simulation.arch = {self.arch!r}: allowed {', '.join(ARCHES)}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"simulation.precision = {self.precision!r}: allowed {', '.join(PRECISIONS)}")
-        if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
-                and self.threads >= 0):
-            raise ValueError(f"simulation.threads = {self.threads!r} must be an integer >= 0 "
-                             "(0: all cores)")
+        check_choice(self.rolling_model, k + "rolling_model", ROLLING_MODELS)
+        check_number(self.rolling_damping_ratio, k + "rolling_damping_ratio", low_open=False, high=10)
+        check_choice(self.jkr_convention, k + "jkr_convention", JKR_CONVENTIONS)
+        check_number(self.rolling_stiffness_n_m, k + "rolling_stiffness_n_m")
+        check_number(self.rolling_damping_n_s_m, k + "rolling_damping_n_s_m", low_open=False)
+        check_number(self.max_rayleigh_fraction, k + "max_rayleigh_fraction", high=1)
+        check_number(self.skin_fraction, k + "skin_fraction", high=2)
+        check_number(self.max_speed_m_s, k + "max_speed_m_s")
+        check_integer(self.check_every, k + "check_every", low=1)
+        check_choice(self.parallel, k + "parallel", ("auto", "serial", "parallel"))
+        check_choice(self.arch, k + "arch", ARCHES)
+        check_choice(self.precision, k + "precision", PRECISIONS)
+        check_integer(self.threads, k + "threads (0: all cores)")
 
 
 @dataclass(frozen=True)

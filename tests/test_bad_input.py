@@ -51,7 +51,7 @@ CASES = [
     (("repose", "--set", "simulation.arch=tpu"), r"simulation.arch = .tpu.: allowed cpu, gpu, cuda"),
     (("repose", "--set", "simulation.precision=f16"), r"simulation.precision = .f16.: allowed f64, f32"),
     (("repose", "--set", "simulation.rolling_model=magic"), r"simulation.rolling_model = 'magic'"),
-    (("repose", "--set", "simulation.max_speed_m_s=0"), r"simulation.max_speed_m_s must be > 0"),
+    (("repose", "--set", "simulation.max_speed_m_s=0"), r"simulation.max_speed_m_s = 0 must be > 0"),
     (("repose", "--set", "particles.count=-1"), r"particles.count = -1 must be an integer"),
     (("repose", "--set", "particles.count=1e10"), r"particles.count = 1(e\+?10|0000000000)"),
     (("repose", "--set", "particles.count=100000000"), r"particles.count = 100000000 .* at most"),

@@ -117,3 +117,20 @@ def test_every_test_command_takes_a_config_file_then_set(command, key, value, tm
     path.write_text(f"[{key[0]}]\nno_such_key = 1\n")
     assert main(args) == 2
     assert f"{key[0]}.no_such_key" in capsys.readouterr().err
+
+
+def test_one_validation_vocabulary_names_key_value_and_range():
+    from soil_dem.validation import check_choice, check_integer, check_number
+    assert check_number(0.5, "a.b", high=1) == 0.5 and check_number(0, "a.b", low_open=False) == 0.0
+    for bad, pattern in ((0, r"a\.b = 0 must be > 0 and <= 2"), (3, r"a\.b = 3 must be > 0 and <= 2"),
+                         (float("nan"), r"a\.b = nan"), (True, r"a\.b = True"), ("1", r"a\.b = '1'")):
+        with pytest.raises(ValueError, match=pattern):
+            check_number(bad, "a.b", high=2)
+    with pytest.raises(ValueError, match=r"a\.b = 1 must be > 0 and < 1"):
+        check_number(1, "a.b", high=1, high_open=True)
+    with pytest.raises(ValueError, match=r"n = 2\.0 must be an integer >= 1"):
+        check_integer(2.0, "n", low=1)
+    with pytest.raises(ValueError, match=r"m = 'x': allowed a, b"):
+        check_choice("x", "m", ("a", "b"))
+    with pytest.raises(ValueError, match=r"simulation\.skin_fraction = 3 must be > 0 and <= 2"):
+        sd.SimulationSettings(skin_fraction=3)

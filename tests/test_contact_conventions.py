@@ -39,9 +39,9 @@ def test_settings_name_the_field_and_the_allowed_values():
         sd.SimulationSettings(jkr_convention="ansys")
     with pytest.raises(ValueError, match=r"simulation\.rolling_model = 'x': allowed constant_torque, epsd, sds"):
         sd.SimulationSettings(rolling_model="x")
-    with pytest.raises(ValueError, match=r"simulation\.rolling_stiffness_n_m = 0\.0 must be a finite number > 0"):
+    with pytest.raises(ValueError, match=r"simulation\.rolling_stiffness_n_m = 0\.0 must be > 0"):
         sd.SimulationSettings(rolling_stiffness_n_m=0.0)
-    with pytest.raises(ValueError, match=r"simulation\.rolling_damping_n_s_m = -1\.0 must be a finite number >= 0"):
+    with pytest.raises(ValueError, match=r"simulation\.rolling_damping_n_s_m = -1\.0 must be >= 0"):
         sd.SimulationSettings(rolling_damping_n_s_m=-1.0)
     assert sd.SimulationSettings().jkr_convention == "edem"  # EDEM stays the default
 
