@@ -50,6 +50,25 @@ def break_overlap(pair: ti.template(), ma, mb, r_eff):
 
 
 @ti.func
+def rolling_resistance(pair: ti.template(), ma, mb, rolling_model, mu_r, normal_force, spring_r, n, omega_rel,
+                       r_eff, k_n, inertia_roll, rolling_damping, dt):
+    """(EPSD or SDS torque on i, type A rolling-resistance force mu_r F, updated rolling spring) of
+    the pair's rolling model, F the convention's normal force; nothing when mu_r = 0."""
+    torque_i = ti.Vector([0.0, 0.0, 0.0])
+    rolling_force = 0.0
+    if mu_r > 0.0:
+        if rolling_model == CONSTANT_TORQUE:
+            rolling_force = mu_r * normal_force
+        elif rolling_model == SDS:
+            torque_i, spring_r = sds(spring_r, n, omega_rel, r_eff, pair[ma, mb, P_K_ROLL],
+                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, normal_force, dt)
+        else:
+            torque_i, spring_r = epsd(spring_r, n, omega_rel, mu_r, normal_force, r_eff, k_n, inertia_roll,
+                                      rolling_damping, dt)
+    return torque_i, rolling_force, spring_r
+
+
+@ti.func
 def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
                 spring_t, spring_r, omega_i, omega_j, inertia_roll, m_tangential, rolling_model,
                 rolling_damping, dt):
@@ -76,17 +95,9 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     eta_t = damping_coefficient(beta, k_t, m_eff)
     eta_t = eta_t / (1.0 + eta_t * dt / m_tangential)
     f_t, spring_t = mindlin_tangential(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
-    torque_i = ti.Vector([0.0, 0.0, 0.0])
-    rolling_force = 0.0
-    if mu_r > 0.0:
-        if rolling_model == CONSTANT_TORQUE:
-            rolling_force = mu_r * coulomb_normal
-        elif rolling_model == SDS:
-            torque_i, spring_r = sds(spring_r, n, omega_i - omega_j, r_eff, pair[ma, mb, P_K_ROLL],
-                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, coulomb_normal, dt)
-        else:
-            torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
-                                      k_n, inertia_roll, rolling_damping, dt)
+    torque_i, rolling_force, spring_r = rolling_resistance(pair, ma, mb, rolling_model, mu_r, coulomb_normal,
+                                                           spring_r, n, omega_i - omega_j, r_eff, k_n,
+                                                           inertia_roll, rolling_damping, dt)
     return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r
 
 
@@ -128,15 +139,7 @@ def contact_law_fast(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff,
     eta_t = eta_t / (1.0 + eta_t * dt * inv_m_tangential)
     k_t = 8.0 * pair[ma, mb, P_G] * a_hertz
     f_t, spring_t = mindlin_tangential_fast(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
-    torque_i = ti.Vector([0.0, 0.0, 0.0])
-    rolling_force = 0.0
-    if mu_r > 0.0:
-        if rolling_model == CONSTANT_TORQUE:
-            rolling_force = mu_r * coulomb_normal
-        elif rolling_model == SDS:
-            torque_i, spring_r = sds(spring_r, n, omega_i - omega_j, r_eff, pair[ma, mb, P_K_ROLL],
-                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, coulomb_normal, dt)
-        else:
-            torque_i, spring_r = epsd(spring_r, n, omega_i - omega_j, mu_r, coulomb_normal, r_eff,
-                                      k_n, 1.0 / inv_inertia_roll, rolling_damping, dt)
+    torque_i, rolling_force, spring_r = rolling_resistance(pair, ma, mb, rolling_model, mu_r, coulomb_normal,
+                                                           spring_r, n, omega_i - omega_j, r_eff, k_n,
+                                                           1.0 / inv_inertia_roll, rolling_damping, dt)
     return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r
