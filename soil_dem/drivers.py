@@ -53,8 +53,9 @@ def _arguments(kernel, arrays: dict) -> list:
     return names
 
 
-class SerialDriver:
-    name = "serial"
+class _Driver:
+    """What both drivers hold: the engine state, the settings, the halt check, the list
+    capacities, the kernels and the kernel bindings of the state's current version."""
 
     def __init__(self, state, settings, raise_if_halted, capacity: dict):
         self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
@@ -63,6 +64,10 @@ class SerialDriver:
         self.k = kernels
         self._bound: dict = {}
         self._version = None
+
+
+class SerialDriver(_Driver):
+    name = "serial"
 
     def _kernel(self, name):
         if self._version != self.state.version:
@@ -95,16 +100,11 @@ class SerialDriver:
             self.raise_if_halted()
 
 
-class ParallelDriver:
+class ParallelDriver(_Driver):
     name = "parallel"
 
     def __init__(self, state, settings, raise_if_halted, capacity: dict):
-        self.state, self.settings, self.raise_if_halted = state, settings, raise_if_halted
-        self.capacity = capacity
-        from . import kernels
-        self.k = kernels
-        self._bound: dict = {}
-        self._version = None
+        super().__init__(state, settings, raise_if_halted, capacity)
         self.scratch: dict = {}
 
     # ------------------------------------------------------------------ derived arrays

@@ -205,6 +205,19 @@ def kick_drift_one(i, x: ti.template(), v: ti.template(), w: ti.template(), f: t
                    tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(),
                    pint: ti.template(), gf: ti.template(), gi: ti.template()):
     """Half kick and drift of particle i; flags a rebuild, marks a particle that left lost."""
+    if pint[i, STATE] == ACTIVE:
+        dt = gf[G_DT]
+        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
+        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
+                                             prop[i, INERTIA], 0.5 * dt)
+    drift_one(i, x, v, xb, pint, gf, gi)
+
+
+@ti.func
+def drift_one(i, x: ti.template(), v: ti.template(), xb: ti.template(), pint: ti.template(),
+              gf: ti.template(), gi: ti.template()):
+    """Drift of particle i (after its kick; a clamp at its prescribed velocity): flags a
+    rebuild, marks an active particle that left the domain lost (a blow-up if it was shot out)."""
     dt = gf[G_DT]
     half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
     if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
@@ -212,9 +225,6 @@ def kick_drift_one(i, x: ti.template(), v: ti.template(), w: ti.template(), f: t
         if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
             gi[I_NEED_REBUILD] = 1
     elif pint[i, STATE] == ACTIVE:
-        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
-        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
-                                             prop[i, INERTIA], 0.5 * dt)
         x[i] += dt * v[i]
         outside = False
         for k in ti.static(range(3)):
@@ -273,28 +283,8 @@ def kick_drift_fast(i, x: ti.template(), v: ti.template(), w: ti.template(), f: 
                     tq: ti.template(), roll: ti.template(), xb: ti.template(), pk: ti.template(),
                     pint: ti.template(), gf: ti.template(), gi: ti.template()):
     """:func:`kick_drift_one` with the parallel driver's reciprocals (equal to rounding)."""
-    dt = gf[G_DT]
-    half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
-    if pint[i, STATE] == FIXED:
-        x[i] += dt * v[i]
-        if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[I_NEED_REBUILD] = 1
-    elif pint[i, STATE] == ACTIVE:
-        kick_fast(i, v, w, f, tq, roll, pk, pint, gf)
-        x[i] += dt * v[i]
-        outside = False
-        for k in ti.static(range(3)):
-            if x[i][k] < gf[G_LO + k] or x[i][k] > gf[G_HI + k]:
-                outside = True
-        if outside:
-            pint[i, STATE] = LOST
-            gi[I_LOST] += 1
-            gi[I_NEED_REBUILD] = 1
-            if v[i].norm_sqr() > gf[G_VMAX] * gf[G_VMAX]:
-                gi[I_HALT] = HALT_SPEED
-                ti.atomic_min(gi[I_BAD], i)
-        elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[I_NEED_REBUILD] = 1
+    kick_fast(i, v, w, f, tq, roll, pk, pint, gf)  # active particles only
+    drift_one(i, x, v, xb, pint, gf, gi)
 
 
 @ti.func
