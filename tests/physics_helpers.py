@@ -97,3 +97,34 @@ def assert_laws_agree(out, rtol=1e-11):
     for a, b in LAW_SLICES:
         scale = np.abs(out[:, a]).max(axis=1, keepdims=True) + 1e-300
         assert np.all(np.abs(out[:, a] - out[:, b]) <= rtol * scale)
+
+
+def pull_apart(sim, radius_m, unit_m, steps_per_unit, approach_points):
+    """Displacement-controlled test of two equal grains on the x axis: ``approach_points``
+    overlaps from -0.5 to +1 ``unit_m``, then a separation at constant speed, ``steps_per_unit``
+    steps per unit, down to -3 units.  Returns the (overlaps, forces on grain 1 along +x) of the
+    separation, one per step."""
+    speed = unit_m / steps_per_unit / sim.settings.time_step_s
+    d_values = np.concatenate([np.linspace(-0.5, 1.0, approach_points),
+                               np.arange(1.0, -3.0, -1 / steps_per_unit)]) * unit_m
+    overlaps, forces = [], []
+    for d in d_values:
+        gap = 2 * radius_m - d
+        sim.set_state(positions_m=[[-gap / 2, 0, 0], [gap / 2, 0, 0]],
+                      velocities_m_s=[[-speed / 2, 0, 0], [speed / 2, 0, 0]])
+        sim.step(1)
+        x = sim.positions()
+        overlaps.append(2 * radius_m - (x[1, 0] - x[0, 0]))
+        forces.append(sim.forces()[1, 0])  # +x on particle 1 = repulsion
+    return np.array(overlaps[approach_points:]), np.array(forces[approach_points:])
+
+
+def assert_conserves_momentum(sim, duration_s):
+    """Run ``sim`` (no gravity, no walls) for ``duration_s``: contacts form and the total
+    momentum stays put to 1e-12 of the sum of |m v|."""
+    m = sim.masses()[:, None]
+    scale = np.sum(m * np.abs(sim.velocities()))
+    p0 = np.sum(m * sim.velocities(), axis=0)
+    sim.run(duration_s=duration_s)
+    assert sim.contact_count() > 0
+    assert np.all(np.abs(np.sum(m * sim.velocities(), axis=0) - p0) < 1e-12 * scale)

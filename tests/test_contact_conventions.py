@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from physics_helpers import assert_laws_agree, compare_laws, materials, random_contacts
+from physics_helpers import assert_laws_agree, compare_laws, materials, pull_apart, random_contacts
 
 import soil_dem as sd
 
@@ -77,19 +77,8 @@ def test_quasi_static_pull_off_and_release_point(convention, driver):
                         domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
     assert sim.driver == driver
     unit = _unit(r_eff, E_PAIR, gamma)
-    step = 1 / 1000
-    speed = step * unit / 1e-6
-    d_values = np.concatenate([np.linspace(-0.5, 1.0, 30), np.arange(1.0, -3.0, -step)]) * unit
-    overlaps, forces = [], []
-    for d in d_values:
-        gap = 2 * radius - d
-        sim.set_state(positions_m=[[-gap / 2, 0, 0], [gap / 2, 0, 0]],
-                      velocities_m_s=[[-speed / 2, 0, 0], [speed / 2, 0, 0]])
-        sim.step(1)
-        x = sim.positions()
-        overlaps.append(2 * radius - (x[1, 0] - x[0, 0]))
-        forces.append(sim.forces()[1, 0])
-    f_pull, d_pull = np.array(forces[30:]), np.array(overlaps[30:])
+    step = 1 / 1000  # of the length unit per step
+    d_pull, f_pull = pull_apart(sim, radius, unit, steps_per_unit=round(1 / step), approach_points=30)
     attached = f_pull != 0.0
     pull_off = 3 * math.pi * gamma * r_eff
     assert -f_pull.min() == pytest.approx(pull_off, rel=0.005)

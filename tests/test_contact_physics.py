@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from physics_helpers import crossing, hertz_impact, materials
+from physics_helpers import crossing, hertz_impact, materials, pull_apart
 
 import soil_dem as sd
 
@@ -115,20 +115,8 @@ def test_jkr_quasi_static_separation():
     d_c = jkr_break_overlap(r_eff, e_eff, gamma)
     assert d_c / unit == pytest.approx(-2.5449, abs=2e-4)
     # bring the pair into contact at d = +1 unit, then pull apart at constant speed
-    speed = unit / 4000 / 1e-6  # 4000 steps per length unit: quasi-static
-    d_values = np.concatenate([np.linspace(-0.5, 1.0, 60), np.arange(1.0, -3.0, -1 / 4000)]) * unit
-    overlaps, forces = [], []
-    for d in d_values:
-        gap = 2 * radius - d
-        sim.set_state(positions_m=[[-gap / 2, 0, 0], [gap / 2, 0, 0]],
-                      velocities_m_s=[[-speed / 2, 0, 0], [speed / 2, 0, 0]])
-        sim.step(1)
-        x = sim.positions()
-        overlaps.append(2 * radius - (x[1, 0] - x[0, 0]))
-        forces.append(sim.forces()[1, 0])  # +x on particle 1 = repulsion
-    overlaps, forces = np.array(overlaps), np.array(forces)
-    pulling = slice(60, None)
-    f_pull, d_pull = forces[pulling], overlaps[pulling]
+    # (4000 steps per length unit: quasi-static)
+    d_pull, f_pull = pull_apart(sim, radius, unit, steps_per_unit=4000, approach_points=60)
     attached = f_pull != 0.0
     # the extremum is the pull-off force
     assert -f_pull.min() == pytest.approx(3 * math.pi * gamma * r_eff, rel=0.01)

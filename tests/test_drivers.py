@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from physics_helpers import assert_laws_agree, compare_laws, materials, random_contacts
+from physics_helpers import assert_conserves_momentum, assert_laws_agree, compare_laws, materials, random_contacts
 
 import soil_dem as sd
 from soil_dem.simulation import PARALLEL_THRESHOLD, uses_parallel_driver
@@ -108,12 +108,7 @@ def test_parallel_driver_conserves_momentum_to_round_off():
                         velocities_m_s=v - v.mean(0), domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3,
                         settings=sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G,
                                                        parallel="parallel"))
-    m = sim.masses()[:, None]
-    scale = np.sum(m * np.abs(sim.velocities()))
-    p0 = np.sum(m * sim.velocities(), axis=0)
-    sim.run(duration_s=0.02)
-    assert sim.contact_count() > 0
-    assert np.all(np.abs(np.sum(m * sim.velocities(), axis=0) - p0) < 1e-12 * scale)
+    assert_conserves_momentum(sim, 0.02)
 
 
 def test_parallel_driver_with_bonds_mesh_and_servo():

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from physics_helpers import materials
+from physics_helpers import assert_conserves_momentum, materials
 
 import soil_dem as sd
 from soil_dem.stl import write_stl
@@ -50,12 +50,7 @@ def test_free_cloud_conserves_linear_momentum_to_round_off():
     settings = sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=x, radii_m=r, material="p", velocities_m_s=v - v.mean(0),
                         settings=settings, domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3)
-    m = sim.masses()[:, None]
-    scale = np.sum(m * np.abs(sim.velocities()))
-    p0 = np.sum(m * sim.velocities(), axis=0)
-    sim.run(duration_s=0.02)
-    assert sim.contact_count() > 0
-    assert np.all(np.abs(np.sum(m * sim.velocities(), axis=0) - p0) < 1e-12 * scale)
+    assert_conserves_momentum(sim, 0.02)
 
 
 def _resting_wall_force(walls, x0, radius=2e-3, duration=0.15, rolling=0.0):
