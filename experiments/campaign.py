@@ -44,6 +44,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text, json_default
 
 BASE_COLUMNS = ["run_id", "kind", "seed", "status", "response", "wall_s", "error"]
+ENGINE_COLUMNS = ["threads", "driver"]  # what a run's simulations ran on (a seed's result depends on the driver)
 TEST_KEY = "_test"  # key of PlannedRun.point naming the virtual test (not a configuration key)
 MAX_ATTEMPTS = 3  # a failed run is tried this often in all (resumes included)
 POLL_S = 1.0  # how often the main process looks at its workers
@@ -232,7 +233,8 @@ class RunLog:
     @property
     def columns(self) -> list:
         return BASE_COLUMNS[:4] + self.factor_keys + BASE_COLUMNS[4:] + ["attempt"] + [
-            k for k in self.extra_keys if k not in BASE_COLUMNS and k not in self.factor_keys]
+            k for k in self.extra_keys if k not in BASE_COLUMNS and k not in self.factor_keys] + [
+            k for k in ENGINE_COLUMNS if k not in self.extra_keys]
 
     @property
     def rows(self) -> list:
@@ -259,6 +261,7 @@ class RunLog:
                   "attempt": self.attempts(spec.run_id) + 1}
         record.update({k: _cell(spec.point.get(k)) for k in self.factor_keys})
         record.update({k: _cell(outcome.get(k)) for k in self.extra_keys if k not in record})
+        record.update({k: _cell(outcome[k]) for k in ENGINE_COLUMNS if k in outcome and k not in record})
         line = _record_line(record)
         with self.path.open("a", encoding="utf-8") as handle:
             handle.write(line)
@@ -535,9 +538,10 @@ def _run_pool(pending, worker, args, log, workers, bar, max_attempts) -> None:
         stale.unlink(missing_ok=True)
     queue = list(pending)
     while queue:
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=get_context("spawn"),
+        processes = min(workers, len(queue))  # fewer runs than workers: the cores shared among those
+        pool = ProcessPoolExecutor(max_workers=processes, mp_context=get_context("spawn"),
                                    initializer=_worker_start,
-                                   initargs=(os.getpid(), worker_threads(workers)))
+                                   initargs=(os.getpid(), worker_threads(processes)))
         futures = {pool.submit(tracked, str(status_dir), worker, s, *args): s for s in queue}
         queue = []
         broken = False

@@ -398,11 +398,17 @@ def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dic
                     "reference" if index == 0 else "verification", job.seed + 2000 + 100 * index + j,
                     {**point, TEST_KEY: name})
             for j in range(seeds) for name in job.reference_plan]
-    execute(runs, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
-            progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1})")
+    # runs left over once every worker has one (3 seeds on 2 workers) go last, sharing all the cores, so
+    # the reference fidelity's parallel driver speeds them up instead of one core idling
+    whole = len(runs) - len(runs) % job.workers if len(runs) > job.workers else len(runs)
+    for part, what in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
+        if part:
+            execute(part, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
+                    progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1}{what})")
     ids = {r.run_id for r in runs}
     rows = [r for r in log.rows if r["run_id"] in ids]
-    out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True}
+    out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True,
+           "engines": [f"{r.get('driver') or '?'} driver, {r.get('threads') or '?'} thread(s)" for r in rows]}
     for t in job.targets:
         values = [number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows
                   if t.name in job.reference_plan[r["test"]][2]]
@@ -656,7 +662,8 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"])
                              for n, r in rnd["reference"]["responses"].items())
             lines.append(f"\nReference round {rnd['round'] + 1} at " + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
-                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}).")
+                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}; "
+                         + ", ".join(rnd["reference"].get("engines", [])) + ").")
         if (job.out / "calibrated.toml").exists():
             lines += ["", "Material file of the calibrated soil: `calibrated.toml` (`soil-dem repose --config "
                       "calibrated.toml`; in Python `soil_dem.material_set(soil_dem.load_toml('calibrated.toml'))`).", ""]

@@ -7,6 +7,7 @@ benchmarked against a known answer.  They are registered virtual tests without a
 """
 from __future__ import annotations
 
+import os
 import zlib
 from pathlib import Path
 
@@ -81,7 +82,9 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
     y = synthetic_angle(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_angle_deg"] * _synthetic_rng(config, "a").normal()
     if config.get("fidelity") == "quick":
         y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)))[0]
-    return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0}
+    # no engine here; the threads its process was given, as a simulation would report them
+    engine = {"threads": int(os.environ.get("SOIL_DEM_THREADS") or 1), "driver": "none (synthetic)"}
+    return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0, "engine": engine}
 
 
 def quick_offset(u, offset_deg: float):

@@ -87,6 +87,8 @@ class VirtualTest:
         out.update(values)
         for column in self.extra_columns:
             out.setdefault(column, result.get(column))
+        engine = result.get("engine") if isinstance(result.get("engine"), dict) else {}
+        out.update({k: engine[k] for k in ("threads", "driver") if engine.get(k) is not None})
         return out
 
 

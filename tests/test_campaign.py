@@ -139,6 +139,15 @@ def test_workers_share_the_cores_out(tmp_path, monkeypatch):
     assert [float(r["response"]) for r in _csv(tmp_path)] == [float(worker_threads(2))] * 2
 
 
+def test_fewer_runs_than_workers_share_all_the_cores(tmp_path, monkeypatch):
+    # the lone last run of a round (3 reference seeds on 2 workers, say) is not left on one core
+    monkeypatch.delenv("SOIL_DEM_THREADS", raising=False)
+    log = RunLog.open(tmp_path, ["x"], [])
+    execute(_specs(1), threads_seen, (), log, workers=2, progress=False)
+    assert [float(r["response"]) for r in _csv(tmp_path)] == [float(worker_threads(1))]
+    assert worker_threads(1) == max(1, os.cpu_count() or 1)
+
+
 @pytest.mark.slow
 def test_a_dead_worker_costs_only_its_run_which_is_retried(tmp_path):
     log = RunLog.open(tmp_path, ["x"], [])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from soil_dem.experiments.campaign import RunLog
+from soil_dem.experiments.campaign import RunLog, worker_threads
 from soil_dem.experiments.pipeline import calibrate_pipeline
 from soil_dem.experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
 
@@ -102,4 +102,8 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
         ids = [r["run_id"] for r in after]
         assert len(ids) == len(set(ids))
     assert report["rounds"] and report["simulations"]["reference"] >= 3  # it went on to the end
+    # 3 reference seeds on 2 workers: two side by side, then the third alone on all the cores
+    reference = {r["run_id"]: r for r in RunLog.open(out, [], []).rows if r["kind"] == "reference"}
+    assert [int(reference[f"ref0s{j}"]["threads"]) for j in range(3)] == [worker_threads(2)] * 2 + [worker_threads(1)]
+    assert "none (synthetic) driver, " in (out / "report.md").read_text()
     assert (out / "report.md").exists()
