@@ -50,8 +50,9 @@ def add_command(subparsers) -> None:
     g.add_argument("--screen-points", type=int, default=None, help="screen runs (default 2 x factors + 2)")
     g.add_argument("--screen-margin", type=float, default=SCREEN_MARGIN_DEG,
                    help="how far beyond the screened range a target may lie (the quick fidelity's bias)")
-    g.add_argument("--correction-budget", type=int, default=CORRECTION_BUDGET,
-                   help="quick runs of the search for the corrected target")
+    g.add_argument("--correction-budget", type=int, default=None,
+                   help=f"quick simulations of the search for the corrected target (default {CORRECTION_BUDGET} "
+                        "per virtual test)")
     g.add_argument("--reference-seeds", type=int, default=3, help="seeds of each reference round")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
@@ -61,7 +62,7 @@ def add_command(subparsers) -> None:
     g = p.add_argument_group("bayes strategy (and the pipeline's search)")
     g.add_argument("--budget", type=int, default=None,
                    help=f"most simulations of the search, its verification included (default: pipeline "
-                        f"{SEARCH_BUDGET}; bayes 15 per virtual test)")
+                        f"{SEARCH_BUDGET}, bayes 15, per virtual test)")
     g.add_argument("--verification-seeds", type=int, default=3,
                    help="seeds of a verification (ccd, bayes)")
     g.add_argument("--initial", type=int, default=None, help="bayes: Latin-hypercube start points "
@@ -82,7 +83,7 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "acquisition": ("ei", ("bayes",)), "verify_probability": (0.5, ("bayes",)),
          "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
          "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
-         "correction_budget": (CORRECTION_BUDGET, ("pipeline",)), "reference_seeds": (3, ("pipeline",))}
+         "correction_budget": (None, ("pipeline",)), "reference_seeds": (3, ("pipeline",))}
 
 
 def run(args) -> int:
@@ -110,13 +111,13 @@ def run(args) -> int:
 
 
 def _run_pipeline(args) -> int:
-    from .pipeline import DEFAULT_FACTORS, SEARCH_BUDGET, calibrate_pipeline
+    from .pipeline import DEFAULT_FACTORS, calibrate_pipeline
     report = calibrate_pipeline(
         preset=args.preset, factors=args.factors or DEFAULT_FACTORS, response=args.response, target=args.target,
         tolerance=args.tolerance, responses=args.responses, fidelity=args.fidelity,
         reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
         scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
-        search_budget=args.budget or SEARCH_BUDGET, correction_budget=args.correction_budget,
+        search_budget=args.budget, correction_budget=args.correction_budget,
         reference_seeds=args.reference_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")

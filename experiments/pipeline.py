@@ -60,8 +60,8 @@ from .plotting import figure, save_png
 DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
                    "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=1e-4:1:log")
 SCREEN_MARGIN_DEG = 5.0  # the quick fidelity reads up to about this much below the reference (README: size convergence)
-SEARCH_BUDGET = 12  # quick runs of the search, its quick verification included
-CORRECTION_BUDGET = 6  # quick runs of the corrected search
+SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
+CORRECTION_BUDGET = 6  # quick simulations of the corrected search per virtual test
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
 STAGES = ("screen", "search", "reference", "report")
 
@@ -89,10 +89,12 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                        target: float = 36.6, tolerance: float = 0.45, responses=None, fidelity: str = "quick",
                        reference: str = "paper", workers: int | None = None, out: str | Path = "calibration",
                        seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
-                       screen_points: int | None = None, search_budget: int = SEARCH_BUDGET,
-                       correction_budget: int = CORRECTION_BUDGET, reference_seeds: int = 3,
+                       screen_points: int | None = None, search_budget: int | None = None,
+                       correction_budget: int | None = None, reference_seeds: int = 3,
                        screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
-    """Screen, search, correct and verify (module docstring); returns the report dict."""
+    """Screen, search, correct and verify (module docstring); returns the report dict.  The
+    budgets count simulations; by default :data:`SEARCH_BUDGET` and :data:`CORRECTION_BUDGET`
+    for each virtual test the responses need (every point runs each of them)."""
     from soil_dem.stats import Box
     start = time.perf_counter()
     if isinstance(responses, str):
@@ -104,7 +106,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     out = check_output_folder(out)
     for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
                              ("--correction-budget", correction_budget, 3)):
-        if not isinstance(value, int) or value < low:
+        if not (value is None and name != "--reference-seeds") and (not isinstance(value, int) or value < low):
             raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     if not (isinstance(screen_margin, (int, float)) and math.isfinite(screen_margin) and screen_margin >= 0):
         raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
@@ -114,6 +116,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     names = [t.name for t in targets]
     plan = plan_tests(names, specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
     reference_plan = plan_tests(names, specs, fidelity=reference, preset=preset, overrides=overrides, seed=seed)
+    search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
+    correction_budget = CORRECTION_BUDGET * len(plan) if correction_budget is None else correction_budget
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
     if n_screen < len(specs) + 2:
         raise ValueError(f"--screen-points {n_screen}: need at least {len(specs) + 2} for {len(specs)} factors")

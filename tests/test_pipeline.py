@@ -2,6 +2,7 @@
 synthetic funnel, whose quick fidelity reads low by a known offset and which stands as a plug
 in a cohesive corner: it recovers the known answer, says when the target is out of reach, and
 resumes after a kill without redoing or losing runs."""
+import json
 import signal
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from soil_dem.experiments.campaign import RunLog, worker_threads
-from soil_dem.experiments.pipeline import calibrate_pipeline
+from soil_dem.experiments.pipeline import CORRECTION_BUDGET, SEARCH_BUDGET, calibrate_pipeline
 from soil_dem.experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
 
 FACTORS = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.05:0.25,"
@@ -107,3 +108,15 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     assert [int(reference[f"ref0s{j}"]["threads"]) for j in range(3)] == [worker_threads(2)] * 2 + [worker_threads(1)]
     assert "none (synthetic) driver, " in (out / "report.md").read_text()
     assert (out / "report.md").exists()
+
+
+def test_default_budgets_count_simulations_of_every_test_a_point_runs(tmp_path):
+    # two responses from two virtual tests: each search point costs two simulations, so the default
+    # budgets double (a verification round alone is 3 seeds x 2 tests = 6 simulations)
+    report = calibrate_pipeline(preset="synthetic", factors=FACTORS, responses="synthetic_angle_deg=80:0.5,"
+                                "synthetic_density_kg_m3=1600:20", out=tmp_path, seed=1, workers=1, progress=False,
+                                overrides=["synthetic.plug=true"])
+    assert "target out of reach" in report["message"]  # 80 deg: the screen stops, nothing more is run
+    identity = json.loads((tmp_path / "campaign.json").read_text())["identity"]
+    assert (identity["search_budget"], identity["correction_budget"]) == (2 * SEARCH_BUDGET, 2 * CORRECTION_BUDGET)
+    assert report["simulations"]["total"] == 2 * report["screen"]["runs"]
