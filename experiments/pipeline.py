@@ -23,7 +23,8 @@ resumable campaign in ``DIR``:
    reference fidelity verifies the new point with another ``reference_seeds`` fresh seeds.
 4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
    means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
-   effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``,
+   effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``
+   (``best-unverified.toml`` when the reference fidelity did not verify the point),
    the preset with the calibrated values, which ``soil-dem repose --config`` and
    ``soil_dem.material_set(soil_dem.load_toml(...))`` load.
 
@@ -514,7 +515,7 @@ def _write_outputs(job: _Job, log, report: dict, preset: str) -> None:
         report["consistent_set"] = cset
     plot_screen(job, report["screen"], out / "screen.png")
     if point is not None and "materials" in next(iter(job.reference_plan.values()))[1]:
-        write_material_toml(job, point, out / "calibrated.toml", preset, report)
+        write_material_toml(job, point, out / material_file(report), preset, report)
     atomic_write_json(out / "optimum.json", report)
     write_report(job, report, out / "report.md")
 
@@ -627,6 +628,11 @@ def plot_screen(job: _Job, screen: dict, path: Path) -> None:
     save_png(fig, path, dpi=90)
 
 
+def material_file(report: dict) -> str:
+    """``calibrated.toml`` for a verified point; an unverified best point is ``best-unverified.toml``."""
+    return "calibrated.toml" if report.get("calibrated") else "best-unverified.toml"
+
+
 def write_material_toml(job: _Job, point: dict, path: Path, preset: str, report: dict) -> None:
     """The preset's materials and interactions with the calibrated values, as a TOML file."""
     base = copy.deepcopy(next(iter(job.reference_plan.values()))[1])
@@ -652,7 +658,9 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
              f"**{report['message']}**", ""]
     if report.get("verification"):
         v = report["verification"]
-        lines += ["## Verified parameters", "", "| factor | value |", "|---|---|"]
+        lines += ["## Verified parameters" if report.get("calibrated") else
+                  "## Best parameters (NOT verified: outside the tolerance at the reference fidelity)", "",
+                  "| factor | value |", "|---|---|"]
         lines += [f"| {k} | {val:.5g} |" for k, val in v["point"].items()]
         lines += ["", "| response | quick mean (sd, n) | reference mean (sd, seeds; se of the mean) | offset reference - quick (se) | within |",
                   "|---|---|---|---|---|"]
@@ -666,11 +674,13 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"])
                              for n, r in rnd["reference"]["responses"].items())
             lines.append(f"\nReference round {rnd['round'] + 1} at " + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
-                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}; "
+                         + f": {vals} (seeds {', '.join(map(str, dict.fromkeys(rnd['reference']['seeds'])))}; "
                          + ", ".join(rnd["reference"].get("engines", [])) + ").")
-        if (job.out / "calibrated.toml").exists():
-            lines += ["", "Material file of the calibrated soil: `calibrated.toml` (`soil-dem repose --config "
-                      "calibrated.toml`; in Python `soil_dem.material_set(soil_dem.load_toml('calibrated.toml'))`).", ""]
+        name = material_file(report)
+        if (job.out / name).exists():
+            what = "the calibrated soil" if report.get("calibrated") else "the best point, NOT verified"
+            lines += ["", f"Material file of {what}: `{name}` (`soil-dem repose --config {name}`; in Python "
+                      f"`soil_dem.material_set(soil_dem.load_toml('{name}'))`).", ""]
     s = report["screen"]
     lines += ["## Screen", "", f"{s['runs']} quick runs: " + ", ".join(f"{k}: {v}" for k, v in s["statuses"].items()) + ".",
               f" {s.get('message', '')}", "", "![screen](screen.png)", "",

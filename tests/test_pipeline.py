@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from soil_dem.experiments.campaign import RunLog, worker_threads
-from soil_dem.experiments.pipeline import CORRECTION_BUDGET, SEARCH_BUDGET, calibrate_pipeline
+from soil_dem.experiments.pipeline import CORRECTION_BUDGET, SEARCH_BUDGET, calibrate_pipeline, material_file
 from soil_dem.experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
 
 FACTORS = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.05:0.25,"
@@ -120,3 +120,8 @@ def test_default_budgets_count_simulations_of_every_test_a_point_runs(tmp_path):
     identity = json.loads((tmp_path / "campaign.json").read_text())["identity"]
     assert (identity["search_budget"], identity["correction_budget"]) == (2 * SEARCH_BUDGET, 2 * CORRECTION_BUDGET)
     assert report["simulations"]["total"] == 2 * report["screen"]["runs"]
+
+
+def test_an_unverified_best_point_is_not_written_as_the_calibrated_soil():
+    assert material_file({"calibrated": True}) == "calibrated.toml"
+    assert material_file({"calibrated": False}) == "best-unverified.toml"
