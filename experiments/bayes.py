@@ -271,7 +271,9 @@ def _exploration_count(proposals) -> int:
 
 def _data(p: _Plan, log: RunLog):
     """Per response (unit x, y), per test (unit x, ok), and the rows, from the run log."""
-    rows = [r for r in p.prior + log.rows if r.get("test") in p.tests]
+    # in run-id order, not the order the runs finished in: the fits, and so every later decision, do
+    # not depend on which worker was faster
+    rows = sorted((r for r in p.prior + log.rows if r.get("test") in p.tests), key=lambda r: str(r["run_id"]))
     unit_of = {}
     for r in rows:
         real = np.array([number(r[k]) for k in p.keys])
@@ -381,8 +383,13 @@ def _decide(p: _Plan, log: RunLog, proposals: list, index: int):
             for j in range(p.verification_seeds):
                 runs += _point_runs(p, f"v{rounds}s{j}", "verification",
                                     p.seed + 1000 + rounds * p.verification_seeds + j, u_star)
-            fill = min(max(p.batch - p.verification_seeds, 0), explore_room)
-            if fill > 0:  # keep every worker busy
+            # keep every worker busy: search points beside the verification, up to the batch and on to a
+            # whole number of rounds of the workers (3 seeds on 2 workers: one search run beside them)
+            fill = max(p.batch - p.verification_seeds, 0)
+            while (p.verification_seeds + fill) * p.n_tests % p.batch:
+                fill += 1
+            fill = min(fill, explore_room)
+            if fill > 0:
                 pts, _ = _propose(p, models, fill, index)
                 for j, u in enumerate(pts):
                     runs += _point_runs(p, f"s{index:02d}p{j}", "search", p.seed + n_explore + j, u)

@@ -101,6 +101,29 @@ def test_parallel_batches_keep_all_workers_busy(tmp_path):
     first_verification = next(b for b in batches if b["kind"] == "verification")
     kinds = [r["kind"] for r in first_verification["runs"]]
     assert kinds == ["verification"] * 3 + ["search"]
+    # 3 verification seeds on 2 workers, with budget to spare: one search run beside them, so no worker idles
+    out = tmp_path / "two"
+    bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=out, seed=2,
+                    budget=30, workers=2, progress=False)
+    batches = json.loads((out / "proposals.json").read_text())["batches"]
+    first_verification = next(b for b in batches if b["kind"] == "verification")
+    assert [r["kind"] for r in first_verification["runs"]] == ["verification"] * 3 + ["search"]
+
+
+def test_the_fits_do_not_depend_on_the_order_runs_finished_in():
+    from types import SimpleNamespace
+
+    from soil_dem.experiments import bayes
+    from soil_dem.stats import Box
+    rng = np.random.default_rng(0)
+    rows = [{"run_id": f"s{i:02d}", "test": "t", "status": "ok", "a": float(a), "b": float(b), "y": float(a + b)}
+            for i, (a, b) in enumerate(rng.random((8, 2)))]
+    plan = SimpleNamespace(prior=[], tests={"t": None}, keys=["a", "b"], targets=[ResponseTarget("y", 1.0, 0.1)],
+                           box=Box.from_bounds([(0, 1), (0, 1)], ["a", "b"], [False, False]), test_of=lambda name: "t")
+    # workers finish in any order: the run log's order must not reach the fits
+    fits = [bayes._data(plan, SimpleNamespace(rows=order))[0]["y"] for order in (rows, rows[::-1], rows[3:] + rows[:3])]
+    for x, y in fits[1:]:
+        assert np.array_equal(x, fits[0][0]) and np.array_equal(y, fits[0][1])
 
 
 @pytest.mark.slow
