@@ -377,8 +377,10 @@ def _decide(p: _Plan, log: RunLog, proposals: list, index: int):
         explore_room = (remaining - reserve) // p.n_tests
         q = min(p.batch, explore_room)
         # the last verification the budget allows is spent even on a long shot, but not on a
-        # hopeless one (P < MIN_LAST_VERIFY): then the remaining runs search instead
-        if remaining >= reserve and (p_star >= p.verify_probability or (q <= 0 and p_star >= MIN_LAST_VERIFY)):
+        # hopeless one (P < MIN_LAST_VERIFY): then the remaining runs search instead.  It goes as
+        # soon as the room left cannot fill a whole search batch; that room searches beside it
+        last = q < p.batch
+        if remaining >= reserve and (p_star >= p.verify_probability or (last and p_star >= MIN_LAST_VERIFY)):
             runs = []
             for j in range(p.verification_seeds):
                 runs += _point_runs(p, f"v{rounds}s{j}", "verification",

@@ -89,7 +89,7 @@ def test_parallel_batches_keep_all_workers_busy(tmp_path):
                              budget=15, workers=2, verify_probability=0.999, progress=False)
     batches = json.loads((out / "proposals.json").read_text())["batches"]
     searches = [b for b in batches if b["kind"] == "search"]
-    assert searches and all(len(b["runs"]) == 2 for b in searches[:-1]) and len(searches[-1]["runs"]) <= 2
+    assert searches and all(len(b["runs"]) == 2 for b in searches)  # no batch leaves a worker idle
     assert batches[-1]["kind"] == "verification"  # the budget left is kept for one verification
     assert report["runs"] == len(_rows(out)) == 15
     assert len({r["run_id"] for r in _rows(out)}) == report["runs"]
