@@ -12,7 +12,19 @@ import math
 import numpy as np
 
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT
-from .state import ACTIVE, FIXED, G_BOND_KN, G_BOND_KT, G_BOND_SIGMA, G_BOND_TAU, MASS, MAT, RADIUS, STATE, used_slots
+from .state import (
+    ACTIVE,
+    FIXED,
+    GF_BOND_KN,
+    GF_BOND_KT,
+    GF_BOND_SIGMA,
+    GF_BOND_TAU,
+    MASS,
+    MAT,
+    RADIUS,
+    STATE,
+    used_slots,
+)
 
 BOND_ARRAYS = ("bid", "bst", "bvec", "brad")
 
@@ -52,8 +64,8 @@ def form_bonds(state, materials, settings, *, bond_radius_m: float, normal_stiff
     for name, values in arrays.items():
         state.replace(name, values)
     gf = state.read("gf")
-    gf[G_BOND_KN], gf[G_BOND_KT] = normal_stiffness_n_m3, shear_stiffness_n_m3
-    gf[G_BOND_SIGMA], gf[G_BOND_TAU] = critical_normal_stress_pa, critical_shear_stress_pa
+    gf[GF_BOND_KN], gf[GF_BOND_KT] = normal_stiffness_n_m3, shear_stiffness_n_m3
+    gf[GF_BOND_SIGMA], gf[GF_BOND_TAU] = critical_normal_stress_pa, critical_shear_stress_pa
     state.write("gf", gf)
     return added
 

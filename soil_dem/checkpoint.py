@@ -36,7 +36,7 @@ from .config import from_dict, to_dict
 from .io_utils import atomic_write, json_default
 from .materials import MaterialSet
 from .settings import SimulationSettings
-from .state import G_TIME, I_STEP, SPECS, check_indices, sizes_of
+from .state import GF_TIME, GI_STEP, SPECS, check_indices, sizes_of
 from .walls import Wall, wall_from_dict, wall_to_dict
 
 FORMAT = "soil_dem checkpoint"
@@ -67,7 +67,7 @@ def write(path: str | os.PathLike, saved: Saved) -> Path:
         "walls": [wall_to_dict(wall) for wall in saved.walls],
         "settings": to_dict(saved.settings),
         "scalars": {key: saved.scalars[key] for key in _SCALARS},
-        "time_s": float(saved.arrays["gf"][G_TIME]), "step_count": int(saved.arrays["gi"][I_STEP]),
+        "time_s": float(saved.arrays["gf"][GF_TIME]), "step_count": int(saved.arrays["gi"][GI_STEP]),
         "arrays": {name: {"title": SPECS[name].title, "dtype": str(arr.dtype), "shape": list(arr.shape)}
                    for name, arr in saved.arrays.items()},
     }

@@ -22,20 +22,20 @@ import numpy as np
 
 from .launch import BoundKernel
 from .state import (
+    GI_BLOCK,
+    GI_HALT,
+    GI_LONGEST_NEIGHBOURS,
+    GI_LONGEST_REVERSE,
+    GI_NEED_REBUILD,
+    GI_NEIGHBOUR_OVERFLOWS,
+    GI_REBUILDS,
+    GI_STEP,
+    GI_WALLS,
     HALT_NONE,
-    I_BLOCK,
-    I_HALT,
-    I_NBR_MAX,
-    I_NEED_REBUILD,
-    I_NWALL,
-    I_OVF_NBR,
-    I_REBUILDS,
-    I_REV_MAX,
-    I_STEP,
     SPECS,
     host_dtype,
 )
-from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WI_KIND, WI_MODE
+from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WT_KIND, WT_MODE
 
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
 INBOX_MIN = 8  # places per particle inbox, grown in steps of this as the reverse lists need
@@ -120,14 +120,14 @@ class ParallelDriver(_Driver):
         rows = st["wf"].shape[0]
         fp = ti.f64 if host_dtype(SPECS["x"]) == np.float64 else ti.f32
         block = self.k.block_size(n)
-        st["gi"][I_BLOCK] = block
+        st["gi"][GI_BLOCK] = block
         blocks = (n + block - 1) // block
         brev = _reverse_bonds(st.read("bid"), st["bst"].shape[1])
         prop = st.read("prop").astype(np.float64)
         r, m, inertia = prop[:, 0], prop[:, 1], prop[:, 2]
         pk = np.column_stack([1.0 / r, 1.0 / m, 1.0 / m + r * r / inertia, 1.0 / (inertia + m * r * r),
                               1.0 / inertia])
-        assert pk.shape[1] == self.k.K_WIDTH
+        assert pk.shape[1] == self.k.INV_WIDTH
         self._fp = fp
         self.scratch = {"rev": ti.ndarray(ti.i32, (n, kn + 1)),
                         "nrev": ti.ndarray(ti.i32, (n, kn)),
@@ -150,7 +150,7 @@ class ParallelDriver(_Driver):
     def _fit_inbox(self) -> None:
         """Room in every inbox for the longest reverse list of the last build (grown, never
         shrunk, in steps of INBOX_MIN)."""
-        need = int(self.state["gi"][I_REV_MAX])
+        need = int(self.state["gi"][GI_LONGEST_REVERSE])
         inbox = self.scratch["inbox"]
         if need > inbox.shape[1]:
             import taichi as ti
@@ -164,10 +164,10 @@ class ParallelDriver(_Driver):
         gi = self.state["gi"]
         while True:
             self._bound["relist"]()
-            if int(gi[I_OVF_NBR]) == 0:
+            if int(gi[GI_NEIGHBOUR_OVERFLOWS]) == 0:
                 break
-            gi[I_OVF_NBR] = 0
-            gi[I_REBUILDS] = int(gi[I_REBUILDS]) - 1  # the build is done again
+            gi[GI_NEIGHBOUR_OVERFLOWS] = 0
+            gi[GI_REBUILDS] = int(gi[GI_REBUILDS]) - 1  # the build is done again
             self._resize(neighbours=2 * (self.state["nbr"].shape[1] - 1) + 8)
         self._fit_lists()
         self._fit_inbox()
@@ -180,14 +180,14 @@ class ParallelDriver(_Driver):
         together in memory (the worst-case capacities the serial driver needs are several
         times larger)."""
         gi = self.state["gi"]
-        longest = max(int(gi[I_NBR_MAX]), int(gi[I_REV_MAX]))
+        longest = max(int(gi[GI_LONGEST_NEIGHBOURS]), int(gi[GI_LONGEST_REVERSE]))
         kn = self.state["nbr"].shape[1] - 1
         if kn > 2 * longest + 16:
             self._resize(neighbours=longest + longest // 4 + 8)
             self._bound["reverse"]()
-        n_walls = int(gi[I_NWALL])
-        walls = int(np.count_nonzero(self.state.read("wi")[:n_walls, WI_KIND] != MESH))
-        need = int(gi[I_NBR_MAX]) + walls + 2
+        n_walls = int(gi[GI_WALLS])
+        walls = int(np.count_nonzero(self.state.read("wi")[:n_walls, WT_KIND] != MESH))
+        need = int(gi[GI_LONGEST_NEIGHBOURS]) + walls + 2
         kc = self.state["hid"].shape[1] - 1
         if kc < need or kc > 2 * need + 8:
             self._resize(contacts=need + need // 4 + 2)
@@ -209,7 +209,7 @@ class ParallelDriver(_Driver):
         wf, wi = self.state.read("wf"), self.state.read("wi")
         n_walls = len(wf)
         moving = np.any(wf[:, W_VEL:W_VEL + 3] != 0, axis=1) | np.any(wf[:, W_OMEGA:W_OMEGA + 3] != 0, axis=1)
-        return bool(np.any(moving[:n_walls]) or np.any(wi[:, WI_MODE] == MODE_SERVO))
+        return bool(np.any(moving[:n_walls]) or np.any(wi[:, WT_MODE] == MODE_SERVO))
 
     # ------------------------------------------------------------------ stepping
 
@@ -224,7 +224,7 @@ class ParallelDriver(_Driver):
         self._prepare()
         gi = self.state["gi"]
         every = self.settings.check_every
-        step = int(gi[I_STEP])
+        step = int(gi[GI_STEP])
         moving = self._walls_move()
         done = 0
         while done < steps:
@@ -235,7 +235,7 @@ class ParallelDriver(_Driver):
                 b["walls_step"]()
             b["drift"]()
             for s in range(run):
-                if gi[I_NEED_REBUILD]:
+                if gi[GI_NEED_REBUILD]:
                     self._relist()
                     b = self._bound
                 last = s == run - 1
@@ -247,7 +247,7 @@ class ParallelDriver(_Driver):
             if step % every == 0:
                 b["health"]()
             if step % every == 0 or done == steps:
-                if gi[I_HALT] != HALT_NONE:
+                if gi[GI_HALT] != HALT_NONE:
                     self.raise_if_halted()
         self.raise_if_halted()
 

@@ -30,46 +30,46 @@ from .contact.rolling import spin_after_drop, spin_after_rolling_resistance
 from .state import (
     ACTIVE,
     FIXED,
-    G_BOND_KN,
-    G_BOND_KT,
-    G_BOND_SIGMA,
-    G_BOND_TAU,
-    G_CELL,
-    G_DT,
-    G_GRAV,
-    G_HI,
-    G_LO,
-    G_REACH,
-    G_ROLL_DAMP,
-    G_SKIN,
-    G_TIME,
-    G_VMAX,
+    GF_BOND_KN,
+    GF_BOND_KT,
+    GF_BOND_SIGMA,
+    GF_BOND_TAU,
+    GF_CELL,
+    GF_DOMAIN_HI,
+    GF_DOMAIN_LO,
+    GF_DT,
+    GF_GRAVITY,
+    GF_MAX_SPEED,
+    GF_REACH,
+    GF_ROLL_DAMPING,
+    GF_SKIN,
+    GF_TIME,
+    GI_BAD_PARTICLE,
+    GI_BLOCK,
+    GI_BROKEN_NORMAL,
+    GI_BROKEN_SHEAR,
+    GI_CHECK_EVERY,
+    GI_CONTACT_CAP,
+    GI_CONTACT_OVERFLOWS,
+    GI_GRID_DIMS,
+    GI_HALT,
+    GI_LONGEST_NEIGHBOURS,
+    GI_LONGEST_REVERSE,
+    GI_LOST,
+    GI_NEED_REBUILD,
+    GI_NEIGHBOUR_CAP,
+    GI_NEIGHBOUR_OVERFLOWS,
+    GI_PARTICLES,
+    GI_REBUILDS,
+    GI_ROLL_MODEL,
+    GI_STEP,
+    GI_TRIANGLES,
+    GI_WALL_ROWS,
+    GI_WALLS,
     HALT_NONE,
     HALT_NONFINITE,
     HALT_OVERFLOW,
     HALT_SPEED,
-    I_BAD,
-    I_BLOCK,
-    I_BROKEN_NORMAL,
-    I_BROKEN_SHEAR,
-    I_CHECK_EVERY,
-    I_DIMS,
-    I_HALT,
-    I_KC,
-    I_KN,
-    I_LOST,
-    I_N,
-    I_NBR_MAX,
-    I_NEED_REBUILD,
-    I_NTRI,
-    I_NWALL,
-    I_OVF_HIST,
-    I_OVF_NBR,
-    I_REBUILDS,
-    I_REV_MAX,
-    I_ROLL_MODEL,
-    I_STEP,
-    I_WCAP,
     INERTIA,
     LOST,
     MASS,
@@ -92,9 +92,9 @@ from .walls import (
     W_SERVO_TARGET,
     W_SERVO_VMAX,
     W_VEL,
-    WI_KIND,
-    WI_MAT,
-    WI_MODE,
+    WT_KIND,
+    WT_MAT,
+    WT_MODE,
     analytic_closest,
     rotate,
     triangle_closest,
@@ -105,8 +105,8 @@ TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh
 # per-particle constants of the parallel driver (its array ``pk``), reciprocals so that its
 # contact and integration code divides as little as possible: 1/r, 1/m, 1/m + r^2/I (the
 # contact point's), 1/(I + m r^2) (rolling about a contact), 1/I
-K_INV_R, K_INV_M, K_INV_MT, K_INV_J, K_INV_I = 0, 1, 2, 3, 4
-K_WIDTH = 5
+INV_R, INV_M, INV_MT, INV_J, INV_I = 0, 1, 2, 3, 4
+INV_WIDTH = 5
 
 
 # ------------------------------------------------------------------ small helpers
@@ -122,19 +122,19 @@ def present(state):
 def cell_coord(gf: ti.template(), gi: ti.template(), pos):
     c = ti.Vector([0, 0, 0])
     for k in ti.static(range(3)):
-        c[k] = ti.math.clamp(int(ti.floor((pos[k] - gf[G_LO + k]) / gf[G_CELL])), 0, gi[I_DIMS + k] - 1)
+        c[k] = ti.math.clamp(int(ti.floor((pos[k] - gf[GF_DOMAIN_LO + k]) / gf[GF_CELL])), 0, gi[GI_GRID_DIMS + k] - 1)
     return c
 
 
 @ti.func
 def cell_index(gi: ti.template(), c):
-    return (c[2] * gi[I_DIMS + 1] + c[1]) * gi[I_DIMS] + c[0]
+    return (c[2] * gi[GI_GRID_DIMS + 1] + c[1]) * gi[GI_GRID_DIMS] + c[0]
 
 
 @ti.func
 def tri_code(gi: ti.template(), t):
     """History / neighbour code of triangle t (particles are >= 0, walls < 0)."""
-    return -1 - gi[I_WCAP] - t
+    return -1 - gi[GI_WALL_ROWS] - t
 
 
 @ti.func
@@ -165,9 +165,9 @@ def find_slot(hid: ti.template(), i, code):
 @ti.func
 def move_walls(wf: ti.template(), wi: ti.template(), wout: ti.template(), tv: ti.template(),
                tinfo: ti.template(), gf: ti.template(), gi: ti.template()):
-    dt = gf[G_DT]
-    for w in range(gi[I_NWALL]):
-        if wi[w, WI_MODE] == MODE_SERVO:
+    dt = gf[GF_DT]
+    for w in range(gi[GI_WALLS]):
+        if wi[w, WT_MODE] == MODE_SERVO:
             axis = ti.Vector([wf[w, W_SERVO_AXIS], wf[w, W_SERVO_AXIS + 1], wf[w, W_SERVO_AXIS + 2]])
             pushed = ti.Vector([wout[w, 0], wout[w, 1], wout[w, 2]]).dot(axis)
             speed = ti.math.clamp(wf[w, W_SERVO_GAIN] * (pushed - wf[w, W_SERVO_TARGET]),
@@ -186,10 +186,10 @@ def move_walls(wf: ti.template(), wi: ti.template(), wout: ti.template(), tv: ti
             wf[w, W_ORIGIN + k] = origin[k]
             wf[w, W_AXIS + k] = axis[k]
             wf[w, W_CENTRE + k] = centre[k]
-        if wi[w, WI_KIND] == MESH:
+        if wi[w, WT_KIND] == MESH:
             # upper bound of how far any vertex moved (W_RHO0 holds the mesh extent)
             wf[w, W_DISP] += (vel.norm() + omega.norm() * wf[w, W_RHO0]) * dt
-    for t in range(gi[I_NTRI]):
+    for t in range(gi[GI_TRIANGLES]):
         w = tinfo[t, 0]
         vel = ti.Vector([wf[w, W_VEL], wf[w, W_VEL + 1], wf[w, W_VEL + 2]])
         omega = ti.Vector([wf[w, W_OMEGA], wf[w, W_OMEGA + 1], wf[w, W_OMEGA + 2]])
@@ -206,7 +206,7 @@ def kick_drift_one(i, x: ti.template(), v: ti.template(), w: ti.template(), f: t
                    pint: ti.template(), gf: ti.template(), gi: ti.template()):
     """Half kick and drift of particle i; flags a rebuild, marks a particle that left lost."""
     if pint[i, STATE] == ACTIVE:
-        dt = gf[G_DT]
+        dt = gf[GF_DT]
         v[i] += 0.5 * dt * f[i] / prop[i, MASS]
         w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
                                              prop[i, INERTIA], 0.5 * dt)
@@ -218,41 +218,41 @@ def drift_one(i, x: ti.template(), v: ti.template(), xb: ti.template(), pint: ti
               gf: ti.template(), gi: ti.template()):
     """Drift of particle i (after its kick; a clamp at its prescribed velocity): flags a
     rebuild, marks an active particle that left the domain lost (a blow-up if it was shot out)."""
-    dt = gf[G_DT]
-    half_skin_sq = (0.5 * gf[G_SKIN]) ** 2
+    dt = gf[GF_DT]
+    half_skin_sq = (0.5 * gf[GF_SKIN]) ** 2
     if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
         x[i] += dt * v[i]
         if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[I_NEED_REBUILD] = 1
+            gi[GI_NEED_REBUILD] = 1
     elif pint[i, STATE] == ACTIVE:
         x[i] += dt * v[i]
         outside = False
         for k in ti.static(range(3)):
-            if x[i][k] < gf[G_LO + k] or x[i][k] > gf[G_HI + k]:
+            if x[i][k] < gf[GF_DOMAIN_LO + k] or x[i][k] > gf[GF_DOMAIN_HI + k]:
                 outside = True
         if outside:
             pint[i, STATE] = LOST
-            gi[I_LOST] += 1
-            gi[I_NEED_REBUILD] = 1
-            if v[i].norm_sqr() > gf[G_VMAX] * gf[G_VMAX]:  # shot out: a blow-up, not a loss
-                gi[I_HALT] = HALT_SPEED
-                ti.atomic_min(gi[I_BAD], i)
+            gi[GI_LOST] += 1
+            gi[GI_NEED_REBUILD] = 1
+            if v[i].norm_sqr() > gf[GF_MAX_SPEED] * gf[GF_MAX_SPEED]:  # shot out: a blow-up, not a loss
+                gi[GI_HALT] = HALT_SPEED
+                ti.atomic_min(gi[GI_BAD_PARTICLE], i)
         elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[I_NEED_REBUILD] = 1
+            gi[GI_NEED_REBUILD] = 1
 
 
 @ti.func
 def kick_drift(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
                tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(), pint: ti.template(),
                gf: ti.template(), gi: ti.template()):
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         kick_drift_one(i, x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
 
 
 @ti.func
 def kick_one(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
              roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template()):
-    dt = gf[G_DT]
+    dt = gf[GF_DT]
     if pint[i, STATE] == ACTIVE:
         v[i] += 0.5 * dt * f[i] / prop[i, MASS]
         w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
@@ -263,7 +263,7 @@ def kick_one(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.tem
 def kick(v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
          roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template(),
          gi: ti.template()):
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         kick_one(i, v, w, f, tq, roll, prop, pint, gf)
 
 
@@ -271,10 +271,10 @@ def kick(v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template()
 def kick_fast(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
               roll: ti.template(), pk: ti.template(), pint: ti.template(), gf: ti.template()):
     """:func:`kick_one` with the parallel driver's reciprocals (equal to rounding)."""
-    half = 0.5 * gf[G_DT]
+    half = 0.5 * gf[GF_DT]
     if pint[i, STATE] == ACTIVE:
-        v[i] += (half * pk[i, K_INV_M]) * f[i]
-        inv_i = half * pk[i, K_INV_I]
+        v[i] += (half * pk[i, INV_M]) * f[i]
+        inv_i = half * pk[i, INV_I]
         w[i] = spin_after_drop(w[i] + inv_i * tq[i], roll[i] * inv_i)
 
 
@@ -290,9 +290,9 @@ def kick_drift_fast(i, x: ti.template(), v: ti.template(), w: ti.template(), f: 
 @ti.func
 def start_build(x: ti.template(), xb: ti.template(), wf: ti.template(), gi: ti.template()):
     """Record the positions the neighbour lists are built from."""
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         xb[i] = x[i]
-    for w in range(gi[I_NWALL]):
+    for w in range(gi[GI_WALLS]):
         wf[w, W_DISP] = 0.0
 
 
@@ -300,19 +300,19 @@ def start_build(x: ti.template(), xb: ti.template(), wf: ti.template(), gi: ti.t
 def build_grid(xb: ti.template(), pint: ti.template(), cell_count: ti.template(),
                cell_start: ti.template(), cell_idx: ti.template(), gf: ti.template(), gi: ti.template()):
     """Counting sort of the particles into cells (ascending ids inside a cell)."""
-    for c in range(gi[I_DIMS] * gi[I_DIMS + 1] * gi[I_DIMS + 2]):
+    for c in range(gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]):
         cell_count[c] = 0
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         if present(pint[i, STATE]):
             cell_count[cell_index(gi, cell_coord(gf, gi, xb[i]))] += 1
     running = 0
     ti.loop_config(serialize=True)
-    for c in range(gi[I_DIMS] * gi[I_DIMS + 1] * gi[I_DIMS + 2]):
+    for c in range(gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]):
         cell_start[c] = running
         running += cell_count[c]
         cell_count[c] = cell_start[c]  # from here on: the fill pointer, then the cell's end
     ti.loop_config(serialize=True)  # ascending ids inside each cell: deterministic lists
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         if present(pint[i, STATE]):
             c = cell_index(gi, cell_coord(gf, gi, xb[i]))
             cell_idx[cell_count[c]] = i
@@ -323,9 +323,9 @@ def build_grid(xb: ti.template(), pint: ti.template(), cell_count: ti.template()
 def build_neighbours(xb: ti.template(), prop: ti.template(), pint: ti.template(), nbr: ti.template(),
                      cell_count: ti.template(), cell_start: ti.template(), cell_idx: ti.template(),
                      tv: ti.template(), gf: ti.template(), gi: ti.template()):
-    reach = gf[G_SKIN] + gf[G_REACH]
-    cap = gi[I_KN]
-    for i in range(gi[I_N]):
+    reach = gf[GF_SKIN] + gf[GF_REACH]
+    cap = gi[GI_NEIGHBOUR_CAP]
+    for i in range(gi[GI_PARTICLES]):
         count = 0
         if present(pint[i, STATE]):
             ri = prop[i, RADIUS]
@@ -334,7 +334,7 @@ def build_neighbours(xb: ti.template(), prop: ti.template(), pint: ti.template()
                 c = ci + ti.Vector([dx, dy, dz])
                 inside = True
                 for k in ti.static(range(3)):
-                    if c[k] < 0 or c[k] >= gi[I_DIMS + k]:
+                    if c[k] < 0 or c[k] >= gi[GI_GRID_DIMS + k]:
                         inside = False
                 if inside:
                     cid = cell_index(gi, c)
@@ -347,15 +347,15 @@ def build_neighbours(xb: ti.template(), prop: ti.template(), pint: ti.template()
                                     nbr[i, 1 + count] = j
                                     count += 1
                                 else:
-                                    gi[I_OVF_NBR] += 1
-            for t in range(gi[I_NTRI]):
+                                    gi[GI_NEIGHBOUR_OVERFLOWS] += 1
+            for t in range(gi[GI_TRIANGLES]):
                 q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], xb[i])
                 if (xb[i] - q).norm() < ri + reach:
                     if count < cap:
                         nbr[i, 1 + count] = tri_code(gi, t)
                         count += 1
                     else:
-                        gi[I_OVF_NBR] += 1
+                        gi[GI_NEIGHBOUR_OVERFLOWS] += 1
         nbr[i, 0] = count
 
 
@@ -382,7 +382,7 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
         if d <= break_overlap(pair, mat_i, mat_j, r_eff):
             slot = -1  # released; the untouched slot is dropped at the end of i's loop
     elif d >= 0.0:
-        if hid[i, 0] < gi[I_KC]:
+        if hid[i, 0] < gi[GI_CONTACT_CAP]:
             slot = hid[i, 0]
             hid[i, 0] += 1
             hid[i, 1 + slot] = code
@@ -390,7 +390,7 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             hvec[i, slot, 1] = ti.Vector([0.0, 0.0, 0.0])
             hvec[i, slot, 2] = ti.Vector([0.0, 0.0, 0.0])
         else:
-            gi[I_OVF_HIST] += 1
+            gi[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
         hflag[i, slot] = 1
         m_eff = m_i
@@ -407,7 +407,7 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             v_rel -= omega_j.cross(arm_j)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law(
             pair, mat_i, mat_j, d, n, v_rel, r_eff, m_eff, hvec[i, slot, 0], hvec[i, slot, 1],
-            w[i], omega_j, inertia_roll, 1.0 / inv_m_t, gi[I_ROLL_MODEL], gf[G_ROLL_DAMP], gf[G_DT])
+            w[i], omega_j, inertia_roll, 1.0 / inv_m_t, gi[GI_ROLL_MODEL], gf[GF_ROLL_DAMPING], gf[GF_DT])
         hvec[i, slot, 0] = spring_t
         hvec[i, slot, 1] = spring_r
         hvec[i, slot, 2] = force  # kept for reporting contact forces
@@ -443,13 +443,13 @@ def own_values(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: 
     """:data:`OwnValues` of particle i (the reciprocals only in gather mode, where ``pk`` is
     the parallel driver's array)."""
     own = OwnValues(x=x[i], v=v[i], w=w[i], r=prop[i, RADIUS], inv_r=0.0, inv_m=0.0, inv_mt=0.0,
-                    inv_j=0.0, mat=pint[i, MAT], kc=gi[I_KC], roll_model=gi[I_ROLL_MODEL],
-                    roll_damp=gf[G_ROLL_DAMP], dt=gf[G_DT], reach=gf[G_REACH])
+                    inv_j=0.0, mat=pint[i, MAT], kc=gi[GI_CONTACT_CAP], roll_model=gi[GI_ROLL_MODEL],
+                    roll_damp=gf[GF_ROLL_DAMPING], dt=gf[GF_DT], reach=gf[GF_REACH])
     if ti.static(gather):
-        own.inv_r = pk[i, K_INV_R]
-        own.inv_m = pk[i, K_INV_M]
-        own.inv_mt = pk[i, K_INV_MT]
-        own.inv_j = pk[i, K_INV_J]
+        own.inv_r = pk[i, INV_R]
+        own.inv_m = pk[i, INV_M]
+        own.inv_mt = pk[i, INV_MT]
+        own.inv_j = pk[i, INV_J]
     return own
 
 
@@ -485,7 +485,7 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
             hid[i, 1 + slot] = code
             fresh = True
         else:
-            gi[I_OVF_HIST] += 1
+            gi[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
         zero = ti.Vector([0.0, 0.0, 0.0])
         spring_t, spring_r = zero, zero
@@ -528,7 +528,7 @@ def bonds(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.te
     :func:`gather_partners`)."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
-    dt = gf[G_DT]
+    dt = gf[GF_DT]
     for k in range(bid[i, 0]):
         if bst[i, k] == INTACT:
             j = bid[i, 1 + k]
@@ -540,14 +540,14 @@ def bonds(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.te
             v_rel = v[i] + w[i].cross(arm_i) - v[j] - w[j].cross(arm_j)
             f_n, f_t, m_tw, m_bd = bond_update(bvec[i, k, 0], bvec[i, k, 1], bvec[i, k, 2],
                                                bvec[i, k, 3], n, v_rel, w[i] - w[j], brad[i, k],
-                                               gf[G_BOND_KN], gf[G_BOND_KT], dt)
+                                               gf[GF_BOND_KN], gf[GF_BOND_KT], dt)
             sigma, tau = bond_stresses(f_n, f_t, m_tw, m_bd, n, brad[i, k])
-            if sigma > gf[G_BOND_SIGMA]:
+            if sigma > gf[GF_BOND_SIGMA]:
                 bst[i, k] = BROKEN_NORMAL
-                gi[I_BROKEN_NORMAL] += 1
-            elif tau > gf[G_BOND_TAU]:
+                gi[GI_BROKEN_NORMAL] += 1
+            elif tau > gf[GF_BOND_TAU]:
                 bst[i, k] = BROKEN_SHEAR
-                gi[I_BROKEN_SHEAR] += 1
+                gi[GI_BROKEN_SHEAR] += 1
             else:
                 bvec[i, k, 0] = f_n
                 bvec[i, k, 1] = f_t
@@ -605,8 +605,8 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         point = own.x - (r_i - 0.5 * d) * n
                         if ti.static(gather):
                             df, dtq, dr, tq_j, roll_j, slot = gather_contact(
-                                i, own, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, K_INV_R],
-                                pk[j, K_INV_M], pk[j, K_INV_MT], pk[j, K_INV_J], pint[j, MAT],
+                                i, own, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, INV_R],
+                                pk[j, INV_M], pk[j, INV_MT], pk[j, INV_J], pint[j, MAT],
                                 hid, hflag, hvec, pair, wf, wout, wrow, guess, gi)
                             if slot >= 0:
                                 guess = slot + 1
@@ -627,7 +627,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                             inbox[j, m, 3 + c] = share_t[c]
                         inbox[j, m, 6] = share_r
         # mesh triangles (listed after the particles, so the contacts are taken in list order)
-        if gi[I_NTRI] > 0:
+        if gi[GI_TRIANGLES] > 0:
             # mesh triangles touched on their face: an edge or vertex contact that belongs
             # to one of them (or repeats an edge/vertex already taken) is the same contact
             faces = ti.Vector([-1] * TRI_LOCAL)
@@ -635,7 +635,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
             for k in range(nbr[i, 0]):
                 e = nbr[i, 1 + k]
                 if e < 0:
-                    t = -1 - gi[I_WCAP] - e
+                    t = -1 - gi[GI_WALL_ROWS] - e
                     q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
                     if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
                         faces[n_faces] = t
@@ -646,11 +646,11 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
             for k in range(nbr[i, 0]):
                 e = nbr[i, 1 + k]
                 if e < 0:
-                    t = -1 - gi[I_WCAP] - e
+                    t = -1 - gi[GI_WALL_ROWS] - e
                     q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
                     diff = x[i] - q
                     dist = diff.norm()
-                    if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WI_MODE] != MODE_DISABLED:
+                    if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WT_MODE] != MODE_DISABLED:
                         keep = True
                         va, vb = -1, -1
                         if feature >= 1 and feature <= 3:
@@ -690,19 +690,19 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                             if ti.static(gather):
                                 df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                                     i, own, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
-                                    0.0, 0.0, 0.0, wi[wall, WI_MAT], hid, hflag, hvec, pair, wf, wout,
+                                    0.0, 0.0, 0.0, wi[wall, WT_MAT], hid, hflag, hvec, pair, wf, wout,
                                     wrow, 0, gi)
                                 f_i += df
                                 tq_i += dtq
                                 roll_i += dr
                             else:
                                 apply_contact(i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall,
-                                              0.0, 0.0, 0.0, wi[wall, WI_MAT],
+                                              0.0, 0.0, 0.0, wi[wall, WT_MAT],
                                               x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
                                               wout, gf, gi)
-        for wall in range(gi[I_NWALL]):
-            kind = wi[wall, WI_KIND]
-            if kind != MESH and wi[wall, WI_MODE] != MODE_DISABLED:
+        for wall in range(gi[GI_WALLS]):
+            kind = wi[wall, WT_KIND]
+            if kind != MESH and wi[wall, WT_MODE] != MODE_DISABLED:
                 dist, n, q = analytic_closest(wf, wi, wall, own.x)
                 d = r_i - dist
                 if d > -own.reach and d < 2.0 * r_i:
@@ -711,13 +711,13 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     if ti.static(gather):
                         df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                             i, own, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0,
-                            0.0, 0.0, wi[wall, WI_MAT], hid, hflag, hvec, pair, wf, wout, wrow, 0, gi)
+                            0.0, 0.0, wi[wall, WT_MAT], hid, hflag, hvec, pair, wf, wout, wrow, 0, gi)
                         f_i += df
                         tq_i += dtq
                         roll_i += dr
                     else:
                         apply_contact(i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall,
-                                      0.0, 0.0, 0.0, wi[wall, WI_MAT],
+                                      0.0, 0.0, 0.0, wi[wall, WT_MAT],
                                       x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
                                       wout, gf, gi)
         # drop the contacts that were not touched this step (separated or released)
@@ -746,16 +746,16 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
            wi: ti.template(), wout: ti.template(), tv: ti.template(), tinfo: ti.template(),
            gf: ti.template(), gi: ti.template()):
     """All forces, scattered (the serial driver: every sum in particle order)."""
-    gravity = ti.Vector([gf[G_GRAV], gf[G_GRAV + 1], gf[G_GRAV + 2]])
+    gravity = ti.Vector([gf[GF_GRAVITY], gf[GF_GRAVITY + 1], gf[GF_GRAVITY + 2]])
     zero = ti.Vector([0.0, 0.0, 0.0])
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         f[i] = prop[i, MASS] * gravity
         tq[i] = zero
         roll[i] = 0.0
-    for wall in range(gi[I_NWALL]):
+    for wall in range(gi[GI_WALLS]):
         for k in ti.static(range(6)):
             wout[wall, k] = 0.0
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         particle_forces(False, i, x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid,
                         hflag, hvec, hvec, nbr, prop, pair, wf, wi, wout, 0, tv, tinfo, gf, gi)
 
@@ -764,22 +764,22 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
 def check_health(x: ti.template(), v: ti.template(), pint: ti.template(), gf: ti.template(),
                  gi: ti.template()):
     """Stop on non-finite state or a runaway speed, recording the first offending particle."""
-    vmax_sq = gf[G_VMAX] * gf[G_VMAX]
-    for i in range(gi[I_N]):
+    vmax_sq = gf[GF_MAX_SPEED] * gf[GF_MAX_SPEED]
+    for i in range(gi[GI_PARTICLES]):
         if pint[i, STATE] == ACTIVE:
             bad = False
             for k in ti.static(range(3)):
                 if ti.math.isnan(x[i][k]) or ti.math.isinf(x[i][k]) or ti.math.isnan(v[i][k]) or ti.math.isinf(v[i][k]):
                     bad = True
             if bad:
-                gi[I_HALT] = HALT_NONFINITE
-                ti.atomic_min(gi[I_BAD], i)
+                gi[GI_HALT] = HALT_NONFINITE
+                ti.atomic_min(gi[GI_BAD_PARTICLE], i)
             elif v[i].norm_sqr() > vmax_sq:
-                if gi[I_HALT] == HALT_NONE or gi[I_HALT] == HALT_SPEED:
-                    gi[I_HALT] = HALT_SPEED
-                    ti.atomic_min(gi[I_BAD], i)
-    if gi[I_OVF_NBR] + gi[I_OVF_HIST] > 0:
-        gi[I_HALT] = HALT_OVERFLOW
+                if gi[GI_HALT] == HALT_NONE or gi[GI_HALT] == HALT_SPEED:
+                    gi[GI_HALT] = HALT_SPEED
+                    ti.atomic_min(gi[GI_BAD_PARTICLE], i)
+    if gi[GI_NEIGHBOUR_OVERFLOWS] + gi[GI_CONTACT_OVERFLOWS] > 0:
+        gi[GI_HALT] = HALT_OVERFLOW
 
 
 # ------------------------------------------------------------------ kernels
@@ -795,8 +795,8 @@ def _rebuild(x: ti.template(), xb: ti.template(), prop: ti.template(), pint: ti.
     start_build(x, xb, wf, gi)
     build_grid(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
     build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
-    gi[I_NEED_REBUILD] = 0
-    gi[I_REBUILDS] += 1
+    gi[GI_NEED_REBUILD] = 0
+    gi[GI_REBUILDS] += 1
 
 
 @ti.kernel
@@ -810,19 +810,19 @@ def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: N
     """Advance up to ``nsteps`` steps on one thread; stops early when the health check halts."""
     ti.loop_config(serialize=True)
     for _ in range(nsteps):
-        if gi[I_HALT] == HALT_NONE:
+        if gi[GI_HALT] == HALT_NONE:
             move_walls(wf, wi, wout, tv, tinfo, gf, gi)
             kick_drift(x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
-            for wall in range(gi[I_NWALL]):
-                if wf[wall, W_DISP] > 0.5 * gf[G_SKIN]:
-                    gi[I_NEED_REBUILD] = 1
-            if gi[I_NEED_REBUILD] == 1:
+            for wall in range(gi[GI_WALLS]):
+                if wf[wall, W_DISP] > 0.5 * gf[GF_SKIN]:
+                    gi[GI_NEED_REBUILD] = 1
+            if gi[GI_NEED_REBUILD] == 1:
                 _rebuild(x, xb, prop, pint, nbr, cell_count, cell_start, cell_idx, wf, tv, gf, gi)
             forces(x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid, hflag, hvec, pair, wf, wi, wout, tv, tinfo, gf, gi)
             kick(v, w, f, tq, roll, prop, pint, gf, gi)
-            gf[G_TIME] += gf[G_DT]
-            gi[I_STEP] += 1
-            if gi[I_STEP] % gi[I_CHECK_EVERY] == 0:
+            gf[GF_TIME] += gf[GF_DT]
+            gi[GI_STEP] += 1
+            if gi[GI_STEP] % gi[GI_CHECK_EVERY] == 0:
                 check_health(x, v, pint, gf, gi)
 
 
@@ -876,10 +876,10 @@ def build_grid_parallel(xb: ti.template(), pint: ti.template(), cell_count: ti.t
                         gi: ti.template()):
     """The counting sort of :func:`build_grid` with a parallel fill; each cell's ids are then
     sorted, so the result is the same (ascending ids inside a cell)."""
-    cells = gi[I_DIMS] * gi[I_DIMS + 1] * gi[I_DIMS + 2]
+    cells = gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]
     for c in range(cells):
         cell_count[c] = 0
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         if present(pint[i, STATE]):
             ti.atomic_add(cell_count[cell_index(gi, cell_coord(gf, gi, xb[i]))], 1)
     running = 0
@@ -888,7 +888,7 @@ def build_grid_parallel(xb: ti.template(), pint: ti.template(), cell_count: ti.t
         cell_start[c] = running
         running += cell_count[c]
         cell_count[c] = cell_start[c]
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         if present(pint[i, STATE]):
             c = cell_index(gi, cell_coord(gf, gi, xb[i]))
             cell_idx[ti.atomic_add(cell_count[c], 1)] = i
@@ -909,10 +909,10 @@ def build_reverse(nbr: ti.template(), rev: ti.template(), nrev: ti.template(), g
     i leaves j's share of their contact in j's inbox at that place."""
     cap = rev.shape[1] - 1
     kn = nbr.shape[1] - 1
-    for j in range(gi[I_N]):
+    for j in range(gi[GI_PARTICLES]):
         rev[j, 0] = 0
-    for i in range(gi[I_N]):
-        ti.atomic_max(gi[I_NBR_MAX], nbr[i, 0])
+    for i in range(gi[GI_PARTICLES]):
+        ti.atomic_max(gi[GI_LONGEST_NEIGHBOURS], nbr[i, 0])
         for k in range(nbr[i, 0]):
             j = nbr[i, 1 + k]
             nrev[i, k] = -1
@@ -921,11 +921,11 @@ def build_reverse(nbr: ti.template(), rev: ti.template(), nrev: ti.template(), g
                 if slot < cap:
                     rev[j, 1 + slot] = i * kn + k
                 else:
-                    gi[I_OVF_NBR] += 1
-    for j in range(gi[I_N]):
+                    gi[GI_NEIGHBOUR_OVERFLOWS] += 1
+    for j in range(gi[GI_PARTICLES]):
         count = ti.min(rev[j, 0], cap)
         rev[j, 0] = count
-        ti.atomic_max(gi[I_REV_MAX], count)
+        ti.atomic_max(gi[GI_LONGEST_REVERSE], count)
         for s in range(2, count + 1):
             value = rev[j, s]
             t = s
@@ -971,9 +971,9 @@ def walls_step(wf: ND(ndim=2), wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2),
                gf: ND(ndim=1), gi: ND(ndim=1)):
     """Parallel driver: move the walls, flag a rebuild when a mesh moved far enough."""
     move_walls(wf, wi, wout, tv, tinfo, gf, gi)
-    for wall in range(gi[I_NWALL]):
-        if wf[wall, W_DISP] > 0.5 * gf[G_SKIN]:
-            gi[I_NEED_REBUILD] = 1
+    for wall in range(gi[GI_WALLS]):
+        if wf[wall, W_DISP] > 0.5 * gf[GF_SKIN]:
+            gi[GI_NEED_REBUILD] = 1
 
 
 @ti.kernel
@@ -981,7 +981,7 @@ def drift(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndi
           roll: ND(ndim=1), xb: ND(ndim=1), pk: ND(ndim=2), pint: ND(ndim=2), gf: ND(ndim=1),
           gi: ND(ndim=1)):
     """Parallel driver: half kick + drift."""
-    for i in range(gi[I_N]):
+    for i in range(gi[GI_PARTICLES]):
         kick_drift_fast(i, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
 
 
@@ -994,18 +994,18 @@ def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nb
     start_build(x, xb, wf, gi)
     build_grid_parallel(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
     build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
-    gi[I_REV_MAX] = 0
-    gi[I_NBR_MAX] = 0
+    gi[GI_LONGEST_REVERSE] = 0
+    gi[GI_LONGEST_NEIGHBOURS] = 0
     build_reverse(nbr, rev, nrev, gi)
-    gi[I_NEED_REBUILD] = 0
-    gi[I_REBUILDS] += 1
+    gi[GI_NEED_REBUILD] = 0
+    gi[GI_REBUILDS] += 1
 
 
 @ti.kernel
 def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), gi: ND(ndim=1)):
     """Parallel driver: the reverse lists of the current neighbour lists (on starting)."""
-    gi[I_REV_MAX] = 0
-    gi[I_NBR_MAX] = 0
+    gi[GI_LONGEST_REVERSE] = 0
+    gi[GI_LONGEST_NEIGHBOURS] = 0
     build_reverse(nbr, rev, nrev, gi)
 
 
@@ -1021,12 +1021,12 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: 
     """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
     state), 1 the second half kick and the clock, 2 also the next step's half kick and drift
     (the same operations in the same order as mode 1 followed by :func:`drift`)."""
-    gravity = ti.Vector([gf[G_GRAV], gf[G_GRAV + 1], gf[G_GRAV + 2]])
-    n = gi[I_N]
-    rows = gi[I_WCAP]
-    block = gi[I_BLOCK]
+    gravity = ti.Vector([gf[GF_GRAVITY], gf[GF_GRAVITY + 1], gf[GF_GRAVITY + 2]])
+    n = gi[GI_PARTICLES]
+    rows = gi[GI_WALL_ROWS]
+    block = gi[GI_BLOCK]
     for b in range((n + block - 1) // block):
-        for r in range(gi[I_NWALL]):
+        for r in range(gi[GI_WALLS]):
             for k in ti.static(range(6)):
                 wpart[b * rows + r, k] = 0.0
         for i in range(b * block, ti.min(n, (b + 1) * block)):
@@ -1042,14 +1042,14 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: 
             kick_fast(j, v, w, f, tq, roll, pk, pint, gf)
         if mode == 2:
             kick_drift_fast(j, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
-    for q in range(gi[I_NWALL] * 6):
+    for q in range(gi[GI_WALLS] * 6):
         total = 0.0
         for b in range((n + block - 1) // block):
             total += wpart[b * rows + q // 6, q % 6]
         wout[q // 6, q % 6] = total
     if mode >= 1:
-        gf[G_TIME] += gf[G_DT]
-        gi[I_STEP] += 1
+        gf[GF_TIME] += gf[GF_DT]
+        gi[GI_STEP] += 1
 
 
 @ti.kernel

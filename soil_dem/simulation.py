@@ -30,36 +30,36 @@ from .settings import SimulationSettings
 from .state import (
     ACTIVE,
     FIXED,
-    G_CELL,
-    G_DT,
-    G_GRAV,
-    G_HI,
-    G_LO,
-    G_REACH,
-    G_ROLL_DAMP,
-    G_SKIN,
-    G_TIME,
-    G_VMAX,
+    GF_CELL,
+    GF_DOMAIN_HI,
+    GF_DOMAIN_LO,
+    GF_DT,
+    GF_GRAVITY,
+    GF_MAX_SPEED,
+    GF_REACH,
+    GF_ROLL_DAMPING,
+    GF_SKIN,
+    GF_TIME,
+    GI_BAD_PARTICLE,
+    GI_CHECK_EVERY,
+    GI_CONTACT_CAP,
+    GI_CONTACT_OVERFLOWS,
+    GI_GRID_DIMS,
+    GI_HALT,
+    GI_LOST,
+    GI_NEED_REBUILD,
+    GI_NEIGHBOUR_CAP,
+    GI_NEIGHBOUR_OVERFLOWS,
+    GI_PARTICLES,
+    GI_REBUILDS,
+    GI_ROLL_MODEL,
+    GI_STEP,
+    GI_TRIANGLES,
+    GI_WALL_ROWS,
+    GI_WALLS,
     HALT_NONE,
     HALT_NONFINITE,
     HALT_OVERFLOW,
-    I_BAD,
-    I_CHECK_EVERY,
-    I_DIMS,
-    I_HALT,
-    I_KC,
-    I_KN,
-    I_LOST,
-    I_N,
-    I_NEED_REBUILD,
-    I_NTRI,
-    I_NWALL,
-    I_OVF_HIST,
-    I_OVF_NBR,
-    I_REBUILDS,
-    I_ROLL_MODEL,
-    I_STEP,
-    I_WCAP,
     INERTIA,
     LOST,
     MASS,
@@ -81,7 +81,7 @@ from .walls import (
     W_ORIGIN,
     W_SERVO_TARGET,
     W_VEL,
-    WI_MODE,
+    WT_MODE,
     Wall,
     pack_walls,
     triangle_count,
@@ -173,9 +173,9 @@ class Simulation:
             # forces of the initial state: with dt = 0, so that no history (tangential and
             # rolling springs, bond forces) is integrated by what is not a time step
             gf = self.state["gf"]
-            gf[G_DT] = 0.0
+            gf[GF_DT] = 0.0
             self._driver.start()
-            gf[G_DT] = self.settings.time_step_s
+            gf[GF_DT] = self.settings.time_step_s
             self._started = True
             self._raise_if_halted()
 
@@ -219,18 +219,18 @@ class Simulation:
 
     def _raise_if_halted(self) -> None:
         gi = self.state.read("gi")
-        if gi[I_HALT] == HALT_NONE:
+        if gi[GI_HALT] == HALT_NONE:
             return
-        step = int(gi[I_STEP])
+        step = int(gi[GI_STEP])
         t = self.time_s
-        if gi[I_HALT] == HALT_OVERFLOW:
+        if gi[GI_HALT] == HALT_OVERFLOW:
             raise SimulationBlowUp(
                 f"step {step} (t = {t:.6g} s): contact storage overflowed (neighbour list "
-                f"{gi[I_OVF_NBR]} times, contact history {gi[I_OVF_HIST]} times; capacities "
+                f"{gi[GI_NEIGHBOUR_OVERFLOWS]} times, contact history {gi[GI_CONTACT_OVERFLOWS]} times; capacities "
                 f"{self.capacity}); the packing is far denser or more overlapped than spheres "
                 f"allow: likely time step too large or particles inserted overlapping")
-        p = int(gi[I_BAD])
-        what = "a non-finite position or velocity" if gi[I_HALT] == HALT_NONFINITE else (
+        p = int(gi[GI_BAD_PARTICLE])
+        what = "a non-finite position or velocity" if gi[GI_HALT] == HALT_NONFINITE else (
             f"a speed above simulation.max_speed_m_s = {self.settings.max_speed_m_s} m/s")
         fraction = self.settings.time_step_s / self.rayleigh_time_step_s
         x = self.state.read("x")[p]
@@ -309,7 +309,7 @@ class Simulation:
         wi = self.state.read("wi")
         self._check_wall(index)
         if velocity_m_s is not None:
-            if wi[index, WI_MODE] == MODE_SERVO:
+            if wi[index, WT_MODE] == MODE_SERVO:
                 raise ValueError(f"wall {index} is servo-controlled; its velocity follows the servo")
             wf[index, W_VEL:W_VEL + 3] = velocity_m_s
         if angular_velocity_rad_s is not None:
@@ -330,27 +330,27 @@ class Simulation:
         self.state.write("wf", wf)
         if self.walls[index].kind == MESH:
             gi = self.state.read("gi")
-            tinfo = self.state.read("tinfo")[: int(gi[I_NTRI])]
+            tinfo = self.state.read("tinfo")[: int(gi[GI_TRIANGLES])]
             tv = self.state.read("tv")
             tv[: len(tinfo)][tinfo[:, 0] == index] += offset
             self.state.write("tv", tv)
-            gi[I_NEED_REBUILD] = 1
+            gi[GI_NEED_REBUILD] = 1
             self.state.write("gi", gi)
 
     def wall_enabled(self, index: int) -> bool:
         """False for a wall switched off with :meth:`set_wall_enabled`."""
-        return int(self.state.read("wi")[index, WI_MODE]) != MODE_DISABLED
+        return int(self.state.read("wi")[index, WT_MODE]) != MODE_DISABLED
 
     def set_wall_enabled(self, index: int, enabled: bool) -> None:
         """Disable a wall (e.g. pull the funnel's shutter) or enable it again."""
         wi = self.state.read("wi")
         own_mode = MODE_SERVO if self.walls[index].servo is not None else MODE_PRESCRIBED
-        wi[index, WI_MODE] = own_mode if enabled else MODE_DISABLED
+        wi[index, WT_MODE] = own_mode if enabled else MODE_DISABLED
         self.state.write("wi", wi)
 
     def set_servo_target(self, index: int, target_force_n: float) -> None:
         wf = self.state.read("wf")
-        if self.state.read("wi")[index, WI_MODE] != MODE_SERVO:
+        if self.state.read("wi")[index, WT_MODE] != MODE_SERVO:
             raise ValueError(f"wall {index} has no servo")
         wf[index, W_SERVO_TARGET] = target_force_n
         self.state.write("wf", wf)
@@ -368,7 +368,7 @@ class Simulation:
         """The walls' current triangle meshes (for drawing)."""
         rows = self.wall_state()
         tv = self.state.read("tv")
-        tinfo = self.state.read("tinfo")[: int(self.state["gi"][I_NTRI])]
+        tinfo = self.state.read("tinfo")[: int(self.state["gi"][GI_TRIANGLES])]
         out = []
         for idx, wall in enumerate(self.walls):
             if wall.kind == MESH:
@@ -383,11 +383,11 @@ class Simulation:
 
     @property
     def time_s(self) -> float:
-        return float(self.state["gf"][G_TIME])
+        return float(self.state["gf"][GF_TIME])
 
     @property
     def step_count(self) -> int:
-        return int(self.state["gi"][I_STEP])
+        return int(self.state["gi"][GI_STEP])
 
     def _get(self, name):
         return self.state.read(name).astype(float)
@@ -427,7 +427,7 @@ class Simulation:
 
     @property
     def lost_count(self) -> int:
-        return int(self.state["gi"][I_LOST])
+        return int(self.state["gi"][GI_LOST])
 
     def kinetic_energy(self) -> float:
         """Translational + rotational kinetic energy of the free particles (J; clamped ones,
@@ -445,7 +445,7 @@ class Simulation:
         hvec = self.state.read("hvec")
         rows, slots = used_slots(hid[:, 0])
         partner = hid[rows, 1 + slots]
-        wcap = int(self.state["gi"][I_WCAP])
+        wcap = int(self.state["gi"][GI_WALL_ROWS])
         wall_of = np.where(partner >= -wcap, -1 - partner, -1)
         if np.any(partner < -wcap):  # triangles -> their mesh wall
             tinfo = self.state.read("tinfo")
@@ -464,8 +464,8 @@ class Simulation:
 
     def stats(self) -> dict:
         gi = self.state.read("gi")
-        return {**runtime.describe(), "steps": int(gi[I_STEP]), "rebuilds": int(gi[I_REBUILDS]),
-                "lost": int(gi[I_LOST]), "contacts": self.contact_count(),
+        return {**runtime.describe(), "steps": int(gi[GI_STEP]), "rebuilds": int(gi[GI_REBUILDS]),
+                "lost": int(gi[GI_LOST]), "contacts": self.contact_count(),
                 "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity),
                 "lists": {"neighbours": self.state["nbr"].shape[1] - 1,
                           "contacts": self.state["hid"].shape[1] - 1}}
@@ -553,24 +553,24 @@ def _set_particles(host: dict, x, r, mat_ids, materials: MaterialSet, velocities
 def _set_globals(host: dict, settings: SimulationSettings, cells: grid.Grid, skin: float,
                  reach: float, capacity: dict, n_walls: int, n_triangles: int) -> None:
     gf, gi = host["gf"], host["gi"]
-    gf[G_DT] = settings.time_step_s
-    gf[G_GRAV:G_GRAV + 3] = settings.gravity_m_s2
-    gf[G_SKIN] = skin
-    gf[G_CELL] = cells.cell_m
-    gf[G_LO:G_LO + 3] = cells.lo_m
-    gf[G_HI:G_HI + 3] = cells.hi_m
-    gf[G_VMAX] = settings.max_speed_m_s
-    gf[G_ROLL_DAMP] = settings.rolling_damping_ratio
-    gf[G_REACH] = reach
-    gi[I_N] = len(host["x"])
-    gi[I_DIMS:I_DIMS + 3] = cells.dims
-    gi[I_ROLL_MODEL] = ROLLING_MODELS[settings.rolling_model]
-    gi[I_NWALL] = n_walls
-    gi[I_NTRI] = n_triangles
-    gi[I_KN], gi[I_KC] = capacity["neighbours"], capacity["contacts"]
-    gi[I_WCAP] = max(n_walls, 1)
-    gi[I_CHECK_EVERY] = settings.check_every
-    gi[I_BAD] = np.iinfo(np.int32).max
+    gf[GF_DT] = settings.time_step_s
+    gf[GF_GRAVITY:GF_GRAVITY + 3] = settings.gravity_m_s2
+    gf[GF_SKIN] = skin
+    gf[GF_CELL] = cells.cell_m
+    gf[GF_DOMAIN_LO:GF_DOMAIN_LO + 3] = cells.lo_m
+    gf[GF_DOMAIN_HI:GF_DOMAIN_HI + 3] = cells.hi_m
+    gf[GF_MAX_SPEED] = settings.max_speed_m_s
+    gf[GF_ROLL_DAMPING] = settings.rolling_damping_ratio
+    gf[GF_REACH] = reach
+    gi[GI_PARTICLES] = len(host["x"])
+    gi[GI_GRID_DIMS:GI_GRID_DIMS + 3] = cells.dims
+    gi[GI_ROLL_MODEL] = ROLLING_MODELS[settings.rolling_model]
+    gi[GI_WALLS] = n_walls
+    gi[GI_TRIANGLES] = n_triangles
+    gi[GI_NEIGHBOUR_CAP], gi[GI_CONTACT_CAP] = capacity["neighbours"], capacity["contacts"]
+    gi[GI_WALL_ROWS] = max(n_walls, 1)
+    gi[GI_CHECK_EVERY] = settings.check_every
+    gi[GI_BAD_PARTICLE] = np.iinfo(np.int32).max
 
 
 def _max_overlap_ratio(x: np.ndarray, r: np.ndarray) -> float:

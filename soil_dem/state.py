@@ -7,7 +7,7 @@ to the device (:meth:`EngineState.from_host`), checkpoints and restarts all go t
 table, and the arguments of a kernel are looked up by its parameter names
 (:meth:`EngineState.args`).  The slot layouts of the small arrays (``prop``, ``pint``, ``gf``,
 ``gi``) are the constants below; the wall rows' layout is in :mod:`soil_dem.walls`
-(``W_*``, ``WI_*``), the pair rows' in :mod:`soil_dem.contact.pair_table`.
+(``W_*``, ``WT_*``), the pair rows' in :mod:`soil_dem.contact.pair_table`.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from . import runtime
 from .contact import pair_table
-from .walls import MESH, MODE_DISABLED, W_FLOATS, W_INTS, WI_KIND, WI_MAT, WI_MODE
+from .walls import MESH, MODE_DISABLED, W_WIDTH, WT_KIND, WT_MAT, WT_MODE, WT_WIDTH
 
 # particle scalar properties prop[i, :]
 RADIUS, MASS, INERTIA = 0, 1, 2  # m, kg, kg m^2
@@ -28,37 +28,37 @@ MAT, STATE = 0, 1
 INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, moves at its prescribed velocity
 
 # global floats gf[:]
-G_DT = 0  # time step (s); 0 while the forces of the initial state are evaluated
-G_GRAV = 1  # gravity, 3 slots (m/s^2)
-G_SKIN = 4  # Verlet skin (m): lists are rebuilt when anything moved more than half of it
-G_CELL = 5  # grid cell size (m)
-G_LO, G_HI = 6, 9  # domain corners, 3 slots each (m); a particle outside is lost
-G_TIME = 12  # simulated time (s)
-G_VMAX = 13  # a free particle faster than this (m/s) is a blow-up
-G_ROLL_DAMP = 14  # EPSD rolling dashpot ratio
-G_REACH = 17  # largest JKR release distance (m): contacts are looked for this far beyond touching
-G_BOND_KN, G_BOND_KT = 18, 19  # bond stiffness per unit area, normal / shear (N/m^3)
-G_BOND_SIGMA, G_BOND_TAU = 20, 21  # critical bond stresses, normal / shear (Pa)
-G_SIZE = 24  # slots 15, 16, 22, 23 unused
+GF_DT = 0  # time step (s); 0 while the forces of the initial state are evaluated
+GF_GRAVITY = 1  # gravity, 3 slots (m/s^2)
+GF_SKIN = 4  # Verlet skin (m): lists are rebuilt when anything moved more than half of it
+GF_CELL = 5  # grid cell size (m)
+GF_DOMAIN_LO, GF_DOMAIN_HI = 6, 9  # domain corners, 3 slots each (m); a particle outside is lost
+GF_TIME = 12  # simulated time (s)
+GF_MAX_SPEED = 13  # a free particle faster than this (m/s) is a blow-up
+GF_ROLL_DAMPING = 14  # EPSD rolling dashpot ratio
+GF_REACH = 17  # largest JKR release distance (m): contacts are looked for this far beyond touching
+GF_BOND_KN, GF_BOND_KT = 18, 19  # bond stiffness per unit area, normal / shear (N/m^3)
+GF_BOND_SIGMA, GF_BOND_TAU = 20, 21  # critical bond stresses, normal / shear (Pa)
+GF_SIZE = 24  # slots 15, 16, 22, 23 unused
 # global ints gi[:]
-I_N = 0  # particles
-I_DIMS = 1  # grid cells per axis, 3 slots
-I_STEP = 4  # steps taken
-I_ROLL_MODEL = 5  # contact.rolling.MODELS
-I_NWALL, I_NTRI = 6, 7  # walls, mesh triangles
-I_OVF_NBR, I_OVF_HIST = 8, 9  # neighbour-list / contact-history overflows (a blow-up)
-I_LOST = 10  # particles that left the domain
-I_REBUILDS = 11  # neighbour-list builds
-I_HALT, I_BAD = 12, 13  # HALT_* reason, first offending particle
-I_CHECK_EVERY = 14  # steps between health checks
-I_NEED_REBUILD = 15  # 1: rebuild the lists before the next force evaluation
-I_KN, I_KC = 16, 17  # neighbour-list and contact-history capacity per particle
-I_WCAP = 18  # wall rows: triangle t has the contact code -1 - I_WCAP - t
-I_BROKEN_NORMAL, I_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
-I_REV_MAX = 22  # parallel driver: the longest reverse neighbour list of the last build
-I_NBR_MAX = 23  # parallel driver: the longest neighbour list of the last build
-I_BLOCK = 19  # parallel driver: particles per block of its force loop (one set of wall rows each)
-I_SIZE = 24
+GI_PARTICLES = 0  # particles
+GI_GRID_DIMS = 1  # grid cells per axis, 3 slots
+GI_STEP = 4  # steps taken
+GI_ROLL_MODEL = 5  # contact.rolling.MODELS
+GI_WALLS, GI_TRIANGLES = 6, 7  # walls, mesh triangles
+GI_NEIGHBOUR_OVERFLOWS, GI_CONTACT_OVERFLOWS = 8, 9  # neighbour-list / contact-history overflows (a blow-up)
+GI_LOST = 10  # particles that left the domain
+GI_REBUILDS = 11  # neighbour-list builds
+GI_HALT, GI_BAD_PARTICLE = 12, 13  # HALT_* reason, first offending particle
+GI_CHECK_EVERY = 14  # steps between health checks
+GI_NEED_REBUILD = 15  # 1: rebuild the lists before the next force evaluation
+GI_NEIGHBOUR_CAP, GI_CONTACT_CAP = 16, 17  # neighbour-list and contact-history capacity per particle
+GI_WALL_ROWS = 18  # wall rows: triangle t has the contact code -1 - GI_WALL_ROWS - t
+GI_BROKEN_NORMAL, GI_BROKEN_SHEAR = 20, 21  # bonds broken, by mode
+GI_LONGEST_REVERSE = 22  # parallel driver: the longest reverse neighbour list of the last build
+GI_LONGEST_NEIGHBOURS = 23  # parallel driver: the longest neighbour list of the last build
+GI_BLOCK = 19  # parallel driver: particles per block of its force loop (one set of wall rows each)
+GI_SIZE = 24
 HALT_NONE, HALT_NONFINITE, HALT_SPEED, HALT_OVERFLOW = 0, 1, 2, 3
 
 REAL, INT = "real", "int32"  # element types: the run's precision (f64 or f32), 32-bit integers
@@ -125,17 +125,17 @@ ARRAYS = (
               "particle ids sorted by cell, ascending inside a cell"),
     ArraySpec("pair", "pair_parameters", REAL, ("materials", "materials", pair_table.WIDTH), False,
               "contact parameters of each material pair: contact.pair_table.COLUMNS"),
-    ArraySpec("wf", "wall_parameters", REAL, ("wall_rows", W_FLOATS), False,
+    ArraySpec("wf", "wall_parameters", REAL, ("wall_rows", W_WIDTH), False,
               "geometry, motion and servo of each wall: walls.W_*"),
-    ArraySpec("wi", "wall_ids", INT, ("wall_rows", W_INTS), False, "kind, material, mode: walls.WI_*"),
+    ArraySpec("wi", "wall_ids", INT, ("wall_rows", WT_WIDTH), False, "kind, material, mode: walls.WT_*"),
     ArraySpec("wout", "wall_loads", REAL, ("wall_rows", 6), False,
               "force (N) and torque about the wall's reference point (N m) from the particles"),
     ArraySpec("tv", "triangle_vertices_m", REAL, ("triangle_rows", 3), True,
               "current corners of every mesh triangle (m)"),
     ArraySpec("tinfo", "triangle_ids", INT, ("triangle_rows", 4), False,
               "wall index and the three vertex ids (shared edges and vertices count once)"),
-    ArraySpec("gf", "global_floats", REAL, (G_SIZE,), False, "slots G_*: time step, clock, grid, bonds"),
-    ArraySpec("gi", "global_ints", INT, (I_SIZE,), False, "slots I_*: counts, grid, flags, diagnostics"),
+    ArraySpec("gf", "global_floats", REAL, (GF_SIZE,), False, "slots G_*: time step, clock, grid, bonds"),
+    ArraySpec("gi", "global_ints", INT, (GI_SIZE,), False, "slots I_*: counts, grid, flags, diagnostics"),
 )
 SPECS = {spec.name: spec for spec in ARRAYS}
 
@@ -205,25 +205,26 @@ def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
             raise ValueError(f"engine array {name} ({SPECS[name].title}) holds indices outside "
                              f"[{low}, {high})")
 
-    expected = {I_N: n, I_KN: sizes.neighbours, I_KC: sizes.contacts, I_WCAP: sizes.wall_rows}
+    expected = {GI_PARTICLES: n, GI_NEIGHBOUR_CAP: sizes.neighbours, GI_CONTACT_CAP: sizes.contacts,
+                GI_WALL_ROWS: sizes.wall_rows}
     for slot, value in expected.items():
         if gi[slot] != value:
             raise ValueError(f"engine array gi slot {slot} = {gi[slot]}, the arrays need {value}")
-    n_walls, n_tri = int(gi[I_NWALL]), int(gi[I_NTRI])
+    n_walls, n_tri = int(gi[GI_WALLS]), int(gi[GI_TRIANGLES])
     within("gi", [n_walls], 0, sizes.wall_rows + 1)
     within("gi", [n_tri], 0, sizes.triangle_rows + 1)
-    dims = gi[I_DIMS:I_DIMS + 3]
-    if dims.min() < 1 or int(np.prod(dims.astype(np.int64))) != sizes.cells or gi[I_CHECK_EVERY] < 1:
+    dims = gi[GI_GRID_DIMS:GI_GRID_DIMS + 3]
+    if dims.min() < 1 or int(np.prod(dims.astype(np.int64))) != sizes.cells or gi[GI_CHECK_EVERY] < 1:
         raise ValueError(f"engine array gi: grid {dims.tolist()} for {sizes.cells} cells")
     gf = host["gf"]
-    if not (np.all(np.isfinite(gf)) and gf[G_CELL] > 0 and np.all(np.isfinite(host["xb"]))):
+    if not (np.all(np.isfinite(gf)) and gf[GF_CELL] > 0 and np.all(np.isfinite(host["xb"]))):
         raise ValueError("engine arrays gf / xb: non-finite values or a grid cell <= 0")
     within("pint", host["pint"][:, MAT], 0, sizes.materials)
     within("pint", host["pint"][:, STATE], INACTIVE, FIXED + 1)
     wi = host["wi"][:n_walls]
-    within("wi", wi[:, WI_KIND], 0, MESH + 1)
-    within("wi", wi[:, WI_MAT], 0, sizes.materials)
-    within("wi", wi[:, WI_MODE], 0, MODE_DISABLED + 1)
+    within("wi", wi[:, WT_KIND], 0, MESH + 1)
+    within("wi", wi[:, WT_MAT], 0, sizes.materials)
+    within("wi", wi[:, WT_MODE], 0, MODE_DISABLED + 1)
     within("tinfo", host["tinfo"][:n_tri, 0], 0, n_walls)
     for name, capacity in (("nbr", sizes.neighbours), ("hid", sizes.contacts), ("bid", sizes.bonds)):
         counts = host[name][:, 0]
@@ -298,9 +299,9 @@ class EngineState:
         gi = self._arrays["gi"]
         plans = []
         if neighbours is not None:
-            plans.append((("nbr",), neighbours, I_KN))
+            plans.append((("nbr",), neighbours, GI_NEIGHBOUR_CAP))
         if contacts is not None:
-            plans.append((("hid", "hflag", "hvec"), contacts, I_KC))
+            plans.append((("hid", "hflag", "hvec"), contacts, GI_CONTACT_CAP))
         for names, capacity, slot in plans:
             for name in names:
                 old = self.read(name)

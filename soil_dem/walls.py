@@ -22,10 +22,10 @@ W_ORIGIN, W_AXIS, W_RHO0, W_Z0, W_RHO1, W_Z1 = 0, 3, 6, 7, 8, 9
 W_VEL, W_OMEGA, W_CENTRE = 10, 13, 16
 W_SERVO_TARGET, W_SERVO_GAIN, W_SERVO_VMAX, W_SERVO_AXIS = 19, 20, 21, 22
 W_DISP = 25  # displacement bound since the last neighbour build (mesh walls)
-W_FLOATS = 28
+W_WIDTH = 28
 # integer row
-WI_KIND, WI_MAT, WI_MODE = 0, 1, 2
-W_INTS = 4
+WT_KIND, WT_MAT, WT_MODE = 0, 1, 2
+WT_WIDTH = 4
 
 
 def _unit(vec, name: str) -> np.ndarray:
@@ -74,16 +74,16 @@ class Wall:
         return np.zeros(3)
 
     def rows(self, material_index: int) -> tuple[np.ndarray, np.ndarray]:
-        wf = np.zeros(W_FLOATS)
+        wf = np.zeros(W_WIDTH)
         wf[:W_VEL] = self.geometry_row()
         wf[W_VEL:W_VEL + 3] = self.velocity_m_s
         wf[W_OMEGA:W_OMEGA + 3] = self.angular_velocity_rad_s
         centre = self.reference_point() if self.rotation_centre_m is None else self.rotation_centre_m
         wf[W_CENTRE:W_CENTRE + 3] = centre
-        wi = np.zeros(W_INTS, dtype=np.int32)
-        wi[WI_KIND], wi[WI_MAT] = self.kind, material_index
+        wi = np.zeros(WT_WIDTH, dtype=np.int32)
+        wi[WT_KIND], wi[WT_MAT] = self.kind, material_index
         if self.servo is not None:
-            wi[WI_MODE] = MODE_SERVO
+            wi[WT_MODE] = MODE_SERVO
             wf[W_SERVO_TARGET] = self.servo.target_force_n
             wf[W_SERVO_GAIN] = self.servo.gain_m_s_per_n
             wf[W_SERVO_VMAX] = self.servo.max_speed_m_s
@@ -262,7 +262,7 @@ def pack_walls(walls: list[Wall], material_index) -> dict[str, np.ndarray]:
     and the mesh triangles ``tv`` (corners) / ``tinfo`` (wall, vertex ids; at least one row).
     ``material_index(name)`` gives a material's index."""
     rows = max(len(walls), 1)
-    wf, wi = np.zeros((rows, W_FLOATS)), np.zeros((rows, W_INTS), np.int32)
+    wf, wi = np.zeros((rows, W_WIDTH)), np.zeros((rows, WT_WIDTH), np.int32)
     corners, ids = [], []
     vertex_base = 0
     for k, wall in enumerate(walls):
@@ -344,7 +344,7 @@ def analytic_closest(wf: ti.template(), wi: ti.template(), w, pos):
     dist = 0.0
     normal = axis
     point = pos
-    if wi[w, WI_KIND] == PLANE:
+    if wi[w, WT_KIND] == PLANE:
         dist = (pos - origin).dot(axis)
         point = pos - dist * axis
     else:
