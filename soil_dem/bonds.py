@@ -2,8 +2,8 @@
 
 The kernels (:mod:`soil_dem.contact.bond`, ``kernels.bonds``) update the bonds each step; here
 they are created between close pairs and read back.  Each bond is stored once, by its
-lower-id particle, in the state arrays ``bid`` (count, partners), ``bst`` (state), ``bvec``
-(loads) and ``brad`` (radius); see :mod:`soil_dem.state`.
+lower-id particle, in the state arrays ``bond_partners`` (count, partners), ``bond_state``,
+``bond_loads`` and ``bond_radius``; see :mod:`soil_dem.state`.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from .state import (
     used_slots,
 )
 
-BOND_ARRAYS = ("bid", "bst", "bvec", "brad")
+BOND_ARRAYS = ("bond_partners", "bond_state", "bond_loads", "bond_radius")
 
 
 def form_bonds(state, materials, settings, *, bond_radius_m: float, normal_stiffness_n_m3: float,
@@ -42,15 +42,15 @@ def form_bonds(state, materials, settings, *, bond_radius_m: float, normal_stiff
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"bonds.{key} = {value!r} must be > 0")
     x = state.read("x").astype(float)
-    prop = state.read("prop").astype(float)
-    r = prop[:, RADIUS]
-    pint = state.read("pint")
-    ok = (pint[:, STATE] == ACTIVE) | (pint[:, STATE] == FIXED)
+    particle_props = state.read("particle_props").astype(float)
+    r = particle_props[:, RADIUS]
+    particle_tags = state.read("particle_tags")
+    ok = (particle_tags[:, STATE] == ACTIVE) | (particle_tags[:, STATE] == FIXED)
     if region is not None:
         ok &= region.contains(x, 0.0)
     if bonded_materials is not None:
         ids = [materials.index(name) for name in bonded_materials]
-        ok &= np.isin(pint[:, MAT], ids)
+        ok &= np.isin(particle_tags[:, MAT], ids)
     reach = r * 1.01 if contact_radius_m is None else np.broadcast_to(
         np.asarray(contact_radius_m, float), r.shape)
     pairs = cKDTree(x).query_pairs(2 * float(reach.max()), output_type="ndarray")
@@ -58,15 +58,15 @@ def form_bonds(state, materials, settings, *, bond_radius_m: float, normal_stiff
         pairs = np.sort(pairs, axis=1)
         dist = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
         pairs = pairs[(dist < reach[pairs[:, 0]] + reach[pairs[:, 1]]) & ok[pairs[:, 0]] & ok[pairs[:, 1]]]
-    check_time_step(pairs, prop[:, MASS], r, bond_radius_m,
+    check_time_step(pairs, particle_props[:, MASS], r, bond_radius_m,
                     max(normal_stiffness_n_m3, shear_stiffness_n_m3), settings)
     arrays, added = _with_new_bonds({name: state.read(name) for name in BOND_ARRAYS}, pairs, bond_radius_m)
     for name, values in arrays.items():
         state.replace(name, values)
-    gf = state.read("gf")
-    gf[GF_BOND_KN], gf[GF_BOND_KT] = normal_stiffness_n_m3, shear_stiffness_n_m3
-    gf[GF_BOND_SIGMA], gf[GF_BOND_TAU] = critical_normal_stress_pa, critical_shear_stress_pa
-    state.write("gf", gf)
+    globals_f = state.read("globals_f")
+    globals_f[GF_BOND_KN], globals_f[GF_BOND_KT] = normal_stiffness_n_m3, shear_stiffness_n_m3
+    globals_f[GF_BOND_SIGMA], globals_f[GF_BOND_TAU] = critical_normal_stress_pa, critical_shear_stress_pa
+    state.write("globals_f", globals_f)
     return added
 
 
@@ -94,40 +94,41 @@ def check_time_step(pairs: np.ndarray, masses_kg: np.ndarray, radii_m: np.ndarra
 def _with_new_bonds(arrays: dict, pairs: np.ndarray, bond_radius_m: float) -> tuple[dict, int]:
     """The bond arrays with a bond added for each pair not bonded yet (appended after the
     particle's existing bonds; the slot count grows to the largest number per particle)."""
-    bid, bst, bvec, brad = (arrays[name] for name in BOND_ARRAYS)
-    n = len(bid)
-    existing = {(i, int(bid[i, 1 + k])) for i in range(n) for k in range(bid[i, 0])}
-    lists = [[(int(bid[i, 1 + k]), bst[i, k], bvec[i, k], brad[i, k]) for k in range(bid[i, 0])]
-             for i in range(n)]
+    bond_partners, bond_state, bond_loads, bond_radius = (arrays[name] for name in BOND_ARRAYS)
+    n = len(bond_partners)
+    existing = {(i, int(bond_partners[i, 1 + k])) for i in range(n) for k in range(bond_partners[i, 0])}
+    lists = [[(int(bond_partners[i, 1 + k]), bond_state[i, k], bond_loads[i, k],
+               bond_radius[i, k]) for k in range(bond_partners[i, 0])] for i in range(n)]
     added = 0
     for i, j in pairs:
         if (int(i), int(j)) not in existing:
             lists[i].append((int(j), INTACT, np.zeros((4, 3)), bond_radius_m))
             added += 1
     cap = max(1, max(len(b) for b in lists))
-    new = {"bid": np.zeros((n, cap + 1), np.int32), "bst": np.zeros((n, cap), np.int32),
-           "bvec": np.zeros((n, cap, 4, 3)), "brad": np.zeros((n, cap))}
+    new = {"bond_partners": np.zeros((n, cap + 1), np.int32), "bond_state": np.zeros((n, cap), np.int32),
+           "bond_loads": np.zeros((n, cap, 4, 3)), "bond_radius": np.zeros((n, cap))}
     for i, items in enumerate(lists):
-        new["bid"][i, 0] = len(items)
+        new["bond_partners"][i, 0] = len(items)
         for k, (j, s, vec, rad) in enumerate(items):
-            new["bid"][i, 1 + k], new["bst"][i, k], new["bvec"][i, k], new["brad"][i, k] = j, s, vec, rad
+            new["bond_partners"][i, 1 + k], new["bond_state"][i, k] = j, s
+            new["bond_loads"][i, k], new["bond_radius"][i, k] = vec, rad
     return new, added
 
 
 def bond_counts(state) -> dict:
     """Bonds intact and broken (by failure mode)."""
-    bid, bst = state.read("bid"), state.read("bst")
-    mask = np.arange(bst.shape[1])[None, :] < bid[:, :1]
-    states = bst[mask]
+    bond_partners, bond_state = state.read("bond_partners"), state.read("bond_state")
+    mask = np.arange(bond_state.shape[1])[None, :] < bond_partners[:, :1]
+    states = bond_state[mask]
     return {"intact": int(np.sum(states == INTACT)), "broken_normal": int(np.sum(states == BROKEN_NORMAL)),
             "broken_shear": int(np.sum(states == BROKEN_SHEAR))}
 
 
 def bond_table(state) -> dict:
     """Every bond: ``i``, ``j``, ``state`` and its loads on i (see :meth:`Simulation.bonds`)."""
-    bid, bst, bvec = state.read("bid"), state.read("bst"), state.read("bvec")
-    rows, slots = used_slots(bid[:, 0])
-    vec = bvec[rows, slots].astype(float)
-    return {"i": rows, "j": bid[rows, 1 + slots], "state": bst[rows, slots],
+    bond_partners, bond_state, bond_loads = (state.read(name) for name in BOND_ARRAYS[:3])
+    rows, slots = used_slots(bond_partners[:, 0])
+    vec = bond_loads[rows, slots].astype(float)
+    return {"i": rows, "j": bond_partners[rows, 1 + slots], "state": bond_state[rows, slots],
             "normal_force_n": vec[:, 0], "shear_force_n": vec[:, 1],
             "twisting_moment_n_m": vec[:, 2], "bending_moment_n_m": vec[:, 3]}

@@ -1,11 +1,11 @@
 """Checkpoints: files that restore a simulation bit for bit and cannot run code when read.
 
-Format "soil_dem checkpoint", version 1: an uncompressed ``.npz`` (a zip of ``.npy``
+Format "soil_dem checkpoint", version 2: an uncompressed ``.npz`` (a zip of ``.npy``
 members), read with ``allow_pickle=False``.  Its first member, ``soil_dem_checkpoint.npy``,
 is the header, UTF-8 JSON stored as bytes (uint8):
 
     format            "soil_dem checkpoint"
-    format_version    1
+    format_version    2
     soil_dem_version  the package version that wrote it
     materials         MaterialSet.to_dict(): the materials in index order, the interactions
     walls             walls.wall_to_dict() of each wall: its type and fields (a mesh with its
@@ -14,9 +14,11 @@ is the header, UTF-8 JSON stored as bytes (uint8):
     scalars           n, started, rayleigh_time_step_s, initial_max_overlap_ratio, domain_m,
                       capacity, parallel: what the Simulation keeps besides the arrays
     time_s, step_count  for a reader (the clock itself is in the arrays)
-    arrays            title, dtype and shape of each array, for a reader
+    arrays            what each array holds, its dtype and shape, for a reader
 
-The other members are the engine arrays (:data:`soil_dem.state.ARRAYS`) by kernel-side name.
+The other members are the engine arrays (:data:`soil_dem.state.ARRAYS`) by name.  Version 1
+differs only in the array names (the kernels' short names of before, ``gf``, ``hid``, ...):
+:func:`read` renames them (:data:`VERSION_1_NAMES`), so those files still restart.
 A checkpoint is written atomically and flushed to disk (:func:`soil_dem.io_utils.atomic_write`).
 :func:`read` refuses, with a ValueError naming the file, an empty or foreign file ("not a
 soil_dem checkpoint"), a cut or damaged one ("truncated or damaged") and a newer format
@@ -40,7 +42,16 @@ from .state import GF_TIME, GI_STEP, SPECS, check_indices, sizes_of
 from .walls import Wall, wall_from_dict, wall_to_dict
 
 FORMAT = "soil_dem checkpoint"
-VERSION = 1
+VERSION = 2
+# version 1 named the arrays by the kernels' former short names
+VERSION_1_NAMES = {
+    "tq": "torque", "roll": "roll_resistance", "xb": "pos_at_build", "bid": "bond_partners",
+    "bst": "bond_state", "bvec": "bond_loads", "brad": "bond_radius", "prop": "particle_props",
+    "pint": "particle_tags", "nbr": "neighbours", "hid": "contact_partners", "hflag": "contact_touched",
+    "hvec": "contact_history", "cell_count": "cell_end", "cell_idx": "cell_particles", "pair": "pair_params",
+    "wf": "wall_params", "wi": "wall_tags", "wout": "wall_loads", "tv": "triangle_corners",
+    "tinfo": "triangle_ids", "gf": "globals_f", "gi": "globals_i",
+}
 HEADER = "soil_dem_checkpoint"  # the header member (HEADER + ".npy" in the zip)
 _ZIP_MAGIC = b"PK\x03\x04"
 _SCALARS = ("n", "started", "rayleigh_time_step_s", "initial_max_overlap_ratio", "domain_m",
@@ -67,8 +78,8 @@ def write(path: str | os.PathLike, saved: Saved) -> Path:
         "walls": [wall_to_dict(wall) for wall in saved.walls],
         "settings": to_dict(saved.settings),
         "scalars": {key: saved.scalars[key] for key in _SCALARS},
-        "time_s": float(saved.arrays["gf"][GF_TIME]), "step_count": int(saved.arrays["gi"][GI_STEP]),
-        "arrays": {name: {"title": SPECS[name].title, "dtype": str(arr.dtype), "shape": list(arr.shape)}
+        "time_s": float(saved.arrays["globals_f"][GF_TIME]), "step_count": int(saved.arrays["globals_i"][GI_STEP]),
+        "arrays": {name: {"holds": SPECS[name].holds, "dtype": str(arr.dtype), "shape": list(arr.shape)}
                    for name, arr in saved.arrays.items()},
     }
     text = json.dumps(header, indent=1, default=json_default)
@@ -94,6 +105,8 @@ def read(path: str | os.PathLike) -> Saved:
                 raise _Foreign("a zip/npz file without a soil_dem header")
             header = _header(npz[HEADER])
             arrays = {name: npz[name] for name in npz.files if name != HEADER}
+            if header["format_version"] == 1:
+                arrays = {VERSION_1_NAMES.get(name, name): arr for name, arr in arrays.items()}
     except _Foreign as exc:
         raise ValueError(f"{path}: not a soil_dem checkpoint ({exc})") from None
     except _Unsupported as exc:
@@ -132,7 +145,7 @@ def _header(raw) -> dict:
     version = header.get("format_version")
     if not (isinstance(version, int) and 1 <= version <= VERSION):
         raise _Unsupported(f"soil_dem checkpoint format version {version!r} not supported "
-                           f"(this soil_dem {_package_version()} reads version {VERSION})")
+                           f"(this soil_dem {_package_version()} reads versions 1 to {VERSION})")
     return header
 
 

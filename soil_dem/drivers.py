@@ -13,8 +13,12 @@
   the serial driver's by rounding (sums in another order), which a chaotic granular flow
   amplifies.
 Both keep the same state (:mod:`soil_dem.state`) with the same meaning, so a checkpoint of
-one restarts under either.  The parallel driver's own arrays (reverse neighbour lists,
-partner shares, wall rows per block, reverse bond index) are derived from the state.
+one restarts under either.  The parallel driver's own arrays are derived from the state
+(and not saved): ``reverse_neighbours`` (for each particle, the list entries that name it),
+``reverse_place`` (each list entry's place there), ``inbox`` (the shares its lower-id
+partners leave for a particle), ``block_wall_loads`` (the wall rows of each block of
+particles), ``reverse_bonds`` (the bonds that name a particle) and ``inverse_props``
+(reciprocals of radius, mass and inertia: slots ``kernels.INV_*``).
 """
 from __future__ import annotations
 
@@ -73,7 +77,7 @@ class SerialDriver(_Driver):
         if self._version != self.state.version:
             # its lists cannot grow inside a launch: restore the worst-case capacities (a state
             # the parallel driver left holds lists sized to what they held)
-            kn, kc = self.state["nbr"].shape[1] - 1, self.state["hid"].shape[1] - 1
+            kn, kc = self.state["neighbours"].shape[1] - 1, self.state["contact_partners"].shape[1] - 1
             if kn < self.capacity["neighbours"] or kc < self.capacity["contacts"]:
                 self.state.resize_lists(neighbours=max(kn, self.capacity["neighbours"]),
                                         contacts=max(kc, self.capacity["contacts"]))
@@ -116,27 +120,27 @@ class ParallelDriver(_Driver):
         import taichi as ti
         st = self.state
         n = st["x"].shape[0]
-        kn = st["nbr"].shape[1] - 1
-        rows = st["wf"].shape[0]
+        kn = st["neighbours"].shape[1] - 1
+        rows = st["wall_params"].shape[0]
         fp = ti.f64 if host_dtype(SPECS["x"]) == np.float64 else ti.f32
         block = self.k.block_size(n)
-        st["gi"][GI_BLOCK] = block
+        st["globals_i"][GI_BLOCK] = block
         blocks = (n + block - 1) // block
-        brev = _reverse_bonds(st.read("bid"), st["bst"].shape[1])
-        prop = st.read("prop").astype(np.float64)
-        r, m, inertia = prop[:, 0], prop[:, 1], prop[:, 2]
-        pk = np.column_stack([1.0 / r, 1.0 / m, 1.0 / m + r * r / inertia, 1.0 / (inertia + m * r * r),
-                              1.0 / inertia])
-        assert pk.shape[1] == self.k.INV_WIDTH
+        reverse_bonds = _reverse_bonds(st.read("bond_partners"), st["bond_state"].shape[1])
+        particle_props = st.read("particle_props").astype(np.float64)
+        r, m, inertia = particle_props[:, 0], particle_props[:, 1], particle_props[:, 2]
+        inverse_props = np.column_stack([1.0 / r, 1.0 / m, 1.0 / m + r * r / inertia,
+                                         1.0 / (inertia + m * r * r), 1.0 / inertia])
+        assert inverse_props.shape[1] == self.k.INV_WIDTH
         self._fp = fp
-        self.scratch = {"rev": ti.ndarray(ti.i32, (n, kn + 1)),
-                        "nrev": ti.ndarray(ti.i32, (n, kn)),
-                        "pk": ti.ndarray(fp, pk.shape),
+        self.scratch = {"reverse_neighbours": ti.ndarray(ti.i32, (n, kn + 1)),
+                        "reverse_place": ti.ndarray(ti.i32, (n, kn)),
+                        "inverse_props": ti.ndarray(fp, inverse_props.shape),
                         "inbox": ti.ndarray(fp, (n, INBOX_MIN, INBOX_WIDTH)),
-                        "wpart": ti.ndarray(fp, (blocks * rows, 6)),
-                        "brev": ti.ndarray(ti.i32, brev.shape)}
-        self.scratch["brev"].from_numpy(brev)
-        self.scratch["pk"].from_numpy(pk.astype(host_dtype(SPECS["x"])))
+                        "block_wall_loads": ti.ndarray(fp, (blocks * rows, 6)),
+                        "reverse_bonds": ti.ndarray(ti.i32, reverse_bonds.shape)}
+        self.scratch["reverse_bonds"].from_numpy(reverse_bonds)
+        self.scratch["inverse_props"].from_numpy(inverse_props.astype(host_dtype(SPECS["x"])))
         self._bind()
         self._version = st.version
         self._bound["reverse"]()
@@ -150,7 +154,7 @@ class ParallelDriver(_Driver):
     def _fit_inbox(self) -> None:
         """Room in every inbox for the longest reverse list of the last build (grown, never
         shrunk, in steps of INBOX_MIN)."""
-        need = int(self.state["gi"][GI_LONGEST_REVERSE])
+        need = int(self.state["globals_i"][GI_LONGEST_REVERSE])
         inbox = self.scratch["inbox"]
         if need > inbox.shape[1]:
             import taichi as ti
@@ -161,14 +165,14 @@ class ParallelDriver(_Driver):
     def _relist(self) -> None:
         """Build the lists; grow them while they overflow, then size the lists and the
         histories to what they hold (see :meth:`_fit_lists`)."""
-        gi = self.state["gi"]
+        globals_i = self.state["globals_i"]
         while True:
             self._bound["relist"]()
-            if int(gi[GI_NEIGHBOUR_OVERFLOWS]) == 0:
+            if int(globals_i[GI_NEIGHBOUR_OVERFLOWS]) == 0:
                 break
-            gi[GI_NEIGHBOUR_OVERFLOWS] = 0
-            gi[GI_REBUILDS] = int(gi[GI_REBUILDS]) - 1  # the build is done again
-            self._resize(neighbours=2 * (self.state["nbr"].shape[1] - 1) + 8)
+            globals_i[GI_NEIGHBOUR_OVERFLOWS] = 0
+            globals_i[GI_REBUILDS] = int(globals_i[GI_REBUILDS]) - 1  # the build is done again
+            self._resize(neighbours=2 * (self.state["neighbours"].shape[1] - 1) + 8)
         self._fit_lists()
         self._fit_inbox()
 
@@ -179,16 +183,16 @@ class ParallelDriver(_Driver):
         when they are more than twice that.  Compact lists keep what a step touches close
         together in memory (the worst-case capacities the serial driver needs are several
         times larger)."""
-        gi = self.state["gi"]
-        longest = max(int(gi[GI_LONGEST_NEIGHBOURS]), int(gi[GI_LONGEST_REVERSE]))
-        kn = self.state["nbr"].shape[1] - 1
+        globals_i = self.state["globals_i"]
+        longest = max(int(globals_i[GI_LONGEST_NEIGHBOURS]), int(globals_i[GI_LONGEST_REVERSE]))
+        kn = self.state["neighbours"].shape[1] - 1
         if kn > 2 * longest + 16:
             self._resize(neighbours=longest + longest // 4 + 8)
             self._bound["reverse"]()
-        n_walls = int(gi[GI_WALLS])
-        walls = int(np.count_nonzero(self.state.read("wi")[:n_walls, WT_KIND] != MESH))
-        need = int(gi[GI_LONGEST_NEIGHBOURS]) + walls + 2
-        kc = self.state["hid"].shape[1] - 1
+        n_walls = int(globals_i[GI_WALLS])
+        walls = int(np.count_nonzero(self.state.read("wall_tags")[:n_walls, WT_KIND] != MESH))
+        need = int(globals_i[GI_LONGEST_NEIGHBOURS]) + walls + 2
+        kc = self.state["contact_partners"].shape[1] - 1
         if kc < need or kc > 2 * need + 8:
             self._resize(contacts=need + need // 4 + 2)
 
@@ -197,8 +201,8 @@ class ParallelDriver(_Driver):
         self.state.resize_lists(neighbours=neighbours, contacts=contacts)
         if neighbours is not None:
             n = self.state["x"].shape[0]
-            self.scratch["rev"] = ti.ndarray(ti.i32, (n, neighbours + 1))
-            self.scratch["nrev"] = ti.ndarray(ti.i32, (n, neighbours))
+            self.scratch["reverse_neighbours"] = ti.ndarray(ti.i32, (n, neighbours + 1))
+            self.scratch["reverse_place"] = ti.ndarray(ti.i32, (n, neighbours))
         self._version = self.state.version
         self._bind()
 
@@ -206,10 +210,11 @@ class ParallelDriver(_Driver):
         return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self.scratch.values()))
 
     def _walls_move(self) -> bool:
-        wf, wi = self.state.read("wf"), self.state.read("wi")
-        n_walls = len(wf)
-        moving = np.any(wf[:, W_VEL:W_VEL + 3] != 0, axis=1) | np.any(wf[:, W_OMEGA:W_OMEGA + 3] != 0, axis=1)
-        return bool(np.any(moving[:n_walls]) or np.any(wi[:, WT_MODE] == MODE_SERVO))
+        wall_params, wall_tags = self.state.read("wall_params"), self.state.read("wall_tags")
+        n_walls = len(wall_params)
+        moving = (np.any(wall_params[:, W_VEL:W_VEL + 3] != 0, axis=1)
+                  | np.any(wall_params[:, W_OMEGA:W_OMEGA + 3] != 0, axis=1))
+        return bool(np.any(moving[:n_walls]) or np.any(wall_tags[:, WT_MODE] == MODE_SERVO))
 
     # ------------------------------------------------------------------ stepping
 
@@ -222,9 +227,9 @@ class ParallelDriver(_Driver):
         if steps <= 0:
             return
         self._prepare()
-        gi = self.state["gi"]
+        globals_i = self.state["globals_i"]
         every = self.settings.check_every
-        step = int(gi[GI_STEP])
+        step = int(globals_i[GI_STEP])
         moving = self._walls_move()
         done = 0
         while done < steps:
@@ -235,7 +240,7 @@ class ParallelDriver(_Driver):
                 b["walls_step"]()
             b["drift"]()
             for s in range(run):
-                if gi[GI_NEED_REBUILD]:
+                if globals_i[GI_NEED_REBUILD]:
                     self._relist()
                     b = self._bound
                 last = s == run - 1
@@ -247,19 +252,19 @@ class ParallelDriver(_Driver):
             if step % every == 0:
                 b["health"]()
             if step % every == 0 or done == steps:
-                if gi[GI_HALT] != HALT_NONE:
+                if globals_i[GI_HALT] != HALT_NONE:
                     self.raise_if_halted()
         self.raise_if_halted()
 
 
-def _reverse_bonds(bid: np.ndarray, bond_slots: int) -> np.ndarray:
-    """brev[j] = [count, codes i * bond_slots + k of the bonds (i, slot k) whose partner is j]
+def _reverse_bonds(bond_partners: np.ndarray, bond_slots: int) -> np.ndarray:
+    """reverse_bonds[j] = [count, codes i * bond_slots + k of the bonds (i, slot k) whose partner is j]
     in ascending order (bonds are stored by their lower-id particle)."""
-    n = len(bid)
-    counts = bid[:, 0]
+    n = len(bond_partners)
+    counts = bond_partners[:, 0]
     rows = np.repeat(np.arange(n), counts)
     slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
-    partners = bid[rows, 1 + slots] if len(rows) else np.zeros(0, int)
+    partners = bond_partners[rows, 1 + slots] if len(rows) else np.zeros(0, int)
     codes = rows * bond_slots + slots
     per = np.bincount(partners, minlength=n) if len(partners) else np.zeros(n, int)
     out = np.zeros((n, max(1, int(per.max()) if n else 1) + 1), np.int32)

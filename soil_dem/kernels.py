@@ -102,8 +102,8 @@ from .walls import (
 )
 
 TRI_LOCAL = 16  # per-particle buffer for the edge/vertex de-duplication of mesh contacts
-# per-particle constants of the parallel driver (its array ``pk``), reciprocals so that its
-# contact and integration code divides as little as possible: 1/r, 1/m, 1/m + r^2/I (the
+# slots of the parallel driver's per-particle constants ``inverse_props``: reciprocals, so that
+# its contact and integration code divides as little as possible: 1/r, 1/m, 1/m + r^2/I (the
 # contact point's), 1/(I + m r^2) (rolling about a contact), 1/I
 INV_R, INV_M, INV_MT, INV_J, INV_I = 0, 1, 2, 3, 4
 INV_WIDTH = 5
@@ -119,41 +119,42 @@ def present(state):
 
 
 @ti.func
-def cell_coord(gf: ti.template(), gi: ti.template(), pos):
+def cell_coord(globals_f: ti.template(), globals_i: ti.template(), pos):
     c = ti.Vector([0, 0, 0])
     for k in ti.static(range(3)):
-        c[k] = ti.math.clamp(int(ti.floor((pos[k] - gf[GF_DOMAIN_LO + k]) / gf[GF_CELL])), 0, gi[GI_GRID_DIMS + k] - 1)
+        c[k] = ti.math.clamp(int(ti.floor((pos[k] - globals_f[GF_DOMAIN_LO + k]) / globals_f[GF_CELL])), 0,
+                             globals_i[GI_GRID_DIMS + k] - 1)
     return c
 
 
 @ti.func
-def cell_index(gi: ti.template(), c):
-    return (c[2] * gi[GI_GRID_DIMS + 1] + c[1]) * gi[GI_GRID_DIMS] + c[0]
+def cell_index(globals_i: ti.template(), c):
+    return (c[2] * globals_i[GI_GRID_DIMS + 1] + c[1]) * globals_i[GI_GRID_DIMS] + c[0]
 
 
 @ti.func
-def tri_code(gi: ti.template(), t):
+def tri_code(globals_i: ti.template(), t):
     """History / neighbour code of triangle t (particles are >= 0, walls < 0)."""
-    return -1 - gi[GI_WALL_ROWS] - t
+    return -1 - globals_i[GI_WALL_ROWS] - t
 
 
 @ti.func
-def find_slot_near(hid: ti.template(), i, code, guess):
+def find_slot_near(contact_partners: ti.template(), i, code, guess):
     """:func:`find_slot` trying slot ``guess`` first (the slot after the previous contact's:
     contacts are met in about the order their slots were filled)."""
     slot = -1
-    if guess < hid[i, 0] and hid[i, 1 + guess] == code:
+    if guess < contact_partners[i, 0] and contact_partners[i, 1 + guess] == code:
         slot = guess
     else:
-        slot = find_slot(hid, i, code)
+        slot = find_slot(contact_partners, i, code)
     return slot
 
 
 @ti.func
-def find_slot(hid: ti.template(), i, code):
+def find_slot(contact_partners: ti.template(), i, code):
     slot = -1
-    for k in range(hid[i, 0]):
-        if hid[i, 1 + k] == code:
+    for k in range(contact_partners[i, 0]):
+        if contact_partners[i, 1 + k] == code:
             slot = k
             break
     return slot
@@ -163,208 +164,219 @@ def find_slot(hid: ti.template(), i, code):
 
 
 @ti.func
-def move_walls(wf: ti.template(), wi: ti.template(), wout: ti.template(), tv: ti.template(),
-               tinfo: ti.template(), gf: ti.template(), gi: ti.template()):
-    dt = gf[GF_DT]
-    for w in range(gi[GI_WALLS]):
-        if wi[w, WT_MODE] == MODE_SERVO:
-            axis = ti.Vector([wf[w, W_SERVO_AXIS], wf[w, W_SERVO_AXIS + 1], wf[w, W_SERVO_AXIS + 2]])
-            pushed = ti.Vector([wout[w, 0], wout[w, 1], wout[w, 2]]).dot(axis)
-            speed = ti.math.clamp(wf[w, W_SERVO_GAIN] * (pushed - wf[w, W_SERVO_TARGET]),
-                                  -wf[w, W_SERVO_VMAX], wf[w, W_SERVO_VMAX])
+def move_walls(wall_params: ti.template(), wall_tags: ti.template(), wall_loads: ti.template(),
+               triangle_corners: ti.template(), triangle_ids: ti.template(), globals_f: ti.template(),
+               globals_i: ti.template()):
+    dt = globals_f[GF_DT]
+    for w in range(globals_i[GI_WALLS]):
+        if wall_tags[w, WT_MODE] == MODE_SERVO:
+            axis = ti.Vector([wall_params[w, W_SERVO_AXIS], wall_params[w, W_SERVO_AXIS + 1],
+                              wall_params[w, W_SERVO_AXIS + 2]])
+            pushed = ti.Vector([wall_loads[w, 0], wall_loads[w, 1], wall_loads[w, 2]]).dot(axis)
+            speed = ti.math.clamp(wall_params[w, W_SERVO_GAIN] * (pushed - wall_params[w, W_SERVO_TARGET]),
+                                  -wall_params[w, W_SERVO_VMAX], wall_params[w, W_SERVO_VMAX])
             for k in ti.static(range(3)):
-                wf[w, W_VEL + k] = speed * axis[k]
-        vel = ti.Vector([wf[w, W_VEL], wf[w, W_VEL + 1], wf[w, W_VEL + 2]])
-        omega = ti.Vector([wf[w, W_OMEGA], wf[w, W_OMEGA + 1], wf[w, W_OMEGA + 2]])
-        centre = ti.Vector([wf[w, W_CENTRE], wf[w, W_CENTRE + 1], wf[w, W_CENTRE + 2]])
-        origin = ti.Vector([wf[w, W_ORIGIN], wf[w, W_ORIGIN + 1], wf[w, W_ORIGIN + 2]])
-        axis = ti.Vector([wf[w, W_AXIS], wf[w, W_AXIS + 1], wf[w, W_AXIS + 2]])
+                wall_params[w, W_VEL + k] = speed * axis[k]
+        vel = ti.Vector([wall_params[w, W_VEL], wall_params[w, W_VEL + 1], wall_params[w, W_VEL + 2]])
+        omega = ti.Vector([wall_params[w, W_OMEGA], wall_params[w, W_OMEGA + 1], wall_params[w, W_OMEGA + 2]])
+        centre = ti.Vector([wall_params[w, W_CENTRE], wall_params[w, W_CENTRE + 1], wall_params[w, W_CENTRE + 2]])
+        origin = ti.Vector([wall_params[w, W_ORIGIN], wall_params[w, W_ORIGIN + 1], wall_params[w, W_ORIGIN + 2]])
+        axis = ti.Vector([wall_params[w, W_AXIS], wall_params[w, W_AXIS + 1], wall_params[w, W_AXIS + 2]])
         origin = centre + vel * dt + rotate(origin - centre, omega, dt)
         axis = rotate(axis, omega, dt)
         centre = centre + vel * dt
         for k in ti.static(range(3)):
-            wf[w, W_ORIGIN + k] = origin[k]
-            wf[w, W_AXIS + k] = axis[k]
-            wf[w, W_CENTRE + k] = centre[k]
-        if wi[w, WT_KIND] == MESH:
+            wall_params[w, W_ORIGIN + k] = origin[k]
+            wall_params[w, W_AXIS + k] = axis[k]
+            wall_params[w, W_CENTRE + k] = centre[k]
+        if wall_tags[w, WT_KIND] == MESH:
             # upper bound of how far any vertex moved (W_RHO0 holds the mesh extent)
-            wf[w, W_DISP] += (vel.norm() + omega.norm() * wf[w, W_RHO0]) * dt
-    for t in range(gi[GI_TRIANGLES]):
-        w = tinfo[t, 0]
-        vel = ti.Vector([wf[w, W_VEL], wf[w, W_VEL + 1], wf[w, W_VEL + 2]])
-        omega = ti.Vector([wf[w, W_OMEGA], wf[w, W_OMEGA + 1], wf[w, W_OMEGA + 2]])
-        centre = ti.Vector([wf[w, W_CENTRE], wf[w, W_CENTRE + 1], wf[w, W_CENTRE + 2]])
+            wall_params[w, W_DISP] += (vel.norm() + omega.norm() * wall_params[w, W_RHO0]) * dt
+    for t in range(globals_i[GI_TRIANGLES]):
+        w = triangle_ids[t, 0]
+        vel = ti.Vector([wall_params[w, W_VEL], wall_params[w, W_VEL + 1], wall_params[w, W_VEL + 2]])
+        omega = ti.Vector([wall_params[w, W_OMEGA], wall_params[w, W_OMEGA + 1], wall_params[w, W_OMEGA + 2]])
+        centre = ti.Vector([wall_params[w, W_CENTRE], wall_params[w, W_CENTRE + 1], wall_params[w, W_CENTRE + 2]])
         if vel.norm() + omega.norm() > 0.0:
             # the centre has already moved by vel*dt above
             for k in ti.static(range(3)):
-                tv[t, k] = centre + rotate(tv[t, k] + vel * dt - centre, omega, dt)
+                triangle_corners[t, k] = centre + rotate(triangle_corners[t, k] + vel * dt - centre, omega, dt)
 
 
 @ti.func
 def kick_drift_one(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
-                   tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(),
-                   pint: ti.template(), gf: ti.template(), gi: ti.template()):
+                   torque: ti.template(), roll_resistance: ti.template(), pos_at_build: ti.template(),
+                   particle_props: ti.template(), particle_tags: ti.template(), globals_f: ti.template(),
+                   globals_i: ti.template()):
     """Half kick and drift of particle i; flags a rebuild, marks a particle that left lost."""
-    if pint[i, STATE] == ACTIVE:
-        dt = gf[GF_DT]
-        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
-        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
-                                             prop[i, INERTIA], 0.5 * dt)
-    drift_one(i, x, v, xb, pint, gf, gi)
+    if particle_tags[i, STATE] == ACTIVE:
+        dt = globals_f[GF_DT]
+        v[i] += 0.5 * dt * f[i] / particle_props[i, MASS]
+        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * torque[i] / particle_props[i, INERTIA],
+                                             roll_resistance[i], particle_props[i, INERTIA], 0.5 * dt)
+    drift_one(i, x, v, pos_at_build, particle_tags, globals_f, globals_i)
 
 
 @ti.func
-def drift_one(i, x: ti.template(), v: ti.template(), xb: ti.template(), pint: ti.template(),
-              gf: ti.template(), gi: ti.template()):
+def drift_one(i, x: ti.template(), v: ti.template(), pos_at_build: ti.template(), particle_tags: ti.template(),
+              globals_f: ti.template(), globals_i: ti.template()):
     """Drift of particle i (after its kick; a clamp at its prescribed velocity): flags a
     rebuild, marks an active particle that left the domain lost (a blow-up if it was shot out)."""
-    dt = gf[GF_DT]
-    half_skin_sq = (0.5 * gf[GF_SKIN]) ** 2
-    if pint[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
+    dt = globals_f[GF_DT]
+    half_skin_sq = (0.5 * globals_f[GF_SKIN]) ** 2
+    if particle_tags[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
         x[i] += dt * v[i]
-        if (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[GI_NEED_REBUILD] = 1
-    elif pint[i, STATE] == ACTIVE:
+        if (x[i] - pos_at_build[i]).norm_sqr() > half_skin_sq:
+            globals_i[GI_NEED_REBUILD] = 1
+    elif particle_tags[i, STATE] == ACTIVE:
         x[i] += dt * v[i]
         outside = False
         for k in ti.static(range(3)):
-            if x[i][k] < gf[GF_DOMAIN_LO + k] or x[i][k] > gf[GF_DOMAIN_HI + k]:
+            if x[i][k] < globals_f[GF_DOMAIN_LO + k] or x[i][k] > globals_f[GF_DOMAIN_HI + k]:
                 outside = True
         if outside:
-            pint[i, STATE] = LOST
-            gi[GI_LOST] += 1
-            gi[GI_NEED_REBUILD] = 1
-            if v[i].norm_sqr() > gf[GF_MAX_SPEED] * gf[GF_MAX_SPEED]:  # shot out: a blow-up, not a loss
-                gi[GI_HALT] = HALT_SPEED
-                ti.atomic_min(gi[GI_BAD_PARTICLE], i)
-        elif (x[i] - xb[i]).norm_sqr() > half_skin_sq:
-            gi[GI_NEED_REBUILD] = 1
+            particle_tags[i, STATE] = LOST
+            globals_i[GI_LOST] += 1
+            globals_i[GI_NEED_REBUILD] = 1
+            if v[i].norm_sqr() > globals_f[GF_MAX_SPEED] * globals_f[GF_MAX_SPEED]:  # shot out: a blow-up, not a loss
+                globals_i[GI_HALT] = HALT_SPEED
+                ti.atomic_min(globals_i[GI_BAD_PARTICLE], i)
+        elif (x[i] - pos_at_build[i]).norm_sqr() > half_skin_sq:
+            globals_i[GI_NEED_REBUILD] = 1
 
 
 @ti.func
-def kick_drift(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
-               tq: ti.template(), roll: ti.template(), xb: ti.template(), prop: ti.template(), pint: ti.template(),
-               gf: ti.template(), gi: ti.template()):
-    for i in range(gi[GI_PARTICLES]):
-        kick_drift_one(i, x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
+def kick_drift(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+               roll_resistance: ti.template(), pos_at_build: ti.template(), particle_props: ti.template(),
+               particle_tags: ti.template(), globals_f: ti.template(), globals_i: ti.template()):
+    for i in range(globals_i[GI_PARTICLES]):
+        kick_drift_one(i, x, v, w, f, torque, roll_resistance, pos_at_build, particle_props, particle_tags,
+                       globals_f, globals_i)
 
 
 @ti.func
-def kick_one(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
-             roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template()):
-    dt = gf[GF_DT]
-    if pint[i, STATE] == ACTIVE:
-        v[i] += 0.5 * dt * f[i] / prop[i, MASS]
-        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * tq[i] / prop[i, INERTIA], roll[i],
-                                             prop[i, INERTIA], 0.5 * dt)
+def kick_one(i, v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+             roll_resistance: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
+             globals_f: ti.template()):
+    dt = globals_f[GF_DT]
+    if particle_tags[i, STATE] == ACTIVE:
+        v[i] += 0.5 * dt * f[i] / particle_props[i, MASS]
+        w[i] = spin_after_rolling_resistance(w[i] + 0.5 * dt * torque[i] / particle_props[i, INERTIA],
+                                             roll_resistance[i], particle_props[i, INERTIA], 0.5 * dt)
 
 
 @ti.func
-def kick(v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
-         roll: ti.template(), prop: ti.template(), pint: ti.template(), gf: ti.template(),
-         gi: ti.template()):
-    for i in range(gi[GI_PARTICLES]):
-        kick_one(i, v, w, f, tq, roll, prop, pint, gf)
+def kick(v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+         roll_resistance: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
+         globals_f: ti.template(), globals_i: ti.template()):
+    for i in range(globals_i[GI_PARTICLES]):
+        kick_one(i, v, w, f, torque, roll_resistance, particle_props, particle_tags, globals_f)
 
 
 @ti.func
-def kick_fast(i, v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
-              roll: ti.template(), pk: ti.template(), pint: ti.template(), gf: ti.template()):
+def kick_fast(i, v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+              roll_resistance: ti.template(), inverse_props: ti.template(), particle_tags: ti.template(),
+              globals_f: ti.template()):
     """:func:`kick_one` with the parallel driver's reciprocals (equal to rounding)."""
-    half = 0.5 * gf[GF_DT]
-    if pint[i, STATE] == ACTIVE:
-        v[i] += (half * pk[i, INV_M]) * f[i]
-        inv_i = half * pk[i, INV_I]
-        w[i] = spin_after_drop(w[i] + inv_i * tq[i], roll[i] * inv_i)
+    half = 0.5 * globals_f[GF_DT]
+    if particle_tags[i, STATE] == ACTIVE:
+        v[i] += (half * inverse_props[i, INV_M]) * f[i]
+        inv_i = half * inverse_props[i, INV_I]
+        w[i] = spin_after_drop(w[i] + inv_i * torque[i], roll_resistance[i] * inv_i)
 
 
 @ti.func
 def kick_drift_fast(i, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
-                    tq: ti.template(), roll: ti.template(), xb: ti.template(), pk: ti.template(),
-                    pint: ti.template(), gf: ti.template(), gi: ti.template()):
+                    torque: ti.template(), roll_resistance: ti.template(), pos_at_build: ti.template(),
+                    inverse_props: ti.template(), particle_tags: ti.template(), globals_f: ti.template(),
+                    globals_i: ti.template()):
     """:func:`kick_drift_one` with the parallel driver's reciprocals (equal to rounding)."""
-    kick_fast(i, v, w, f, tq, roll, pk, pint, gf)  # active particles only
-    drift_one(i, x, v, xb, pint, gf, gi)
+    kick_fast(i, v, w, f, torque, roll_resistance, inverse_props, particle_tags, globals_f)  # active particles only
+    drift_one(i, x, v, pos_at_build, particle_tags, globals_f, globals_i)
 
 
 @ti.func
-def start_build(x: ti.template(), xb: ti.template(), wf: ti.template(), gi: ti.template()):
+def start_build(x: ti.template(), pos_at_build: ti.template(), wall_params: ti.template(), globals_i: ti.template()):
     """Record the positions the neighbour lists are built from."""
-    for i in range(gi[GI_PARTICLES]):
-        xb[i] = x[i]
-    for w in range(gi[GI_WALLS]):
-        wf[w, W_DISP] = 0.0
+    for i in range(globals_i[GI_PARTICLES]):
+        pos_at_build[i] = x[i]
+    for w in range(globals_i[GI_WALLS]):
+        wall_params[w, W_DISP] = 0.0
 
 
 @ti.func
-def build_grid(xb: ti.template(), pint: ti.template(), cell_count: ti.template(),
-               cell_start: ti.template(), cell_idx: ti.template(), gf: ti.template(), gi: ti.template()):
+def build_grid(pos_at_build: ti.template(), particle_tags: ti.template(), cell_end: ti.template(),
+               cell_start: ti.template(), cell_particles: ti.template(), globals_f: ti.template(),
+               globals_i: ti.template()):
     """Counting sort of the particles into cells (ascending ids inside a cell)."""
-    for c in range(gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]):
-        cell_count[c] = 0
-    for i in range(gi[GI_PARTICLES]):
-        if present(pint[i, STATE]):
-            cell_count[cell_index(gi, cell_coord(gf, gi, xb[i]))] += 1
+    for c in range(globals_i[GI_GRID_DIMS] * globals_i[GI_GRID_DIMS + 1] * globals_i[GI_GRID_DIMS + 2]):
+        cell_end[c] = 0
+    for i in range(globals_i[GI_PARTICLES]):
+        if present(particle_tags[i, STATE]):
+            cell_end[cell_index(globals_i, cell_coord(globals_f, globals_i, pos_at_build[i]))] += 1
     running = 0
     ti.loop_config(serialize=True)
-    for c in range(gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]):
+    for c in range(globals_i[GI_GRID_DIMS] * globals_i[GI_GRID_DIMS + 1] * globals_i[GI_GRID_DIMS + 2]):
         cell_start[c] = running
-        running += cell_count[c]
-        cell_count[c] = cell_start[c]  # from here on: the fill pointer, then the cell's end
+        running += cell_end[c]
+        cell_end[c] = cell_start[c]  # from here on: the fill pointer, then the cell's end
     ti.loop_config(serialize=True)  # ascending ids inside each cell: deterministic lists
-    for i in range(gi[GI_PARTICLES]):
-        if present(pint[i, STATE]):
-            c = cell_index(gi, cell_coord(gf, gi, xb[i]))
-            cell_idx[cell_count[c]] = i
-            cell_count[c] += 1
+    for i in range(globals_i[GI_PARTICLES]):
+        if present(particle_tags[i, STATE]):
+            c = cell_index(globals_i, cell_coord(globals_f, globals_i, pos_at_build[i]))
+            cell_particles[cell_end[c]] = i
+            cell_end[c] += 1
 
 
 @ti.func
-def build_neighbours(xb: ti.template(), prop: ti.template(), pint: ti.template(), nbr: ti.template(),
-                     cell_count: ti.template(), cell_start: ti.template(), cell_idx: ti.template(),
-                     tv: ti.template(), gf: ti.template(), gi: ti.template()):
-    reach = gf[GF_SKIN] + gf[GF_REACH]
-    cap = gi[GI_NEIGHBOUR_CAP]
-    for i in range(gi[GI_PARTICLES]):
+def build_neighbours(pos_at_build: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
+                     neighbours: ti.template(), cell_end: ti.template(), cell_start: ti.template(),
+                     cell_particles: ti.template(), triangle_corners: ti.template(), globals_f: ti.template(),
+                     globals_i: ti.template()):
+    reach = globals_f[GF_SKIN] + globals_f[GF_REACH]
+    cap = globals_i[GI_NEIGHBOUR_CAP]
+    for i in range(globals_i[GI_PARTICLES]):
         count = 0
-        if present(pint[i, STATE]):
-            ri = prop[i, RADIUS]
-            ci = cell_coord(gf, gi, xb[i])
+        if present(particle_tags[i, STATE]):
+            ri = particle_props[i, RADIUS]
+            ci = cell_coord(globals_f, globals_i, pos_at_build[i])
             for dz, dy, dx in ti.ndrange((-1, 2), (-1, 2), (-1, 2)):
                 c = ci + ti.Vector([dx, dy, dz])
                 inside = True
                 for k in ti.static(range(3)):
-                    if c[k] < 0 or c[k] >= gi[GI_GRID_DIMS + k]:
+                    if c[k] < 0 or c[k] >= globals_i[GI_GRID_DIMS + k]:
                         inside = False
                 if inside:
-                    cid = cell_index(gi, c)
-                    for s in range(cell_start[cid], cell_count[cid]):
-                        j = cell_idx[s]
+                    cid = cell_index(globals_i, c)
+                    for s in range(cell_start[cid], cell_end[cid]):
+                        j = cell_particles[s]
                         if j > i:
-                            cut = ri + prop[j, RADIUS] + reach
-                            if (xb[i] - xb[j]).norm_sqr() < cut * cut:
+                            cut = ri + particle_props[j, RADIUS] + reach
+                            if (pos_at_build[i] - pos_at_build[j]).norm_sqr() < cut * cut:
                                 if count < cap:
-                                    nbr[i, 1 + count] = j
+                                    neighbours[i, 1 + count] = j
                                     count += 1
                                 else:
-                                    gi[GI_NEIGHBOUR_OVERFLOWS] += 1
-            for t in range(gi[GI_TRIANGLES]):
-                q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], xb[i])
-                if (xb[i] - q).norm() < ri + reach:
+                                    globals_i[GI_NEIGHBOUR_OVERFLOWS] += 1
+            for t in range(globals_i[GI_TRIANGLES]):
+                q, feature = triangle_closest(triangle_corners[t, 0], triangle_corners[t, 1],
+                                              triangle_corners[t, 2], pos_at_build[i])
+                if (pos_at_build[i] - q).norm() < ri + reach:
                     if count < cap:
-                        nbr[i, 1 + count] = tri_code(gi, t)
+                        neighbours[i, 1 + count] = tri_code(globals_i, t)
                         count += 1
                     else:
-                        gi[GI_NEIGHBOUR_OVERFLOWS] += 1
-        nbr[i, 0] = count
+                        globals_i[GI_NEIGHBOUR_OVERFLOWS] += 1
+        neighbours[i, 0] = count
 
 
 @ti.func
-def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, inertia_j, mat_j,
-                  x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
-                  tq: ti.template(), roll: ti.template(), prop: ti.template(), pint: ti.template(), hid: ti.template(),
-                  hflag: ti.template(), hvec: ti.template(), pair: ti.template(), wf: ti.template(),
-                  wout: ti.template(), gf: ti.template(), gi: ti.template()):
+def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, inertia_j, mat_j, x: ti.template(),
+                  v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+                  roll_resistance: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
+                  contact_partners: ti.template(), contact_touched: ti.template(), contact_history: ti.template(),
+                  pair_params: ti.template(), wall_params: ti.template(), wall_loads: ti.template(),
+                  globals_f: ti.template(), globals_i: ti.template()):
     """Resolve one contact of particle i with particle j (j >= 0) or wall ``wall`` and add
     its force, torque and rolling resistance to i, j and the wall (the serial driver).
 
@@ -372,30 +384,30 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
     partner's material velocity at the contact point (walls) or its centre velocity
     (particles, j >= 0).  For a wall pass m_j = 0 (infinite mass).
     """
-    mat_i = pint[i, MAT]
-    r_i, m_i = prop[i, RADIUS], prop[i, MASS]
+    mat_i = particle_tags[i, MAT]
+    r_i, m_i = particle_props[i, RADIUS], particle_props[i, MASS]
     r_eff = r_i
     if j >= 0:
         r_eff = r_i * r_j / (r_i + r_j)
-    slot = find_slot(hid, i, code)
+    slot = find_slot(contact_partners, i, code)
     if slot >= 0:
-        if d <= break_overlap(pair, mat_i, mat_j, r_eff):
+        if d <= break_overlap(pair_params, mat_i, mat_j, r_eff):
             slot = -1  # released; the untouched slot is dropped at the end of i's loop
     elif d >= 0.0:
-        if hid[i, 0] < gi[GI_CONTACT_CAP]:
-            slot = hid[i, 0]
-            hid[i, 0] += 1
-            hid[i, 1 + slot] = code
-            hvec[i, slot, 0] = ti.Vector([0.0, 0.0, 0.0])
-            hvec[i, slot, 1] = ti.Vector([0.0, 0.0, 0.0])
-            hvec[i, slot, 2] = ti.Vector([0.0, 0.0, 0.0])
+        if contact_partners[i, 0] < globals_i[GI_CONTACT_CAP]:
+            slot = contact_partners[i, 0]
+            contact_partners[i, 0] += 1
+            contact_partners[i, 1 + slot] = code
+            contact_history[i, slot, 0] = ti.Vector([0.0, 0.0, 0.0])
+            contact_history[i, slot, 1] = ti.Vector([0.0, 0.0, 0.0])
+            contact_history[i, slot, 2] = ti.Vector([0.0, 0.0, 0.0])
         else:
-            gi[GI_CONTACT_OVERFLOWS] += 1
+            globals_i[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
-        hflag[i, slot] = 1
+        contact_touched[i, slot] = 1
         m_eff = m_i
-        inertia_roll = prop[i, INERTIA] + m_i * r_i * r_i
-        inv_m_t = 1.0 / m_i + r_i * r_i / prop[i, INERTIA]
+        inertia_roll = particle_props[i, INERTIA] + m_i * r_i * r_i
+        inv_m_t = 1.0 / m_i + r_i * r_i / particle_props[i, INERTIA]
         if j >= 0:
             m_eff = m_i * m_j / (m_i + m_j)
             inertia_roll = 1.0 / (1.0 / inertia_roll + 1.0 / (inertia_j + m_j * r_j * r_j))
@@ -406,25 +418,27 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             arm_j = (r_j - 0.5 * d) * n
             v_rel -= omega_j.cross(arm_j)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law(
-            pair, mat_i, mat_j, d, n, v_rel, r_eff, m_eff, hvec[i, slot, 0], hvec[i, slot, 1],
-            w[i], omega_j, inertia_roll, 1.0 / inv_m_t, gi[GI_ROLL_MODEL], gf[GF_ROLL_DAMPING], gf[GF_DT])
-        hvec[i, slot, 0] = spring_t
-        hvec[i, slot, 1] = spring_r
-        hvec[i, slot, 2] = force  # kept for reporting contact forces
+            pair_params, mat_i, mat_j, d, n, v_rel, r_eff, m_eff, contact_history[i, slot, 0],
+            contact_history[i, slot, 1], w[i], omega_j, inertia_roll, 1.0 / inv_m_t, globals_i[GI_ROLL_MODEL],
+            globals_f[GF_ROLL_DAMPING], globals_f[GF_DT])
+        contact_history[i, slot, 0] = spring_t
+        contact_history[i, slot, 1] = spring_r
+        contact_history[i, slot, 2] = force  # kept for reporting contact forces
         f[i] += force
-        tq[i] += arm_i.cross(force) + torque_i
-        roll[i] += rolling_force * r_i
+        torque[i] += arm_i.cross(force) + torque_i
+        roll_resistance[i] += rolling_force * r_i
         if j >= 0:
             arm_j = (r_j - 0.5 * d) * n
             f[j] -= force
-            tq[j] += arm_j.cross(-force) - torque_i
-            roll[j] += rolling_force * r_j
+            torque[j] += arm_j.cross(-force) - torque_i
+            roll_resistance[j] += rolling_force * r_j
         if wall >= 0:
-            centre = ti.Vector([wf[wall, W_CENTRE], wf[wall, W_CENTRE + 1], wf[wall, W_CENTRE + 2]])
+            centre = ti.Vector([wall_params[wall, W_CENTRE], wall_params[wall, W_CENTRE + 1],
+                                wall_params[wall, W_CENTRE + 2]])
             moment = (point - centre).cross(-force) - torque_i
             for k in ti.static(range(3)):
-                wout[wall, k] -= force[k]
-                wout[wall, 3 + k] += moment[k]
+                wall_loads[wall, k] -= force[k]
+                wall_loads[wall, 3 + k] += moment[k]
 
 
 OwnValues = ti.types.struct(x=ti.types.vector(3, float), v=ti.types.vector(3, float),
@@ -438,32 +452,33 @@ the compiled code load the other arrays' elements again, since it cannot rule ou
 
 @ti.func
 def own_values(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
-               prop: ti.template(), pint: ti.template(), pk: ti.template(), gf: ti.template(),
-               gi: ti.template()):
-    """:data:`OwnValues` of particle i (the reciprocals only in gather mode, where ``pk`` is
+               particle_props: ti.template(), particle_tags: ti.template(), inverse_props: ti.template(),
+               globals_f: ti.template(), globals_i: ti.template()):
+    """:data:`OwnValues` of particle i (the reciprocals only in gather mode, where ``inverse_props`` is
     the parallel driver's array)."""
-    own = OwnValues(x=x[i], v=v[i], w=w[i], r=prop[i, RADIUS], inv_r=0.0, inv_m=0.0, inv_mt=0.0,
-                    inv_j=0.0, mat=pint[i, MAT], kc=gi[GI_CONTACT_CAP], roll_model=gi[GI_ROLL_MODEL],
-                    roll_damp=gf[GF_ROLL_DAMPING], dt=gf[GF_DT], reach=gf[GF_REACH])
+    own = OwnValues(x=x[i], v=v[i], w=w[i], r=particle_props[i, RADIUS], inv_r=0.0, inv_m=0.0, inv_mt=0.0,
+                    inv_j=0.0, mat=particle_tags[i, MAT], kc=globals_i[GI_CONTACT_CAP],
+                    roll_model=globals_i[GI_ROLL_MODEL], roll_damp=globals_f[GF_ROLL_DAMPING], dt=globals_f[GF_DT],
+                    reach=globals_f[GF_REACH])
     if ti.static(gather):
-        own.inv_r = pk[i, INV_R]
-        own.inv_m = pk[i, INV_M]
-        own.inv_mt = pk[i, INV_MT]
-        own.inv_j = pk[i, INV_J]
+        own.inv_r = inverse_props[i, INV_R]
+        own.inv_m = inverse_props[i, INV_M]
+        own.inv_mt = inverse_props[i, INV_MT]
+        own.inv_j = inverse_props[i, INV_J]
     return own
 
 
 @ti.func
 def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
-                   inv_mt_j, inv_j_j, mat_j, hid: ti.template(), hflag: ti.template(),
-                   hvec: ti.template(), pair: ti.template(), wf: ti.template(),
-                   wout: ti.template(), wrow, guess, gi: ti.template()):
+                   inv_mt_j, inv_j_j, mat_j, contact_partners: ti.template(), contact_touched: ti.template(),
+                   contact_history: ti.template(), pair_params: ti.template(), wall_params: ti.template(),
+                   wall_loads: ti.template(), wrow, guess, globals_i: ti.template()):
     """:func:`apply_contact` for the parallel driver: the same contact, with the partner's
     reciprocal constants (all 0 for a wall: infinite mass and radius of curvature), returning
     i's share (force, torque, rolling resistance), j's torque and rolling resistance (its force
     is minus i's) for the caller to leave in j's inbox, and the slot.  ``own`` holds what the
     contact needs of particle i and of the globals (:func:`own_values`, read once per
-    particle).  The wall's share goes to row ``wrow + wall`` of ``wout`` (the rows of i's
+    particle).  The wall's share goes to row ``wrow + wall`` of ``wall_loads`` (the rows of i's
     block); nothing else outside i's rows is written."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
@@ -473,37 +488,37 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
     mat_i = own.mat
     r_i = own.r
     inv_r_eff = own.inv_r + inv_r_j
-    slot = find_slot_near(hid, i, code, guess)
+    slot = find_slot_near(contact_partners, i, code, guess)
     fresh = False
     if slot >= 0:
-        if released(pair, mat_i, mat_j, d, inv_r_eff):
+        if released(pair_params, mat_i, mat_j, d, inv_r_eff):
             slot = -1
     elif d >= 0.0:
-        if hid[i, 0] < own.kc:
-            slot = hid[i, 0]
-            hid[i, 0] += 1
-            hid[i, 1 + slot] = code
+        if contact_partners[i, 0] < own.kc:
+            slot = contact_partners[i, 0]
+            contact_partners[i, 0] += 1
+            contact_partners[i, 1 + slot] = code
             fresh = True
         else:
-            gi[GI_CONTACT_OVERFLOWS] += 1
+            globals_i[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
         zero = ti.Vector([0.0, 0.0, 0.0])
         spring_t, spring_r = zero, zero
         if not fresh:
-            spring_t, spring_r = hvec[i, slot, 0], hvec[i, slot, 1]
+            spring_t, spring_r = contact_history[i, slot, 0], contact_history[i, slot, 1]
         arm_i = -(r_i - 0.5 * d) * n
         v_rel = own.v + own.w.cross(arm_i) - v_partner
         arm_j = (r_j - 0.5 * d) * n
         if j >= 0:
             v_rel -= omega_j.cross(arm_j)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
-            pair, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (own.inv_m + inv_m_j),
+            pair_params, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (own.inv_m + inv_m_j),
             spring_t, spring_r, own.w, omega_j, own.inv_j + inv_j_j, own.inv_mt + inv_mt_j,
             own.roll_model, own.roll_damp, own.dt)
-        hflag[i, slot] = 1
-        hvec[i, slot, 0] = spring_t
-        hvec[i, slot, 1] = spring_r
-        hvec[i, slot, 2] = force
+        contact_touched[i, slot] = 1
+        contact_history[i, slot, 0] = spring_t
+        contact_history[i, slot, 1] = spring_r
+        contact_history[i, slot, 2] = force
         f_i = force
         tq_i = arm_i.cross(force) + torque_i
         roll_i = rolling_force * r_i
@@ -511,48 +526,49 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
             tq_j = arm_j.cross(-force) - torque_i
             roll_j = rolling_force * r_j
         if wall >= 0:
-            centre = ti.Vector([wf[wall, W_CENTRE], wf[wall, W_CENTRE + 1], wf[wall, W_CENTRE + 2]])
+            centre = ti.Vector([wall_params[wall, W_CENTRE], wall_params[wall, W_CENTRE + 1],
+                                wall_params[wall, W_CENTRE + 2]])
             moment = (point - centre).cross(-force) - torque_i
             for k in ti.static(range(3)):
-                wout[wrow + wall, k] -= force[k]
-                wout[wrow + wall, 3 + k] += moment[k]
+                wall_loads[wrow + wall, k] -= force[k]
+                wall_loads[wrow + wall, 3 + k] += moment[k]
     return f_i, tq_i, roll_i, tq_j, roll_j, slot
 
 
 @ti.func
 def bonds(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
-          f: ti.template(), tq: ti.template(), bid: ti.template(), bst: ti.template(),
-          bvec: ti.template(), brad: ti.template(), gf: ti.template(), gi: ti.template()):
+          f: ti.template(), torque: ti.template(), bond_partners: ti.template(), bond_state: ti.template(),
+          bond_loads: ti.template(), bond_radius: ti.template(), globals_f: ti.template(), globals_i: ti.template()):
     """Parallel bonds of particle i (each stored once, by its lower-id particle).  Scatter:
     applied to both particles; gather: i's share returned (j takes its own, see
     :func:`gather_partners`)."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
-    dt = gf[GF_DT]
-    for k in range(bid[i, 0]):
-        if bst[i, k] == INTACT:
-            j = bid[i, 1 + k]
+    dt = globals_f[GF_DT]
+    for k in range(bond_partners[i, 0]):
+        if bond_state[i, k] == INTACT:
+            j = bond_partners[i, 1 + k]
             diff = x[i] - x[j]
             dist = diff.norm()
             n = diff / dist
             arm_i = -0.5 * dist * n
             arm_j = 0.5 * dist * n
             v_rel = v[i] + w[i].cross(arm_i) - v[j] - w[j].cross(arm_j)
-            f_n, f_t, m_tw, m_bd = bond_update(bvec[i, k, 0], bvec[i, k, 1], bvec[i, k, 2],
-                                               bvec[i, k, 3], n, v_rel, w[i] - w[j], brad[i, k],
-                                               gf[GF_BOND_KN], gf[GF_BOND_KT], dt)
-            sigma, tau = bond_stresses(f_n, f_t, m_tw, m_bd, n, brad[i, k])
-            if sigma > gf[GF_BOND_SIGMA]:
-                bst[i, k] = BROKEN_NORMAL
-                gi[GI_BROKEN_NORMAL] += 1
-            elif tau > gf[GF_BOND_TAU]:
-                bst[i, k] = BROKEN_SHEAR
-                gi[GI_BROKEN_SHEAR] += 1
+            f_n, f_t, m_tw, m_bd = bond_update(bond_loads[i, k, 0], bond_loads[i, k, 1], bond_loads[i, k, 2],
+                                               bond_loads[i, k, 3], n, v_rel, w[i] - w[j], bond_radius[i, k],
+                                               globals_f[GF_BOND_KN], globals_f[GF_BOND_KT], dt)
+            sigma, tau = bond_stresses(f_n, f_t, m_tw, m_bd, n, bond_radius[i, k])
+            if sigma > globals_f[GF_BOND_SIGMA]:
+                bond_state[i, k] = BROKEN_NORMAL
+                globals_i[GI_BROKEN_NORMAL] += 1
+            elif tau > globals_f[GF_BOND_TAU]:
+                bond_state[i, k] = BROKEN_SHEAR
+                globals_i[GI_BROKEN_SHEAR] += 1
             else:
-                bvec[i, k, 0] = f_n
-                bvec[i, k, 1] = f_t
-                bvec[i, k, 2] = m_tw
-                bvec[i, k, 3] = m_bd
+                bond_loads[i, k, 0] = f_n
+                bond_loads[i, k, 1] = f_t
+                bond_loads[i, k, 2] = m_tw
+                bond_loads[i, k, 3] = m_bd
                 force = f_n + f_t
                 if ti.static(gather):
                     f_i += force
@@ -560,44 +576,44 @@ def bonds(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.te
                 else:
                     f[i] += force
                     f[j] -= force
-                    tq[i] += arm_i.cross(force) + m_tw + m_bd
-                    tq[j] += arm_j.cross(-force) - m_tw - m_bd
+                    torque[i] += arm_i.cross(force) + m_tw + m_bd
+                    torque[j] += arm_j.cross(-force) - m_tw - m_bd
     return f_i, tq_i
 
 
 @ti.func
 def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: ti.template(),
-                    f: ti.template(), tq: ti.template(), roll: ti.template(), bid: ti.template(),
-                    bst: ti.template(), bvec: ti.template(), brad: ti.template(),
-                    prop: ti.template(), pint: ti.template(), nbr: ti.template(),
-                    hid: ti.template(), hflag: ti.template(), hvec: ti.template(),
-                    inbox: ti.template(), nrev: ti.template(), pk: ti.template(),
-                    pair: ti.template(), wf: ti.template(), wi: ti.template(), wout: ti.template(),
-                    wrow, tv: ti.template(),
-                    tinfo: ti.template(), gf: ti.template(), gi: ti.template()):
+                    f: ti.template(), torque: ti.template(), roll_resistance: ti.template(),
+                    bond_partners: ti.template(), bond_state: ti.template(), bond_loads: ti.template(),
+                    bond_radius: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
+                    neighbours: ti.template(), contact_partners: ti.template(), contact_touched: ti.template(),
+                    contact_history: ti.template(), inbox: ti.template(), reverse_place: ti.template(),
+                    inverse_props: ti.template(), pair_params: ti.template(), wall_params: ti.template(),
+                    wall_tags: ti.template(), wall_loads: ti.template(), wrow, triangle_corners: ti.template(),
+                    triangle_ids: ti.template(), globals_f: ti.template(), globals_i: ti.template()):
     """Every contact and bond of particle i as seen from i: its neighbour list (particles
     j > i, mesh triangles), the analytic walls and its bonds.  Returns i's own share in
     gather mode (zeros in scatter mode, where everything is added in place)."""
     f_i = ti.Vector([0.0, 0.0, 0.0])
     tq_i = ti.Vector([0.0, 0.0, 0.0])
     roll_i = 0.0
-    if present(pint[i, STATE]):
-        for k in range(hid[i, 0]):
-            hflag[i, k] = 0
-        own = own_values(gather, i, x, v, w, prop, pint, pk, gf, gi)
+    if present(particle_tags[i, STATE]):
+        for k in range(contact_partners[i, 0]):
+            contact_touched[i, k] = 0
+        own = own_values(gather, i, x, v, w, particle_props, particle_tags, inverse_props, globals_f, globals_i)
         r_i = own.r
         guess = 0
-        for k in range(nbr[i, 0]):
-            e = nbr[i, 1 + k]
+        for k in range(neighbours[i, 0]):
+            e = neighbours[i, 1 + k]
             if e >= 0:
                 j = e
                 share_f = ti.Vector([0.0, 0.0, 0.0])  # j's share of the contact (gather)
                 share_t = ti.Vector([0.0, 0.0, 0.0])
                 share_r = 0.0
-                if present(pint[j, STATE]):
+                if present(particle_tags[j, STATE]):
                     diff = own.x - x[j]
                     dist = diff.norm()
-                    d = r_i + prop[j, RADIUS] - dist
+                    d = r_i + particle_props[j, RADIUS] - dist
                     if d > -own.reach and dist > 0.0:
                         n = diff / dist
                         if ti.static(gather):
@@ -605,9 +621,10 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         point = own.x - (r_i - 0.5 * d) * n
                         if ti.static(gather):
                             df, dtq, dr, tq_j, roll_j, slot = gather_contact(
-                                i, own, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS], pk[j, INV_R],
-                                pk[j, INV_M], pk[j, INV_MT], pk[j, INV_J], pint[j, MAT],
-                                hid, hflag, hvec, pair, wf, wout, wrow, guess, gi)
+                                i, own, j, -1, j, d, n, point, v[j], w[j], particle_props[j, RADIUS],
+                                inverse_props[j, INV_R], inverse_props[j, INV_M], inverse_props[j, INV_MT],
+                                inverse_props[j, INV_J], particle_tags[j, MAT], contact_partners, contact_touched,
+                                contact_history, pair_params, wall_params, wall_loads, wrow, guess, globals_i)
                             if slot >= 0:
                                 guess = slot + 1
                             f_i += df
@@ -615,60 +632,64 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                             roll_i += dr
                             share_f, share_t, share_r = -df, tq_j, roll_j
                         else:
-                            apply_contact(i, j, -1, j, d, n, point, v[j], w[j], prop[j, RADIUS],
-                                          prop[j, MASS], prop[j, INERTIA], pint[j, MAT],
-                                          x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                          wout, gf, gi)
+                            apply_contact(i, j, -1, j, d, n, point, v[j], w[j], particle_props[j, RADIUS],
+                                          particle_props[j, MASS], particle_props[j, INERTIA],
+                                          particle_tags[j, MAT], x, v, w, f, torque, roll_resistance,
+                                          particle_props, particle_tags, contact_partners, contact_touched,
+                                          contact_history, pair_params, wall_params, wall_loads, globals_f,
+                                          globals_i)
                 if ti.static(gather):
-                    m = nrev[i, k]  # i's place in j's reverse list: a slot no one else writes
+                    m = reverse_place[i, k]  # i's place in j's reverse list: a slot no one else writes
                     if m >= 0:
                         for c in ti.static(range(3)):
                             inbox[j, m, c] = share_f[c]
                             inbox[j, m, 3 + c] = share_t[c]
                         inbox[j, m, 6] = share_r
         # mesh triangles (listed after the particles, so the contacts are taken in list order)
-        if gi[GI_TRIANGLES] > 0:
+        if globals_i[GI_TRIANGLES] > 0:
             # mesh triangles touched on their face: an edge or vertex contact that belongs
             # to one of them (or repeats an edge/vertex already taken) is the same contact
             faces = ti.Vector([-1] * TRI_LOCAL)
             n_faces = 0
-            for k in range(nbr[i, 0]):
-                e = nbr[i, 1 + k]
+            for k in range(neighbours[i, 0]):
+                e = neighbours[i, 1 + k]
                 if e < 0:
-                    t = -1 - gi[GI_WALL_ROWS] - e
-                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                    t = -1 - globals_i[GI_WALL_ROWS] - e
+                    q, feature = triangle_closest(triangle_corners[t, 0], triangle_corners[t, 1],
+                                                  triangle_corners[t, 2], x[i])
                     if feature == 0 and (x[i] - q).norm() < r_i and n_faces < TRI_LOCAL:
                         faces[n_faces] = t
                         n_faces += 1
             taken = ti.Vector([-1] * TRI_LOCAL)  # edges (a * 2^16 + b style pairs) / vertices
             taken_b = ti.Vector([-1] * TRI_LOCAL)
             n_taken = 0
-            for k in range(nbr[i, 0]):
-                e = nbr[i, 1 + k]
+            for k in range(neighbours[i, 0]):
+                e = neighbours[i, 1 + k]
                 if e < 0:
-                    t = -1 - gi[GI_WALL_ROWS] - e
-                    q, feature = triangle_closest(tv[t, 0], tv[t, 1], tv[t, 2], x[i])
+                    t = -1 - globals_i[GI_WALL_ROWS] - e
+                    q, feature = triangle_closest(triangle_corners[t, 0], triangle_corners[t, 1],
+                                                  triangle_corners[t, 2], x[i])
                     diff = x[i] - q
                     dist = diff.norm()
-                    if dist < r_i and dist > 0.0 and wi[tinfo[t, 0], WT_MODE] != MODE_DISABLED:
+                    if dist < r_i and dist > 0.0 and wall_tags[triangle_ids[t, 0], WT_MODE] != MODE_DISABLED:
                         keep = True
                         va, vb = -1, -1
                         if feature >= 1 and feature <= 3:
-                            va = tinfo[t, feature]
-                            vb = tinfo[t, 1 + feature % 3]
+                            va = triangle_ids[t, feature]
+                            vb = triangle_ids[t, 1 + feature % 3]
                             if va > vb:
                                 va, vb = vb, va
                         elif feature >= 4:
-                            va = tinfo[t, feature - 3]
+                            va = triangle_ids[t, feature - 3]
                         if feature > 0:
                             for s in range(n_faces):
                                 tf = faces[s]
                                 has_a = False
                                 has_b = vb < 0
                                 for c in ti.static(range(1, 4)):
-                                    if tinfo[tf, c] == va:
+                                    if triangle_ids[tf, c] == va:
                                         has_a = True
-                                    if tinfo[tf, c] == vb:
+                                    if triangle_ids[tf, c] == vb:
                                         has_b = True
                                 if has_a and has_b:
                                     keep = False
@@ -682,56 +703,61 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                 taken_b[n_taken] = vb
                                 n_taken += 1
                         if keep:
-                            wall = tinfo[t, 0]
+                            wall = triangle_ids[t, 0]
                             d = r_i - dist
                             n = diff / dist
-                            v_wall = wall_velocity_at(wf, wall, q)
-                            omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
+                            v_wall = wall_velocity_at(wall_params, wall, q)
+                            omega_wall = ti.Vector([wall_params[wall, W_OMEGA], wall_params[wall, W_OMEGA + 1],
+                                                    wall_params[wall, W_OMEGA + 2]])
                             if ti.static(gather):
                                 df, dtq, dr, tq_w, roll_w, slot = gather_contact(
-                                    i, own, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall, 0.0, 0.0,
-                                    0.0, 0.0, 0.0, wi[wall, WT_MAT], hid, hflag, hvec, pair, wf, wout,
-                                    wrow, 0, gi)
+                                    i, own, -1, wall, tri_code(globals_i, t), d, n, q, v_wall, omega_wall, 0.0,
+                                    0.0, 0.0, 0.0, 0.0, wall_tags[wall, WT_MAT], contact_partners, contact_touched,
+                                    contact_history, pair_params, wall_params, wall_loads, wrow, 0, globals_i)
                                 f_i += df
                                 tq_i += dtq
                                 roll_i += dr
                             else:
-                                apply_contact(i, -1, wall, tri_code(gi, t), d, n, q, v_wall, omega_wall,
-                                              0.0, 0.0, 0.0, wi[wall, WT_MAT],
-                                              x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                              wout, gf, gi)
-        for wall in range(gi[GI_WALLS]):
-            kind = wi[wall, WT_KIND]
-            if kind != MESH and wi[wall, WT_MODE] != MODE_DISABLED:
-                dist, n, q = analytic_closest(wf, wi, wall, own.x)
+                                apply_contact(i, -1, wall, tri_code(globals_i, t), d, n, q, v_wall, omega_wall,
+                                              0.0, 0.0, 0.0, wall_tags[wall, WT_MAT], x, v, w, f, torque,
+                                              roll_resistance, particle_props, particle_tags, contact_partners,
+                                              contact_touched, contact_history, pair_params, wall_params,
+                                              wall_loads, globals_f, globals_i)
+        for wall in range(globals_i[GI_WALLS]):
+            kind = wall_tags[wall, WT_KIND]
+            if kind != MESH and wall_tags[wall, WT_MODE] != MODE_DISABLED:
+                dist, n, q = analytic_closest(wall_params, wall_tags, wall, own.x)
                 d = r_i - dist
                 if d > -own.reach and d < 2.0 * r_i:
-                    v_wall = wall_velocity_at(wf, wall, q)
-                    omega_wall = ti.Vector([wf[wall, W_OMEGA], wf[wall, W_OMEGA + 1], wf[wall, W_OMEGA + 2]])
+                    v_wall = wall_velocity_at(wall_params, wall, q)
+                    omega_wall = ti.Vector([wall_params[wall, W_OMEGA], wall_params[wall, W_OMEGA + 1],
+                                            wall_params[wall, W_OMEGA + 2]])
                     if ti.static(gather):
                         df, dtq, dr, tq_w, roll_w, slot = gather_contact(
-                            i, own, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0,
-                            0.0, 0.0, wi[wall, WT_MAT], hid, hflag, hvec, pair, wf, wout, wrow, 0, gi)
+                            i, own, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0, 0.0, 0.0,
+                            wall_tags[wall, WT_MAT], contact_partners, contact_touched, contact_history,
+                            pair_params, wall_params, wall_loads, wrow, 0, globals_i)
                         f_i += df
                         tq_i += dtq
                         roll_i += dr
                     else:
-                        apply_contact(i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall,
-                                      0.0, 0.0, 0.0, wi[wall, WT_MAT],
-                                      x, v, w, f, tq, roll, prop, pint, hid, hflag, hvec, pair, wf,
-                                      wout, gf, gi)
+                        apply_contact(i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0,
+                                      wall_tags[wall, WT_MAT], x, v, w, f, torque, roll_resistance, particle_props,
+                                      particle_tags, contact_partners, contact_touched, contact_history,
+                                      pair_params, wall_params, wall_loads, globals_f, globals_i)
         # drop the contacts that were not touched this step (separated or released)
         kept = 0
-        for k in range(hid[i, 0]):
-            if hflag[i, k] == 1:
+        for k in range(contact_partners[i, 0]):
+            if contact_touched[i, k] == 1:
                 if kept != k:
-                    hid[i, 1 + kept] = hid[i, 1 + k]
-                    hvec[i, kept, 0] = hvec[i, k, 0]
-                    hvec[i, kept, 1] = hvec[i, k, 1]
-                    hvec[i, kept, 2] = hvec[i, k, 2]
+                    contact_partners[i, 1 + kept] = contact_partners[i, 1 + k]
+                    contact_history[i, kept, 0] = contact_history[i, k, 0]
+                    contact_history[i, kept, 1] = contact_history[i, k, 1]
+                    contact_history[i, kept, 2] = contact_history[i, k, 2]
                 kept += 1
-        hid[i, 0] = kept
-        df, dtq = bonds(gather, i, x, v, w, f, tq, bid, bst, bvec, brad, gf, gi)
+        contact_partners[i, 0] = kept
+        df, dtq = bonds(gather, i, x, v, w, f, torque, bond_partners, bond_state, bond_loads, bond_radius,
+                        globals_f, globals_i)
         if ti.static(gather):
             f_i += df
             tq_i += dtq
@@ -739,47 +765,51 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
 
 
 @ti.func
-def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(), tq: ti.template(),
-           roll: ti.template(), bid: ti.template(), bst: ti.template(), bvec: ti.template(),
-           brad: ti.template(), prop: ti.template(), pint: ti.template(), nbr: ti.template(), hid: ti.template(),
-           hflag: ti.template(), hvec: ti.template(), pair: ti.template(), wf: ti.template(),
-           wi: ti.template(), wout: ti.template(), tv: ti.template(), tinfo: ti.template(),
-           gf: ti.template(), gi: ti.template()):
+def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(), torque: ti.template(),
+           roll_resistance: ti.template(), bond_partners: ti.template(), bond_state: ti.template(),
+           bond_loads: ti.template(), bond_radius: ti.template(), particle_props: ti.template(),
+           particle_tags: ti.template(), neighbours: ti.template(), contact_partners: ti.template(),
+           contact_touched: ti.template(), contact_history: ti.template(), pair_params: ti.template(),
+           wall_params: ti.template(), wall_tags: ti.template(), wall_loads: ti.template(),
+           triangle_corners: ti.template(), triangle_ids: ti.template(), globals_f: ti.template(),
+           globals_i: ti.template()):
     """All forces, scattered (the serial driver: every sum in particle order)."""
-    gravity = ti.Vector([gf[GF_GRAVITY], gf[GF_GRAVITY + 1], gf[GF_GRAVITY + 2]])
+    gravity = ti.Vector([globals_f[GF_GRAVITY], globals_f[GF_GRAVITY + 1], globals_f[GF_GRAVITY + 2]])
     zero = ti.Vector([0.0, 0.0, 0.0])
-    for i in range(gi[GI_PARTICLES]):
-        f[i] = prop[i, MASS] * gravity
-        tq[i] = zero
-        roll[i] = 0.0
-    for wall in range(gi[GI_WALLS]):
+    for i in range(globals_i[GI_PARTICLES]):
+        f[i] = particle_props[i, MASS] * gravity
+        torque[i] = zero
+        roll_resistance[i] = 0.0
+    for wall in range(globals_i[GI_WALLS]):
         for k in ti.static(range(6)):
-            wout[wall, k] = 0.0
-    for i in range(gi[GI_PARTICLES]):
-        particle_forces(False, i, x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid,
-                        hflag, hvec, hvec, nbr, prop, pair, wf, wi, wout, 0, tv, tinfo, gf, gi)
+            wall_loads[wall, k] = 0.0
+    for i in range(globals_i[GI_PARTICLES]):
+        particle_forces(False, i, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads,
+                        bond_radius, particle_props, particle_tags, neighbours, contact_partners, contact_touched,
+                        contact_history, contact_history, neighbours, particle_props, pair_params, wall_params,
+                        wall_tags, wall_loads, 0, triangle_corners, triangle_ids, globals_f, globals_i)
 
 
 @ti.func
-def check_health(x: ti.template(), v: ti.template(), pint: ti.template(), gf: ti.template(),
-                 gi: ti.template()):
+def check_health(x: ti.template(), v: ti.template(), particle_tags: ti.template(), globals_f: ti.template(),
+                 globals_i: ti.template()):
     """Stop on non-finite state or a runaway speed, recording the first offending particle."""
-    vmax_sq = gf[GF_MAX_SPEED] * gf[GF_MAX_SPEED]
-    for i in range(gi[GI_PARTICLES]):
-        if pint[i, STATE] == ACTIVE:
+    vmax_sq = globals_f[GF_MAX_SPEED] * globals_f[GF_MAX_SPEED]
+    for i in range(globals_i[GI_PARTICLES]):
+        if particle_tags[i, STATE] == ACTIVE:
             bad = False
             for k in ti.static(range(3)):
                 if ti.math.isnan(x[i][k]) or ti.math.isinf(x[i][k]) or ti.math.isnan(v[i][k]) or ti.math.isinf(v[i][k]):
                     bad = True
             if bad:
-                gi[GI_HALT] = HALT_NONFINITE
-                ti.atomic_min(gi[GI_BAD_PARTICLE], i)
+                globals_i[GI_HALT] = HALT_NONFINITE
+                ti.atomic_min(globals_i[GI_BAD_PARTICLE], i)
             elif v[i].norm_sqr() > vmax_sq:
-                if gi[GI_HALT] == HALT_NONE or gi[GI_HALT] == HALT_SPEED:
-                    gi[GI_HALT] = HALT_SPEED
-                    ti.atomic_min(gi[GI_BAD_PARTICLE], i)
-    if gi[GI_NEIGHBOUR_OVERFLOWS] + gi[GI_CONTACT_OVERFLOWS] > 0:
-        gi[GI_HALT] = HALT_OVERFLOW
+                if globals_i[GI_HALT] == HALT_NONE or globals_i[GI_HALT] == HALT_SPEED:
+                    globals_i[GI_HALT] = HALT_SPEED
+                    ti.atomic_min(globals_i[GI_BAD_PARTICLE], i)
+    if globals_i[GI_NEIGHBOUR_OVERFLOWS] + globals_i[GI_CONTACT_OVERFLOWS] > 0:
+        globals_i[GI_HALT] = HALT_OVERFLOW
 
 
 # ------------------------------------------------------------------ kernels
@@ -788,64 +818,77 @@ ND = ti.types.ndarray
 
 
 @ti.func
-def _rebuild(x: ti.template(), xb: ti.template(), prop: ti.template(), pint: ti.template(),
-             nbr: ti.template(), cell_count: ti.template(), cell_start: ti.template(),
-             cell_idx: ti.template(), wf: ti.template(), tv: ti.template(), gf: ti.template(),
-             gi: ti.template()):
-    start_build(x, xb, wf, gi)
-    build_grid(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
-    build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
-    gi[GI_NEED_REBUILD] = 0
-    gi[GI_REBUILDS] += 1
+def _rebuild(x: ti.template(), pos_at_build: ti.template(), particle_props: ti.template(),
+             particle_tags: ti.template(), neighbours: ti.template(), cell_end: ti.template(),
+             cell_start: ti.template(), cell_particles: ti.template(), wall_params: ti.template(),
+             triangle_corners: ti.template(), globals_f: ti.template(), globals_i: ti.template()):
+    start_build(x, pos_at_build, wall_params, globals_i)
+    build_grid(pos_at_build, particle_tags, cell_end, cell_start, cell_particles, globals_f, globals_i)
+    build_neighbours(pos_at_build, particle_props, particle_tags, neighbours, cell_end, cell_start, cell_particles,
+                     triangle_corners, globals_f, globals_i)
+    globals_i[GI_NEED_REBUILD] = 0
+    globals_i[GI_REBUILDS] += 1
 
 
 @ti.kernel
-def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-               roll: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
-               brad: ND(ndim=2), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-               hid: ND(ndim=2), hflag: ND(ndim=2), hvec: ND(ndim=3), cell_count: ND(ndim=1),
-               cell_start: ND(ndim=1), cell_idx: ND(ndim=1), pair: ND(ndim=3), wf: ND(ndim=2),
-               wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2), tinfo: ND(ndim=2),
-               gf: ND(ndim=1), gi: ND(ndim=1), nsteps: ti.i32):
+def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
+               roll_resistance: ND(ndim=1), bond_partners: ND(ndim=2), bond_state: ND(ndim=2),
+               bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), pos_at_build: ND(ndim=1),
+               particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
+               contact_partners: ND(ndim=2), contact_touched: ND(ndim=2), contact_history: ND(ndim=3),
+               cell_end: ND(ndim=1), cell_start: ND(ndim=1), cell_particles: ND(ndim=1), pair_params: ND(ndim=3),
+               wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(ndim=2),
+               triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
+               globals_i: ND(ndim=1), nsteps: ti.i32):
     """Advance up to ``nsteps`` steps on one thread; stops early when the health check halts."""
     ti.loop_config(serialize=True)
     for _ in range(nsteps):
-        if gi[GI_HALT] == HALT_NONE:
-            move_walls(wf, wi, wout, tv, tinfo, gf, gi)
-            kick_drift(x, v, w, f, tq, roll, xb, prop, pint, gf, gi)
-            for wall in range(gi[GI_WALLS]):
-                if wf[wall, W_DISP] > 0.5 * gf[GF_SKIN]:
-                    gi[GI_NEED_REBUILD] = 1
-            if gi[GI_NEED_REBUILD] == 1:
-                _rebuild(x, xb, prop, pint, nbr, cell_count, cell_start, cell_idx, wf, tv, gf, gi)
-            forces(x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid, hflag, hvec, pair, wf, wi, wout, tv, tinfo, gf, gi)
-            kick(v, w, f, tq, roll, prop, pint, gf, gi)
-            gf[GF_TIME] += gf[GF_DT]
-            gi[GI_STEP] += 1
-            if gi[GI_STEP] % gi[GI_CHECK_EVERY] == 0:
-                check_health(x, v, pint, gf, gi)
+        if globals_i[GI_HALT] == HALT_NONE:
+            move_walls(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f, globals_i)
+            kick_drift(x, v, w, f, torque, roll_resistance, pos_at_build, particle_props, particle_tags, globals_f,
+                       globals_i)
+            for wall in range(globals_i[GI_WALLS]):
+                if wall_params[wall, W_DISP] > 0.5 * globals_f[GF_SKIN]:
+                    globals_i[GI_NEED_REBUILD] = 1
+            if globals_i[GI_NEED_REBUILD] == 1:
+                _rebuild(x, pos_at_build, particle_props, particle_tags, neighbours, cell_end, cell_start,
+                         cell_particles, wall_params, triangle_corners, globals_f, globals_i)
+            forces(x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
+                   particle_props, particle_tags, neighbours, contact_partners, contact_touched, contact_history,
+                   pair_params, wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f,
+                   globals_i)
+            kick(v, w, f, torque, roll_resistance, particle_props, particle_tags, globals_f, globals_i)
+            globals_f[GF_TIME] += globals_f[GF_DT]
+            globals_i[GI_STEP] += 1
+            if globals_i[GI_STEP] % globals_i[GI_CHECK_EVERY] == 0:
+                check_health(x, v, particle_tags, globals_f, globals_i)
 
 
 @ti.kernel
-def rebuild(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-            cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1), wf: ND(ndim=2),
-            tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+def rebuild(x: ND(ndim=1), pos_at_build: ND(ndim=1), particle_props: ND(ndim=2), particle_tags: ND(ndim=2),
+            neighbours: ND(ndim=2), cell_end: ND(ndim=1), cell_start: ND(ndim=1), cell_particles: ND(ndim=1),
+            wall_params: ND(ndim=2), triangle_corners: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1)):
     """Grid and neighbour lists from the current positions (the serial driver's start)."""
-    _rebuild(x, xb, prop, pint, nbr, cell_count, cell_start, cell_idx, wf, tv, gf, gi)
+    _rebuild(x, pos_at_build, particle_props, particle_tags, neighbours, cell_end, cell_start, cell_particles,
+             wall_params, triangle_corners, globals_f, globals_i)
 
 
 @ti.kernel
-def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-                   roll: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
-                   brad: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-                   hid: ND(ndim=2), hflag: ND(ndim=2), hvec: ND(ndim=3), pair: ND(ndim=3),
-                   wf: ND(ndim=2), wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2),
-                   tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
+                   roll_resistance: ND(ndim=1), bond_partners: ND(ndim=2), bond_state: ND(ndim=2),
+                   bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), particle_props: ND(ndim=2),
+                   particle_tags: ND(ndim=2), neighbours: ND(ndim=2), contact_partners: ND(ndim=2),
+                   contact_touched: ND(ndim=2), contact_history: ND(ndim=3), pair_params: ND(ndim=3),
+                   wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(ndim=2),
+                   triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
+                   globals_i: ND(ndim=1)):
     """Forces of the current state as the serial driver computes them (its start)."""
     ti.loop_config(serialize=True)
     for _ in range(1):
-        forces(x, v, w, f, tq, roll, bid, bst, bvec, brad, prop, pint, nbr, hid, hflag, hvec, pair, wf,
-               wi, wout, tv, tinfo, gf, gi)
+        forces(x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
+               particle_props, particle_tags, neighbours, contact_partners, contact_touched, contact_history,
+               pair_params, wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f,
+               globals_i)
 
 
 # ------------------------------------------------------------------ the parallel driver
@@ -854,7 +897,7 @@ def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), t
 # (gather instead of scatter): the lower-id particle i of a pair resolves the contact and
 # keeps its own share, j's share waits in j's inbox at i's place in j's reverse list (a place
 # only i writes) and j adds its inbox up in its own loop; a wall's share goes to the rows of
-# i's block of particles (``wpart``, see :func:`block_size`), summed in block order afterwards.
+# i's block of particles (``block_wall_loads``, see :func:`block_size`), summed in block order afterwards.
 # Every sum therefore runs in a fixed order: the results
 # do not depend on the number of threads, and differ from the serial driver's (which adds
 # in particle order) only by rounding.
@@ -871,188 +914,199 @@ def block_size(particles: int) -> int:
 
 
 @ti.func
-def build_grid_parallel(xb: ti.template(), pint: ti.template(), cell_count: ti.template(),
-                        cell_start: ti.template(), cell_idx: ti.template(), gf: ti.template(),
-                        gi: ti.template()):
+def build_grid_parallel(pos_at_build: ti.template(), particle_tags: ti.template(), cell_end: ti.template(),
+                        cell_start: ti.template(), cell_particles: ti.template(), globals_f: ti.template(),
+                        globals_i: ti.template()):
     """The counting sort of :func:`build_grid` with a parallel fill; each cell's ids are then
     sorted, so the result is the same (ascending ids inside a cell)."""
-    cells = gi[GI_GRID_DIMS] * gi[GI_GRID_DIMS + 1] * gi[GI_GRID_DIMS + 2]
+    cells = globals_i[GI_GRID_DIMS] * globals_i[GI_GRID_DIMS + 1] * globals_i[GI_GRID_DIMS + 2]
     for c in range(cells):
-        cell_count[c] = 0
-    for i in range(gi[GI_PARTICLES]):
-        if present(pint[i, STATE]):
-            ti.atomic_add(cell_count[cell_index(gi, cell_coord(gf, gi, xb[i]))], 1)
+        cell_end[c] = 0
+    for i in range(globals_i[GI_PARTICLES]):
+        if present(particle_tags[i, STATE]):
+            ti.atomic_add(cell_end[cell_index(globals_i, cell_coord(globals_f, globals_i, pos_at_build[i]))], 1)
     running = 0
     ti.loop_config(serialize=True)
     for c in range(cells):
         cell_start[c] = running
-        running += cell_count[c]
-        cell_count[c] = cell_start[c]
-    for i in range(gi[GI_PARTICLES]):
-        if present(pint[i, STATE]):
-            c = cell_index(gi, cell_coord(gf, gi, xb[i]))
-            cell_idx[ti.atomic_add(cell_count[c], 1)] = i
+        running += cell_end[c]
+        cell_end[c] = cell_start[c]
+    for i in range(globals_i[GI_PARTICLES]):
+        if present(particle_tags[i, STATE]):
+            c = cell_index(globals_i, cell_coord(globals_f, globals_i, pos_at_build[i]))
+            cell_particles[ti.atomic_add(cell_end[c], 1)] = i
     for c in range(cells):
-        for s in range(cell_start[c] + 1, cell_count[c]):  # insertion sort: a few ids per cell
-            value = cell_idx[s]
+        for s in range(cell_start[c] + 1, cell_end[c]):  # insertion sort: a few ids per cell
+            value = cell_particles[s]
             t = s
-            while t > cell_start[c] and cell_idx[t - 1] > value:
-                cell_idx[t] = cell_idx[t - 1]
+            while t > cell_start[c] and cell_particles[t - 1] > value:
+                cell_particles[t] = cell_particles[t - 1]
                 t -= 1
-            cell_idx[t] = value
+            cell_particles[t] = value
 
 
 @ti.func
-def build_reverse(nbr: ti.template(), rev: ti.template(), nrev: ti.template(), gi: ti.template()):
-    """rev[j] = [count, codes i * K + k of the list entries nbr[i, 1 + k] == j, ascending]
-    (K = the list capacity); nrev[i, k] = that entry's place in rev[j] (-1 when it has none):
+def build_reverse(neighbours: ti.template(), reverse_neighbours: ti.template(), reverse_place: ti.template(),
+                  globals_i: ti.template()):
+    """reverse_neighbours[j] = [count, codes i * K + k of the list entries neighbours[i, 1 + k] == j, ascending]
+    (K = the list capacity); reverse_place[i, k] = that entry's place in reverse_neighbours[j] (-1 when it has none):
     i leaves j's share of their contact in j's inbox at that place."""
-    cap = rev.shape[1] - 1
-    kn = nbr.shape[1] - 1
-    for j in range(gi[GI_PARTICLES]):
-        rev[j, 0] = 0
-    for i in range(gi[GI_PARTICLES]):
-        ti.atomic_max(gi[GI_LONGEST_NEIGHBOURS], nbr[i, 0])
-        for k in range(nbr[i, 0]):
-            j = nbr[i, 1 + k]
-            nrev[i, k] = -1
+    cap = reverse_neighbours.shape[1] - 1
+    kn = neighbours.shape[1] - 1
+    for j in range(globals_i[GI_PARTICLES]):
+        reverse_neighbours[j, 0] = 0
+    for i in range(globals_i[GI_PARTICLES]):
+        ti.atomic_max(globals_i[GI_LONGEST_NEIGHBOURS], neighbours[i, 0])
+        for k in range(neighbours[i, 0]):
+            j = neighbours[i, 1 + k]
+            reverse_place[i, k] = -1
             if j >= 0:
-                slot = ti.atomic_add(rev[j, 0], 1)
+                slot = ti.atomic_add(reverse_neighbours[j, 0], 1)
                 if slot < cap:
-                    rev[j, 1 + slot] = i * kn + k
+                    reverse_neighbours[j, 1 + slot] = i * kn + k
                 else:
-                    gi[GI_NEIGHBOUR_OVERFLOWS] += 1
-    for j in range(gi[GI_PARTICLES]):
-        count = ti.min(rev[j, 0], cap)
-        rev[j, 0] = count
-        ti.atomic_max(gi[GI_LONGEST_REVERSE], count)
+                    globals_i[GI_NEIGHBOUR_OVERFLOWS] += 1
+    for j in range(globals_i[GI_PARTICLES]):
+        count = ti.min(reverse_neighbours[j, 0], cap)
+        reverse_neighbours[j, 0] = count
+        ti.atomic_max(globals_i[GI_LONGEST_REVERSE], count)
         for s in range(2, count + 1):
-            value = rev[j, s]
+            value = reverse_neighbours[j, s]
             t = s
-            while t > 1 and rev[j, t - 1] > value:
-                rev[j, t] = rev[j, t - 1]
+            while t > 1 and reverse_neighbours[j, t - 1] > value:
+                reverse_neighbours[j, t] = reverse_neighbours[j, t - 1]
                 t -= 1
-            rev[j, t] = value
+            reverse_neighbours[j, t] = value
         for m in range(count):
-            code = rev[j, 1 + m]
-            nrev[code // kn, code % kn] = m
+            code = reverse_neighbours[j, 1 + m]
+            reverse_place[code // kn, code % kn] = m
 
 
 @ti.func
-def gather_partners(j, x: ti.template(), f: ti.template(), tq: ti.template(), roll: ti.template(),
-                    bst: ti.template(), bvec: ti.template(), brev: ti.template(),
-                    pint: ti.template(), rev: ti.template(), inbox: ti.template()):
+def gather_partners(j, x: ti.template(), f: ti.template(), torque: ti.template(), roll_resistance: ti.template(),
+                    bond_state: ti.template(), bond_loads: ti.template(), reverse_bonds: ti.template(),
+                    particle_tags: ti.template(), reverse_neighbours: ti.template(), inbox: ti.template()):
     """Add to particle j the shares its lower-id partners left for it: the contacts' in its
     inbox (one place per partner, in ascending order), the bonds' from the bond rows."""
-    f_j, tq_j, roll_j = f[j], tq[j], roll[j]
-    for m in range(rev[j, 0]):
+    f_j, tq_j, roll_j = f[j], torque[j], roll_resistance[j]
+    for m in range(reverse_neighbours[j, 0]):
         f_j += ti.Vector([inbox[j, m, 0], inbox[j, m, 1], inbox[j, m, 2]])
         tq_j += ti.Vector([inbox[j, m, 3], inbox[j, m, 4], inbox[j, m, 5]])
         roll_j += inbox[j, m, 6]
-    bcap = bst.shape[1]
-    for m in range(brev[j, 0]):
-        code = brev[j, 1 + m]
+    bcap = bond_state.shape[1]
+    for m in range(reverse_bonds[j, 0]):
+        code = reverse_bonds[j, 1 + m]
         i = code // bcap
         k = code % bcap
-        if bst[i, k] == INTACT and present(pint[i, STATE]):
+        if bond_state[i, k] == INTACT and present(particle_tags[i, STATE]):
             diff = x[i] - x[j]
             dist = diff.norm()
             arm_j = 0.5 * dist * (diff / dist)
-            force = bvec[i, k, 0] + bvec[i, k, 1]
+            force = bond_loads[i, k, 0] + bond_loads[i, k, 1]
             f_j -= force
-            tq_j += arm_j.cross(-force) - bvec[i, k, 2] - bvec[i, k, 3]
+            tq_j += arm_j.cross(-force) - bond_loads[i, k, 2] - bond_loads[i, k, 3]
     f[j] = f_j
-    tq[j] = tq_j
-    roll[j] = roll_j
+    torque[j] = tq_j
+    roll_resistance[j] = roll_j
 
 
 @ti.kernel
-def walls_step(wf: ND(ndim=2), wi: ND(ndim=2), wout: ND(ndim=2), tv: ND(ndim=2), tinfo: ND(ndim=2),
-               gf: ND(ndim=1), gi: ND(ndim=1)):
+def walls_step(wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(ndim=2),
+               triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
+               globals_i: ND(ndim=1)):
     """Parallel driver: move the walls, flag a rebuild when a mesh moved far enough."""
-    move_walls(wf, wi, wout, tv, tinfo, gf, gi)
-    for wall in range(gi[GI_WALLS]):
-        if wf[wall, W_DISP] > 0.5 * gf[GF_SKIN]:
-            gi[GI_NEED_REBUILD] = 1
+    move_walls(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f, globals_i)
+    for wall in range(globals_i[GI_WALLS]):
+        if wall_params[wall, W_DISP] > 0.5 * globals_f[GF_SKIN]:
+            globals_i[GI_NEED_REBUILD] = 1
 
 
 @ti.kernel
-def drift(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-          roll: ND(ndim=1), xb: ND(ndim=1), pk: ND(ndim=2), pint: ND(ndim=2), gf: ND(ndim=1),
-          gi: ND(ndim=1)):
+def drift(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
+          roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), inverse_props: ND(ndim=2),
+          particle_tags: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1)):
     """Parallel driver: half kick + drift."""
-    for i in range(gi[GI_PARTICLES]):
-        kick_drift_fast(i, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
+    for i in range(globals_i[GI_PARTICLES]):
+        kick_drift_fast(i, x, v, w, f, torque, roll_resistance, pos_at_build, inverse_props, particle_tags,
+                        globals_f, globals_i)
 
 
 @ti.kernel
-def relist(x: ND(ndim=1), xb: ND(ndim=1), prop: ND(ndim=2), pint: ND(ndim=2), nbr: ND(ndim=2),
-           rev: ND(ndim=2), nrev: ND(ndim=2), cell_count: ND(ndim=1), cell_start: ND(ndim=1), cell_idx: ND(ndim=1),
-           wf: ND(ndim=2), tv: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+def relist(x: ND(ndim=1), pos_at_build: ND(ndim=1), particle_props: ND(ndim=2), particle_tags: ND(ndim=2),
+           neighbours: ND(ndim=2), reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), cell_end: ND(ndim=1),
+           cell_start: ND(ndim=1), cell_particles: ND(ndim=1), wall_params: ND(ndim=2),
+           triangle_corners: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1)):
     """Parallel driver: grid, neighbour lists (the same as the serial driver's) and their
     reverse."""
-    start_build(x, xb, wf, gi)
-    build_grid_parallel(xb, pint, cell_count, cell_start, cell_idx, gf, gi)
-    build_neighbours(xb, prop, pint, nbr, cell_count, cell_start, cell_idx, tv, gf, gi)
-    gi[GI_LONGEST_REVERSE] = 0
-    gi[GI_LONGEST_NEIGHBOURS] = 0
-    build_reverse(nbr, rev, nrev, gi)
-    gi[GI_NEED_REBUILD] = 0
-    gi[GI_REBUILDS] += 1
+    start_build(x, pos_at_build, wall_params, globals_i)
+    build_grid_parallel(pos_at_build, particle_tags, cell_end, cell_start, cell_particles, globals_f, globals_i)
+    build_neighbours(pos_at_build, particle_props, particle_tags, neighbours, cell_end, cell_start, cell_particles,
+                     triangle_corners, globals_f, globals_i)
+    globals_i[GI_LONGEST_REVERSE] = 0
+    globals_i[GI_LONGEST_NEIGHBOURS] = 0
+    build_reverse(neighbours, reverse_neighbours, reverse_place, globals_i)
+    globals_i[GI_NEED_REBUILD] = 0
+    globals_i[GI_REBUILDS] += 1
 
 
 @ti.kernel
-def reverse(nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), gi: ND(ndim=1)):
+def reverse(neighbours: ND(ndim=2), reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), globals_i: ND(ndim=1)):
     """Parallel driver: the reverse lists of the current neighbour lists (on starting)."""
-    gi[GI_LONGEST_REVERSE] = 0
-    gi[GI_LONGEST_NEIGHBOURS] = 0
-    build_reverse(nbr, rev, nrev, gi)
+    globals_i[GI_LONGEST_REVERSE] = 0
+    globals_i[GI_LONGEST_NEIGHBOURS] = 0
+    build_reverse(neighbours, reverse_neighbours, reverse_place, globals_i)
 
 
 @ti.kernel
-def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), tq: ND(ndim=1),
-                roll: ND(ndim=1), xb: ND(ndim=1), bid: ND(ndim=2), bst: ND(ndim=2), bvec: ND(ndim=3),
-                brad: ND(ndim=2), brev: ND(ndim=2), prop: ND(ndim=2), pint: ND(ndim=2),
-                nbr: ND(ndim=2), rev: ND(ndim=2), nrev: ND(ndim=2), hid: ND(ndim=2),
-                hflag: ND(ndim=2), hvec: ND(ndim=3), inbox: ND(ndim=3), pk: ND(ndim=2),
-                pair: ND(ndim=3), wf: ND(ndim=2),
-                wi: ND(ndim=2), wout: ND(ndim=2), wpart: ND(ndim=2), tv: ND(ndim=2),
-                tinfo: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1), mode: ti.i32):
+def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
+                roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), bond_partners: ND(ndim=2),
+                bond_state: ND(ndim=2), bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), reverse_bonds: ND(ndim=2),
+                particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
+                reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
+                contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3),
+                inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
+                wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
+                triangle_ids: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1), mode: ti.i32):
     """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
     state), 1 the second half kick and the clock, 2 also the next step's half kick and drift
     (the same operations in the same order as mode 1 followed by :func:`drift`)."""
-    gravity = ti.Vector([gf[GF_GRAVITY], gf[GF_GRAVITY + 1], gf[GF_GRAVITY + 2]])
-    n = gi[GI_PARTICLES]
-    rows = gi[GI_WALL_ROWS]
-    block = gi[GI_BLOCK]
+    gravity = ti.Vector([globals_f[GF_GRAVITY], globals_f[GF_GRAVITY + 1], globals_f[GF_GRAVITY + 2]])
+    n = globals_i[GI_PARTICLES]
+    rows = globals_i[GI_WALL_ROWS]
+    block = globals_i[GI_BLOCK]
     for b in range((n + block - 1) // block):
-        for r in range(gi[GI_WALLS]):
+        for r in range(globals_i[GI_WALLS]):
             for k in ti.static(range(6)):
-                wpart[b * rows + r, k] = 0.0
+                block_wall_loads[b * rows + r, k] = 0.0
         for i in range(b * block, ti.min(n, (b + 1) * block)):
-            f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, tq, roll, bid, bst, bvec, brad,
-                                                prop, pint, nbr, hid, hflag, hvec, inbox, nrev, pk,
-                                                pair, wf, wi, wpart, b * rows, tv, tinfo, gf, gi)
-            f[i] = prop[i, MASS] * gravity + f_i
-            tq[i] = tq_i
-            roll[i] = roll_i
+            f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, torque, roll_resistance, bond_partners,
+                                                bond_state, bond_loads, bond_radius, particle_props, particle_tags,
+                                                neighbours, contact_partners, contact_touched, contact_history,
+                                                inbox, reverse_place, inverse_props, pair_params, wall_params,
+                                                wall_tags, block_wall_loads, b * rows, triangle_corners,
+                                                triangle_ids, globals_f, globals_i)
+            f[i] = particle_props[i, MASS] * gravity + f_i
+            torque[i] = tq_i
+            roll_resistance[i] = roll_i
     for j in range(n):
-        gather_partners(j, x, f, tq, roll, bst, bvec, brev, pint, rev, inbox)
+        gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds, particle_tags,
+                        reverse_neighbours, inbox)
         if mode >= 1:
-            kick_fast(j, v, w, f, tq, roll, pk, pint, gf)
+            kick_fast(j, v, w, f, torque, roll_resistance, inverse_props, particle_tags, globals_f)
         if mode == 2:
-            kick_drift_fast(j, x, v, w, f, tq, roll, xb, pk, pint, gf, gi)
-    for q in range(gi[GI_WALLS] * 6):
+            kick_drift_fast(j, x, v, w, f, torque, roll_resistance, pos_at_build, inverse_props, particle_tags,
+                            globals_f, globals_i)
+    for q in range(globals_i[GI_WALLS] * 6):
         total = 0.0
         for b in range((n + block - 1) // block):
-            total += wpart[b * rows + q // 6, q % 6]
-        wout[q // 6, q % 6] = total
+            total += block_wall_loads[b * rows + q // 6, q % 6]
+        wall_loads[q // 6, q % 6] = total
     if mode >= 1:
-        gf[GF_TIME] += gf[GF_DT]
-        gi[GI_STEP] += 1
+        globals_f[GF_TIME] += globals_f[GF_DT]
+        globals_i[GI_STEP] += 1
 
 
 @ti.kernel
-def health(x: ND(ndim=1), v: ND(ndim=1), pint: ND(ndim=2), gf: ND(ndim=1), gi: ND(ndim=1)):
+def health(x: ND(ndim=1), v: ND(ndim=1), particle_tags: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1)):
     """Parallel driver: the health check."""
-    check_health(x, v, pint, gf, gi)
+    check_health(x, v, particle_tags, globals_f, globals_i)

@@ -129,7 +129,7 @@ class Simulation:
                       materials=len(materials.materials), wall_rows=max(len(walls), 1),
                       triangle_rows=max(n_triangles, 1))
         host = zeros(sizes)
-        host.update(pack_walls(walls, materials.index), pair=pairs.values)
+        host.update(pack_walls(walls, materials.index), pair_params=pairs.values)
         _set_particles(host, x, r, mat_ids, materials, velocities_m_s, angular_velocities_rad_s)
         _set_globals(host, settings, cells, skin, reach, capacity, len(walls), n_triangles)
         n = len(x)
@@ -172,10 +172,10 @@ class Simulation:
         if not self._started:
             # forces of the initial state: with dt = 0, so that no history (tangential and
             # rolling springs, bond forces) is integrated by what is not a time step
-            gf = self.state["gf"]
-            gf[GF_DT] = 0.0
+            globals_f = self.state["globals_f"]
+            globals_f[GF_DT] = 0.0
             self._driver.start()
-            gf[GF_DT] = self.settings.time_step_s
+            globals_f[GF_DT] = self.settings.time_step_s
             self._started = True
             self._raise_if_halted()
 
@@ -218,19 +218,20 @@ class Simulation:
         return done
 
     def _raise_if_halted(self) -> None:
-        gi = self.state.read("gi")
-        if gi[GI_HALT] == HALT_NONE:
+        globals_i = self.state.read("globals_i")
+        if globals_i[GI_HALT] == HALT_NONE:
             return
-        step = int(gi[GI_STEP])
+        step = int(globals_i[GI_STEP])
         t = self.time_s
-        if gi[GI_HALT] == HALT_OVERFLOW:
+        if globals_i[GI_HALT] == HALT_OVERFLOW:
             raise SimulationBlowUp(
                 f"step {step} (t = {t:.6g} s): contact storage overflowed (neighbour list "
-                f"{gi[GI_NEIGHBOUR_OVERFLOWS]} times, contact history {gi[GI_CONTACT_OVERFLOWS]} times; capacities "
+                f"{globals_i[GI_NEIGHBOUR_OVERFLOWS]} times, contact history "
+                f"{globals_i[GI_CONTACT_OVERFLOWS]} times; capacities "
                 f"{self.capacity}); the packing is far denser or more overlapped than spheres "
                 f"allow: likely time step too large or particles inserted overlapping")
-        p = int(gi[GI_BAD_PARTICLE])
-        what = "a non-finite position or velocity" if gi[GI_HALT] == HALT_NONFINITE else (
+        p = int(globals_i[GI_BAD_PARTICLE])
+        what = "a non-finite position or velocity" if globals_i[GI_HALT] == HALT_NONFINITE else (
             f"a speed above simulation.max_speed_m_s = {self.settings.max_speed_m_s} m/s")
         fraction = self.settings.time_step_s / self.rayleigh_time_step_s
         x = self.state.read("x")[p]
@@ -255,11 +256,11 @@ class Simulation:
         """Clamp particles: they exert and feel forces but move only at the prescribed
         ``velocity_m_s`` (default: held in place), e.g. the grips of a tension test.  Their
         spin is zero.  ``fixed=False`` releases them (they keep the prescribed velocity)."""
-        pint = self.state.read("pint")
+        particle_tags = self.state.read("particle_tags")
         idx = np.atleast_1d(np.asarray(indices, int))
-        if np.any(pint[idx, STATE] == LOST):
+        if np.any(particle_tags[idx, STATE] == LOST):
             raise ValueError("cannot fix a particle that left the domain")
-        pint[idx, STATE] = FIXED if fixed else ACTIVE
+        particle_tags[idx, STATE] = FIXED if fixed else ACTIVE
         if fixed:
             vel = np.broadcast_to(np.asarray(velocity_m_s, float), (len(idx), 3))
             if not np.all(np.isfinite(vel)):
@@ -268,7 +269,7 @@ class Simulation:
                 arr = self.state.read(name)
                 arr[idx] = value
                 self.state.write(name, arr)
-        self.state.write("pint", pint)
+        self.state.write("particle_tags", particle_tags)
 
     # ------------------------------------------------------------------ bonds
 
@@ -305,16 +306,16 @@ class Simulation:
 
     def set_wall_motion(self, index: int, velocity_m_s=None, angular_velocity_rad_s=None) -> None:
         """Prescribe a wall's translation and/or rotation velocity (from the next step on)."""
-        wf = self.state.read("wf")
-        wi = self.state.read("wi")
+        wall_params = self.state.read("wall_params")
+        wall_tags = self.state.read("wall_tags")
         self._check_wall(index)
         if velocity_m_s is not None:
-            if wi[index, WT_MODE] == MODE_SERVO:
+            if wall_tags[index, WT_MODE] == MODE_SERVO:
                 raise ValueError(f"wall {index} is servo-controlled; its velocity follows the servo")
-            wf[index, W_VEL:W_VEL + 3] = velocity_m_s
+            wall_params[index, W_VEL:W_VEL + 3] = velocity_m_s
         if angular_velocity_rad_s is not None:
-            wf[index, W_OMEGA:W_OMEGA + 3] = angular_velocity_rad_s
-        self.state.write("wf", wf)
+            wall_params[index, W_OMEGA:W_OMEGA + 3] = angular_velocity_rad_s
+        self.state.write("wall_params", wall_params)
 
     def translate_wall(self, index: int, offset_m) -> None:
         """Shift a wall by ``offset_m`` at once, e.g. to bring a platen onto a specimen before
@@ -324,56 +325,56 @@ class Simulation:
         offset = np.asarray(offset_m, float).reshape(3)
         if not np.all(np.isfinite(offset)):
             raise ValueError(f"offset_m = {offset_m!r} must be finite")
-        wf = self.state.read("wf")
+        wall_params = self.state.read("wall_params")
         for col in (W_ORIGIN, W_CENTRE):
-            wf[index, col:col + 3] += offset
-        self.state.write("wf", wf)
+            wall_params[index, col:col + 3] += offset
+        self.state.write("wall_params", wall_params)
         if self.walls[index].kind == MESH:
-            gi = self.state.read("gi")
-            tinfo = self.state.read("tinfo")[: int(gi[GI_TRIANGLES])]
-            tv = self.state.read("tv")
-            tv[: len(tinfo)][tinfo[:, 0] == index] += offset
-            self.state.write("tv", tv)
-            gi[GI_NEED_REBUILD] = 1
-            self.state.write("gi", gi)
+            globals_i = self.state.read("globals_i")
+            triangle_ids = self.state.read("triangle_ids")[: int(globals_i[GI_TRIANGLES])]
+            triangle_corners = self.state.read("triangle_corners")
+            triangle_corners[: len(triangle_ids)][triangle_ids[:, 0] == index] += offset
+            self.state.write("triangle_corners", triangle_corners)
+            globals_i[GI_NEED_REBUILD] = 1
+            self.state.write("globals_i", globals_i)
 
     def wall_enabled(self, index: int) -> bool:
         """False for a wall switched off with :meth:`set_wall_enabled`."""
-        return int(self.state.read("wi")[index, WT_MODE]) != MODE_DISABLED
+        return int(self.state.read("wall_tags")[index, WT_MODE]) != MODE_DISABLED
 
     def set_wall_enabled(self, index: int, enabled: bool) -> None:
         """Disable a wall (e.g. pull the funnel's shutter) or enable it again."""
-        wi = self.state.read("wi")
+        wall_tags = self.state.read("wall_tags")
         own_mode = MODE_SERVO if self.walls[index].servo is not None else MODE_PRESCRIBED
-        wi[index, WT_MODE] = own_mode if enabled else MODE_DISABLED
-        self.state.write("wi", wi)
+        wall_tags[index, WT_MODE] = own_mode if enabled else MODE_DISABLED
+        self.state.write("wall_tags", wall_tags)
 
     def set_servo_target(self, index: int, target_force_n: float) -> None:
-        wf = self.state.read("wf")
-        if self.state.read("wi")[index, WT_MODE] != MODE_SERVO:
+        wall_params = self.state.read("wall_params")
+        if self.state.read("wall_tags")[index, WT_MODE] != MODE_SERVO:
             raise ValueError(f"wall {index} has no servo")
-        wf[index, W_SERVO_TARGET] = target_force_n
-        self.state.write("wf", wf)
+        wall_params[index, W_SERVO_TARGET] = target_force_n
+        self.state.write("wall_params", wall_params)
 
     def wall_forces(self) -> np.ndarray:
         """(walls, 6): force (N) and torque about the wall's reference point (N m) that the
         particles exerted on each wall in the last step."""
-        return self.state.read("wout")[: len(self.walls)].copy()
+        return self.state.read("wall_loads")[: len(self.walls)].copy()
 
     def wall_state(self) -> np.ndarray:
         """(walls, 28) raw wall rows: origin 0:3, axis 3:6, velocity 10:13, centre 16:19 ..."""
-        return self.state.read("wf")[: len(self.walls)].copy()
+        return self.state.read("wall_params")[: len(self.walls)].copy()
 
     def wall_meshes(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """The walls' current triangle meshes (for drawing)."""
         rows = self.wall_state()
-        tv = self.state.read("tv")
-        tinfo = self.state.read("tinfo")[: int(self.state["gi"][GI_TRIANGLES])]
+        triangle_corners = self.state.read("triangle_corners")
+        triangle_ids = self.state.read("triangle_ids")[: int(self.state["globals_i"][GI_TRIANGLES])]
         out = []
         for idx, wall in enumerate(self.walls):
             if wall.kind == MESH:
-                sel = tinfo[:, 0] == idx
-                verts = tv[: len(sel)][sel].reshape(-1, 3)
+                sel = triangle_ids[:, 0] == idx
+                verts = triangle_corners[: len(sel)][sel].reshape(-1, 3)
                 out.append((verts, np.arange(len(verts)).reshape(-1, 3)))
             else:
                 out.append(wall.draw_mesh(rows[idx]))
@@ -383,11 +384,11 @@ class Simulation:
 
     @property
     def time_s(self) -> float:
-        return float(self.state["gf"][GF_TIME])
+        return float(self.state["globals_f"][GF_TIME])
 
     @property
     def step_count(self) -> int:
-        return int(self.state["gi"][GI_STEP])
+        return int(self.state["globals_i"][GI_STEP])
 
     def _get(self, name):
         return self.state.read(name).astype(float)
@@ -405,54 +406,54 @@ class Simulation:
         return self._get("f")
 
     def torques(self) -> np.ndarray:
-        return self._get("tq")
+        return self._get("torque")
 
     def radii(self) -> np.ndarray:
-        return self._get("prop")[:, RADIUS]
+        return self._get("particle_props")[:, RADIUS]
 
     def masses(self) -> np.ndarray:
-        return self._get("prop")[:, MASS]
+        return self._get("particle_props")[:, MASS]
 
     def material_ids(self) -> np.ndarray:
-        return self.state.read("pint")[:, MAT].copy()
+        return self.state.read("particle_tags")[:, MAT].copy()
 
     def active(self) -> np.ndarray:
         """True for particles still simulated, free or clamped (False: left the domain)."""
-        state = self.state.read("pint")[:, STATE]
+        state = self.state.read("particle_tags")[:, STATE]
         return (state == ACTIVE) | (state == FIXED)
 
     def fixed(self) -> np.ndarray:
         """True for clamped particles (:meth:`set_fixed`)."""
-        return self.state.read("pint")[:, STATE] == FIXED
+        return self.state.read("particle_tags")[:, STATE] == FIXED
 
     @property
     def lost_count(self) -> int:
-        return int(self.state["gi"][GI_LOST])
+        return int(self.state["globals_i"][GI_LOST])
 
     def kinetic_energy(self) -> float:
         """Translational + rotational kinetic energy of the free particles (J; clamped ones,
         moving at a prescribed velocity, are left out)."""
-        prop = self._get("prop")
+        particle_props = self._get("particle_props")
         act = self.active() & ~self.fixed()
         v, w = self.velocities()[act], self.angular_velocities()[act]
-        return float(0.5 * np.sum(prop[act, MASS] * np.sum(v * v, axis=1))
-                     + 0.5 * np.sum(prop[act, INERTIA] * np.sum(w * w, axis=1)))
+        return float(0.5 * np.sum(particle_props[act, MASS] * np.sum(v * v, axis=1))
+                     + 0.5 * np.sum(particle_props[act, INERTIA] * np.sum(w * w, axis=1)))
 
     def contacts(self) -> dict[str, np.ndarray]:
         """Current contacts: ``i``, ``partner`` (particle id, or -1 - wall index for walls,
         or a triangle code), ``is_wall`` and the ``force_n`` (3-vector on particle i)."""
-        hid = self.state.read("hid")
-        hvec = self.state.read("hvec")
-        rows, slots = used_slots(hid[:, 0])
-        partner = hid[rows, 1 + slots]
-        wcap = int(self.state["gi"][GI_WALL_ROWS])
+        contact_partners = self.state.read("contact_partners")
+        contact_history = self.state.read("contact_history")
+        rows, slots = used_slots(contact_partners[:, 0])
+        partner = contact_partners[rows, 1 + slots]
+        wcap = int(self.state["globals_i"][GI_WALL_ROWS])
         wall_of = np.where(partner >= -wcap, -1 - partner, -1)
         if np.any(partner < -wcap):  # triangles -> their mesh wall
-            tinfo = self.state.read("tinfo")
+            triangle_ids = self.state.read("triangle_ids")
             tri = -1 - wcap - partner[partner < -wcap]
-            wall_of[partner < -wcap] = tinfo[tri, 0]
+            wall_of[partner < -wcap] = triangle_ids[tri, 0]
         return {"i": rows, "partner": np.where(partner >= 0, partner, -1 - wall_of),
-                "is_wall": partner < 0, "force_n": hvec[rows, slots, 2].astype(float)}
+                "is_wall": partner < 0, "force_n": contact_history[rows, slots, 2].astype(float)}
 
     def memory_bytes(self) -> dict[str, int]:
         """Bytes held on the device: ``state`` (the engine arrays, what a checkpoint saves) and
@@ -460,15 +461,15 @@ class Simulation:
         return {"state": self.state.nbytes(), "driver": self._driver.nbytes()}
 
     def contact_count(self) -> int:
-        return int(self.state.read("hid")[:, 0].sum())
+        return int(self.state.read("contact_partners")[:, 0].sum())
 
     def stats(self) -> dict:
-        gi = self.state.read("gi")
-        return {**runtime.describe(), "steps": int(gi[GI_STEP]), "rebuilds": int(gi[GI_REBUILDS]),
-                "lost": int(gi[GI_LOST]), "contacts": self.contact_count(),
+        globals_i = self.state.read("globals_i")
+        return {**runtime.describe(), "steps": int(globals_i[GI_STEP]), "rebuilds": int(globals_i[GI_REBUILDS]),
+                "lost": int(globals_i[GI_LOST]), "contacts": self.contact_count(),
                 "parallel": self.parallel, "driver": self.driver, "capacity": dict(self.capacity),
-                "lists": {"neighbours": self.state["nbr"].shape[1] - 1,
-                          "contacts": self.state["hid"].shape[1] - 1}}
+                "lists": {"neighbours": self.state["neighbours"].shape[1] - 1,
+                          "contacts": self.state["contact_partners"].shape[1] - 1}}
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -541,36 +542,36 @@ def _set_particles(host: dict, x, r, mat_ids, materials: MaterialSet, velocities
     mats = list(materials.materials.values())
     mass = np.array([mats[i].density_kg_m3 for i in mat_ids]) * 4.0 / 3.0 * np.pi * r**3
     host["x"][:] = x
-    host["xb"][:] = x
+    host["pos_at_build"][:] = x
     for name, value in (("v", velocities_m_s), ("w", angular_velocities_rad_s)):
         if value is not None:
             host[name][:] = np.asarray(value, float).reshape(n, 3)
-    host["prop"][:] = np.column_stack([r, mass, 0.4 * mass * r**2])
-    host["pint"][:, MAT] = mat_ids
-    host["pint"][:, STATE] = ACTIVE
+    host["particle_props"][:] = np.column_stack([r, mass, 0.4 * mass * r**2])
+    host["particle_tags"][:, MAT] = mat_ids
+    host["particle_tags"][:, STATE] = ACTIVE
 
 
 def _set_globals(host: dict, settings: SimulationSettings, cells: grid.Grid, skin: float,
                  reach: float, capacity: dict, n_walls: int, n_triangles: int) -> None:
-    gf, gi = host["gf"], host["gi"]
-    gf[GF_DT] = settings.time_step_s
-    gf[GF_GRAVITY:GF_GRAVITY + 3] = settings.gravity_m_s2
-    gf[GF_SKIN] = skin
-    gf[GF_CELL] = cells.cell_m
-    gf[GF_DOMAIN_LO:GF_DOMAIN_LO + 3] = cells.lo_m
-    gf[GF_DOMAIN_HI:GF_DOMAIN_HI + 3] = cells.hi_m
-    gf[GF_MAX_SPEED] = settings.max_speed_m_s
-    gf[GF_ROLL_DAMPING] = settings.rolling_damping_ratio
-    gf[GF_REACH] = reach
-    gi[GI_PARTICLES] = len(host["x"])
-    gi[GI_GRID_DIMS:GI_GRID_DIMS + 3] = cells.dims
-    gi[GI_ROLL_MODEL] = ROLLING_MODELS[settings.rolling_model]
-    gi[GI_WALLS] = n_walls
-    gi[GI_TRIANGLES] = n_triangles
-    gi[GI_NEIGHBOUR_CAP], gi[GI_CONTACT_CAP] = capacity["neighbours"], capacity["contacts"]
-    gi[GI_WALL_ROWS] = max(n_walls, 1)
-    gi[GI_CHECK_EVERY] = settings.check_every
-    gi[GI_BAD_PARTICLE] = np.iinfo(np.int32).max
+    globals_f, globals_i = host["globals_f"], host["globals_i"]
+    globals_f[GF_DT] = settings.time_step_s
+    globals_f[GF_GRAVITY:GF_GRAVITY + 3] = settings.gravity_m_s2
+    globals_f[GF_SKIN] = skin
+    globals_f[GF_CELL] = cells.cell_m
+    globals_f[GF_DOMAIN_LO:GF_DOMAIN_LO + 3] = cells.lo_m
+    globals_f[GF_DOMAIN_HI:GF_DOMAIN_HI + 3] = cells.hi_m
+    globals_f[GF_MAX_SPEED] = settings.max_speed_m_s
+    globals_f[GF_ROLL_DAMPING] = settings.rolling_damping_ratio
+    globals_f[GF_REACH] = reach
+    globals_i[GI_PARTICLES] = len(host["x"])
+    globals_i[GI_GRID_DIMS:GI_GRID_DIMS + 3] = cells.dims
+    globals_i[GI_ROLL_MODEL] = ROLLING_MODELS[settings.rolling_model]
+    globals_i[GI_WALLS] = n_walls
+    globals_i[GI_TRIANGLES] = n_triangles
+    globals_i[GI_NEIGHBOUR_CAP], globals_i[GI_CONTACT_CAP] = capacity["neighbours"], capacity["contacts"]
+    globals_i[GI_WALL_ROWS] = max(n_walls, 1)
+    globals_i[GI_CHECK_EVERY] = settings.check_every
+    globals_i[GI_BAD_PARTICLE] = np.iinfo(np.int32).max
 
 
 def _max_overlap_ratio(x: np.ndarray, r: np.ndarray) -> float:

@@ -1,13 +1,35 @@
-"""Engine state: the one table of the arrays the kernels work on, and their layouts.
+"""Engine state: the one table of the arrays the kernels work on, and where their layouts live.
 
-:data:`ARRAYS` lists every array: its kernel-side name (the kernels' parameter, the key of
-:class:`EngineState` and the checkpoint member), a readable name, the element type, the
-shape in terms of :class:`Sizes` and what it holds.  Allocation (:func:`zeros`), the transfer
-to the device (:meth:`EngineState.from_host`), checkpoints and restarts all go through this
-table, and the arguments of a kernel are looked up by its parameter names
-(:meth:`EngineState.args`).  The slot layouts of the small arrays (``prop``, ``pint``, ``gf``,
-``gi``) are the constants below; the wall rows' layout is in :mod:`soil_dem.walls`
-(``W_*``, ``WT_*``), the pair rows' in :mod:`soil_dem.contact.pair_table`.
+:data:`ARRAYS` lists every array: its name (the kernels' parameter, the key of
+:class:`EngineState` and the checkpoint member), the element type, the shape in terms of
+:class:`Sizes` and what it holds.  Allocation (:func:`zeros`), the transfer to the device
+(:meth:`EngineState.from_host`), checkpoints and restarts all go through this table, and the
+arguments of a kernel are looked up by its parameter names (:meth:`EngineState.args`).
+``x``, ``v``, ``w``, ``f`` are the letters every DEM code uses (position, velocity, angular
+velocity, force); every other array is named for what it holds.
+
+The index layouts, each defined in one place (the named slots of an array's last axis):
+
+=================  ==============================================  =========================
+array              slots                                           defined in
+=================  ==============================================  =========================
+particle_props     RADIUS, MASS, INERTIA                           here
+particle_tags      MAT, STATE (INACTIVE / ACTIVE / LOST / FIXED)   here
+globals_f          GF_* (time step, gravity, grid, clock, bonds)   here
+globals_i          GI_* (counts, grid, flags, diagnostics;         here
+                   GI_HALT holds a HALT_* reason)
+wall_params        W_* (geometry, motion, servo), W_WIDTH wide     :mod:`soil_dem.walls`
+wall_tags          WT_KIND (PLANE / AXI / MESH), WT_MAT,           :mod:`soil_dem.walls`
+                   WT_MODE (MODE_*), WT_WIDTH wide
+pair_params        named columns (COLUMNS, :func:`column_index`;   :mod:`soil_dem.contact.pair_table`
+                   the kernels' P_* in :mod:`soil_dem.contact.law`)
+=================  ==============================================  =========================
+
+The parallel driver's own arrays (derived from these, not saved) are described in
+:mod:`soil_dem.drivers`; its per-particle reciprocals ``inverse_props`` have the slots
+``INV_*`` of :mod:`soil_dem.kernels`.  The per-particle lists (``neighbours``,
+``contact_partners``, ``bond_partners``) hold their count in column 0; a contact partner is
+coded as a particle id (>= 0), wall k as -1 - k, mesh triangle t as -1 - GI_WALL_ROWS - t.
 """
 from __future__ import annotations
 
@@ -21,13 +43,13 @@ from . import runtime
 from .contact import pair_table
 from .walls import MESH, MODE_DISABLED, W_WIDTH, WT_KIND, WT_MAT, WT_MODE, WT_WIDTH
 
-# particle scalar properties prop[i, :]
+# particle scalar properties particle_props[i, :]
 RADIUS, MASS, INERTIA = 0, 1, 2  # m, kg, kg m^2
-# particle integer properties pint[i, :]: material index, state
+# particle integer properties particle_tags[i, :]: material index, state
 MAT, STATE = 0, 1
 INACTIVE, ACTIVE, LOST, FIXED = 0, 1, 2, 3  # FIXED: feels forces, moves at its prescribed velocity
 
-# global floats gf[:]
+# global floats globals_f[:]
 GF_DT = 0  # time step (s); 0 while the forces of the initial state are evaluated
 GF_GRAVITY = 1  # gravity, 3 slots (m/s^2)
 GF_SKIN = 4  # Verlet skin (m): lists are rebuilt when anything moved more than half of it
@@ -40,7 +62,7 @@ GF_REACH = 17  # largest JKR release distance (m): contacts are looked for this 
 GF_BOND_KN, GF_BOND_KT = 18, 19  # bond stiffness per unit area, normal / shear (N/m^3)
 GF_BOND_SIGMA, GF_BOND_TAU = 20, 21  # critical bond stresses, normal / shear (Pa)
 GF_SIZE = 24  # slots 15, 16, 22, 23 unused
-# global ints gi[:]
+# global ints globals_i[:]
 GI_PARTICLES = 0  # particles
 GI_GRID_DIMS = 1  # grid cells per axis, 3 slots
 GI_STEP = 4  # steps taken
@@ -81,7 +103,6 @@ class Sizes:
 @dataclass(frozen=True)
 class ArraySpec:
     name: str  # kernel-side name
-    title: str  # readable name
     dtype: str  # REAL or INT
     shape: tuple  # Sizes field names (optionally "+1") or ints
     vec3: bool  # elements are 3-vectors (a trailing axis of 3 on the host)
@@ -89,53 +110,53 @@ class ArraySpec:
 
 
 ARRAYS = (
-    ArraySpec("x", "position_m", REAL, ("particles",), True, "particle centres (m)"),
-    ArraySpec("v", "velocity_m_s", REAL, ("particles",), True, "velocities (m/s)"),
-    ArraySpec("w", "angular_velocity_rad_s", REAL, ("particles",), True, "spins (rad/s)"),
-    ArraySpec("f", "force_n", REAL, ("particles",), True, "total force of the last step (N)"),
-    ArraySpec("tq", "torque_n_m", REAL, ("particles",), True, "total torque of the last step (N m)"),
-    ArraySpec("roll", "rolling_resistance_n_m", REAL, ("particles",), False,
+    ArraySpec("x", REAL, ("particles",), True, "positions of the particle centres (m)"),
+    ArraySpec("v", REAL, ("particles",), True, "velocities (m/s)"),
+    ArraySpec("w", REAL, ("particles",), True, "angular velocities (rad/s)"),
+    ArraySpec("f", REAL, ("particles",), True, "total forces of the last step (N)"),
+    ArraySpec("torque", REAL, ("particles",), True, "total torques of the last step (N m)"),
+    ArraySpec("roll_resistance", REAL, ("particles",), False,
               "type A rolling resistance: sum of mu_r F R_i over the contacts (N m), applied "
               "in the kicks as a spin deceleration"),
-    ArraySpec("xb", "position_at_build_m", REAL, ("particles",), True,
+    ArraySpec("pos_at_build", REAL, ("particles",), True,
               "positions the neighbour lists were built from (m)"),
-    ArraySpec("bid", "bond_partners", INT, ("particles", "bonds+1"), False,
+    ArraySpec("bond_partners", INT, ("particles", "bonds+1"), False,
               "[bond count, partner ids]: each bond stored once, by its lower-id particle"),
-    ArraySpec("bst", "bond_state", INT, ("particles", "bonds"), False,
+    ArraySpec("bond_state", INT, ("particles", "bonds"), False,
               "contact.bond INTACT / BROKEN_NORMAL / BROKEN_SHEAR"),
-    ArraySpec("bvec", "bond_loads", REAL, ("particles", "bonds", 4), True,
+    ArraySpec("bond_loads", REAL, ("particles", "bonds", 4), True,
               "normal force, shear force (N), twisting, bending moment (N m) on the lower-id particle"),
-    ArraySpec("brad", "bond_radius_m", REAL, ("particles", "bonds"), False, "bond radii (m)"),
-    ArraySpec("prop", "particle_properties", REAL, ("particles", 3), False,
+    ArraySpec("bond_radius", REAL, ("particles", "bonds"), False, "bond radii (m)"),
+    ArraySpec("particle_props", REAL, ("particles", 3), False,
               "radius (m), mass (kg), moment of inertia (kg m^2): slots RADIUS, MASS, INERTIA"),
-    ArraySpec("pint", "particle_ids", INT, ("particles", 2), False,
+    ArraySpec("particle_tags", INT, ("particles", 2), False,
               "material index, state (INACTIVE / ACTIVE / LOST / FIXED): slots MAT, STATE"),
-    ArraySpec("nbr", "neighbours", INT, ("particles", "neighbours+1"), False,
+    ArraySpec("neighbours", INT, ("particles", "neighbours+1"), False,
               "[count, ids]: Verlet list of the particles j > i and triangle codes near i"),
-    ArraySpec("hid", "contact_partners", INT, ("particles", "contacts+1"), False,
+    ArraySpec("contact_partners", INT, ("particles", "contacts+1"), False,
               "[count, partner codes]: particle id >= 0, wall k -1 - k, triangle t -1 - wall rows - t"),
-    ArraySpec("hflag", "contact_touched", INT, ("particles", "contacts"), False,
+    ArraySpec("contact_touched", INT, ("particles", "contacts"), False,
               "1 for a contact resolved in this step; the others are dropped"),
-    ArraySpec("hvec", "contact_history", REAL, ("particles", "contacts", 3), True,
+    ArraySpec("contact_history", REAL, ("particles", "contacts", 3), True,
               "tangential spring (m), EPSD rolling spring (N m), last contact force on i (N)"),
-    ArraySpec("cell_count", "cell_end", INT, ("cells",), False,
-              "end of each cell's range in cell_idx (a fill pointer while the grid is built)"),
-    ArraySpec("cell_start", "cell_start", INT, ("cells",), False, "start of each cell's range in cell_idx"),
-    ArraySpec("cell_idx", "particles_by_cell", INT, ("particles",), False,
+    ArraySpec("cell_end", INT, ("cells",), False,
+              "end of each cell's range in cell_particles (a fill pointer while the grid is built)"),
+    ArraySpec("cell_start", INT, ("cells",), False, "start of each cell's range in cell_particles"),
+    ArraySpec("cell_particles", INT, ("particles",), False,
               "particle ids sorted by cell, ascending inside a cell"),
-    ArraySpec("pair", "pair_parameters", REAL, ("materials", "materials", pair_table.WIDTH), False,
+    ArraySpec("pair_params", REAL, ("materials", "materials", pair_table.WIDTH), False,
               "contact parameters of each material pair: contact.pair_table.COLUMNS"),
-    ArraySpec("wf", "wall_parameters", REAL, ("wall_rows", W_WIDTH), False,
+    ArraySpec("wall_params", REAL, ("wall_rows", W_WIDTH), False,
               "geometry, motion and servo of each wall: walls.W_*"),
-    ArraySpec("wi", "wall_ids", INT, ("wall_rows", WT_WIDTH), False, "kind, material, mode: walls.WT_*"),
-    ArraySpec("wout", "wall_loads", REAL, ("wall_rows", 6), False,
+    ArraySpec("wall_tags", INT, ("wall_rows", WT_WIDTH), False, "kind, material, mode: walls.WT_*"),
+    ArraySpec("wall_loads", REAL, ("wall_rows", 6), False,
               "force (N) and torque about the wall's reference point (N m) from the particles"),
-    ArraySpec("tv", "triangle_vertices_m", REAL, ("triangle_rows", 3), True,
+    ArraySpec("triangle_corners", REAL, ("triangle_rows", 3), True,
               "current corners of every mesh triangle (m)"),
-    ArraySpec("tinfo", "triangle_ids", INT, ("triangle_rows", 4), False,
+    ArraySpec("triangle_ids", INT, ("triangle_rows", 4), False,
               "wall index and the three vertex ids (shared edges and vertices count once)"),
-    ArraySpec("gf", "global_floats", REAL, (GF_SIZE,), False, "slots G_*: time step, clock, grid, bonds"),
-    ArraySpec("gi", "global_ints", INT, (GI_SIZE,), False, "slots I_*: counts, grid, flags, diagnostics"),
+    ArraySpec("globals_f", REAL, (GF_SIZE,), False, "slots GF_*: time step, clock, grid, bonds"),
+    ArraySpec("globals_i", INT, (GI_SIZE,), False, "slots GI_*: counts, grid, flags, diagnostics"),
 )
 SPECS = {spec.name: spec for spec in ARRAYS}
 
@@ -173,7 +194,7 @@ def sizes_of(host: dict[str, np.ndarray]) -> Sizes:
         arr = np.asarray(host[spec.name])
         kind = "f" if spec.dtype == REAL else "i"
         if arr.dtype.kind != kind or arr.ndim != len(spec.shape) + spec.vec3:
-            raise ValueError(f"engine array {spec.name} ({spec.title}) is {arr.dtype} with shape "
+            raise ValueError(f"engine array {spec.name} is {arr.dtype} with shape "
                              f"{arr.shape}; expected {spec.dtype} with axes {_axes(spec)}")
         for dim, length in zip(spec.shape, arr.shape):
             if isinstance(dim, str):
@@ -185,7 +206,7 @@ def sizes_of(host: dict[str, np.ndarray]) -> Sizes:
     for spec in ARRAYS:
         shape = np.shape(host[spec.name])
         if shape != host_shape(spec, sizes):
-            raise ValueError(f"engine array {spec.name} ({spec.title}) has shape {shape}; expected "
+            raise ValueError(f"engine array {spec.name} has shape {shape}; expected "
                              f"{host_shape(spec, sizes)} (axes {_axes(spec)})")
     return sizes
 
@@ -197,54 +218,54 @@ def _axes(spec: ArraySpec) -> str:
 def check_indices(host: dict[str, np.ndarray], sizes: Sizes) -> None:
     """Refuse host arrays whose counts and indices point outside the arrays (the kernels do
     not check bounds): a restart must not trust a file.  ValueError naming the array."""
-    gi, n = host["gi"], sizes.particles
+    globals_i, n = host["globals_i"], sizes.particles
 
     def within(name: str, values, low: int, high: int) -> None:
         values = np.asarray(values)
         if values.size and (values.min() < low or values.max() >= high):
-            raise ValueError(f"engine array {name} ({SPECS[name].title}) holds indices outside "
-                             f"[{low}, {high})")
+            raise ValueError(f"engine array {name} holds indices outside [{low}, {high})")
 
     expected = {GI_PARTICLES: n, GI_NEIGHBOUR_CAP: sizes.neighbours, GI_CONTACT_CAP: sizes.contacts,
                 GI_WALL_ROWS: sizes.wall_rows}
     for slot, value in expected.items():
-        if gi[slot] != value:
-            raise ValueError(f"engine array gi slot {slot} = {gi[slot]}, the arrays need {value}")
-    n_walls, n_tri = int(gi[GI_WALLS]), int(gi[GI_TRIANGLES])
-    within("gi", [n_walls], 0, sizes.wall_rows + 1)
-    within("gi", [n_tri], 0, sizes.triangle_rows + 1)
-    dims = gi[GI_GRID_DIMS:GI_GRID_DIMS + 3]
-    if dims.min() < 1 or int(np.prod(dims.astype(np.int64))) != sizes.cells or gi[GI_CHECK_EVERY] < 1:
-        raise ValueError(f"engine array gi: grid {dims.tolist()} for {sizes.cells} cells")
-    gf = host["gf"]
-    if not (np.all(np.isfinite(gf)) and gf[GF_CELL] > 0 and np.all(np.isfinite(host["xb"]))):
-        raise ValueError("engine arrays gf / xb: non-finite values or a grid cell <= 0")
-    within("pint", host["pint"][:, MAT], 0, sizes.materials)
-    within("pint", host["pint"][:, STATE], INACTIVE, FIXED + 1)
-    wi = host["wi"][:n_walls]
-    within("wi", wi[:, WT_KIND], 0, MESH + 1)
-    within("wi", wi[:, WT_MAT], 0, sizes.materials)
-    within("wi", wi[:, WT_MODE], 0, MODE_DISABLED + 1)
-    within("tinfo", host["tinfo"][:n_tri, 0], 0, n_walls)
-    for name, capacity in (("nbr", sizes.neighbours), ("hid", sizes.contacts), ("bid", sizes.bonds)):
+        if globals_i[slot] != value:
+            raise ValueError(f"engine array globals_i slot {slot} = {globals_i[slot]}, the arrays need {value}")
+    n_walls, n_tri = int(globals_i[GI_WALLS]), int(globals_i[GI_TRIANGLES])
+    within("globals_i", [n_walls], 0, sizes.wall_rows + 1)
+    within("globals_i", [n_tri], 0, sizes.triangle_rows + 1)
+    dims = globals_i[GI_GRID_DIMS:GI_GRID_DIMS + 3]
+    if dims.min() < 1 or int(np.prod(dims.astype(np.int64))) != sizes.cells or globals_i[GI_CHECK_EVERY] < 1:
+        raise ValueError(f"engine array globals_i: grid {dims.tolist()} for {sizes.cells} cells")
+    globals_f = host["globals_f"]
+    if not (np.all(np.isfinite(globals_f)) and globals_f[GF_CELL] > 0 and np.all(np.isfinite(host["pos_at_build"]))):
+        raise ValueError("engine arrays globals_f / pos_at_build: non-finite values or a grid cell <= 0")
+    within("particle_tags", host["particle_tags"][:, MAT], 0, sizes.materials)
+    within("particle_tags", host["particle_tags"][:, STATE], INACTIVE, FIXED + 1)
+    wall_tags = host["wall_tags"][:n_walls]
+    within("wall_tags", wall_tags[:, WT_KIND], 0, MESH + 1)
+    within("wall_tags", wall_tags[:, WT_MAT], 0, sizes.materials)
+    within("wall_tags", wall_tags[:, WT_MODE], 0, MODE_DISABLED + 1)
+    within("triangle_ids", host["triangle_ids"][:n_tri, 0], 0, n_walls)
+    for name, capacity in (("neighbours", sizes.neighbours), ("contact_partners", sizes.contacts),
+                           ("bond_partners", sizes.bonds)):
         counts = host[name][:, 0]
         within(name, counts, 0, capacity + 1)
         codes = host[name][:, 1:][np.arange(capacity)[None, :] < counts[:, None]]
-        if name == "bid":  # partner ids
+        if name == "bond_partners":  # partner ids
             within(name, codes, 0, n)
             continue
         # particle ids >= 0, wall k as -1 - k (contacts only), triangle t as -1 - wall rows - t
         within(name, codes, -sizes.wall_rows - n_tri, n)
         walls = -1 - codes[(codes < 0) & (codes >= -sizes.wall_rows)]
-        within(name, walls, 0, n_walls if name == "hid" else 0)
+        within(name, walls, 0, n_walls if name == "contact_partners" else 0)
     within("cell_start", host["cell_start"], 0, n + 1)
-    within("cell_count", host["cell_count"], 0, n + 1)
-    within("cell_idx", host["cell_idx"], 0, max(n, 1))
+    within("cell_end", host["cell_end"], 0, n + 1)
+    within("cell_particles", host["cell_particles"], 0, max(n, 1))
 
 
 def used_slots(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(row, slot) of every used entry of a per-particle list whose counts are ``counts``
-    (the first column of ``nbr``, ``hid``, ``bid``), in row order."""
+    (the first column of ``neighbours``, ``contact_partners``, ``bond_partners``), in row order."""
     rows = np.repeat(np.arange(len(counts)), counts)
     slots = np.concatenate([np.arange(c) for c in counts]) if counts.sum() else np.zeros(0, int)
     return rows, slots
@@ -293,24 +314,25 @@ class EngineState:
         self.version += 1
 
     def resize_lists(self, *, neighbours: int | None = None, contacts: int | None = None) -> None:
-        """Give the per-particle lists another capacity: the neighbour lists (``nbr``) and the
-        contact histories (``hid``, ``hflag``, ``hvec``); the used entries are kept (the caller
-        makes sure they fit), ``gi`` records the capacities."""
-        gi = self._arrays["gi"]
+        """Give the per-particle lists another capacity: the neighbour lists (``neighbours``) and
+        the contact histories (``contact_partners``, ``contact_touched``, ``contact_history``);
+        the used entries are kept (the caller makes sure they fit), ``globals_i`` records the
+        capacities."""
+        globals_i = self._arrays["globals_i"]
         plans = []
         if neighbours is not None:
-            plans.append((("nbr",), neighbours, GI_NEIGHBOUR_CAP))
+            plans.append((("neighbours",), neighbours, GI_NEIGHBOUR_CAP))
         if contacts is not None:
-            plans.append((("hid", "hflag", "hvec"), contacts, GI_CONTACT_CAP))
+            plans.append((("contact_partners", "contact_touched", "contact_history"), contacts, GI_CONTACT_CAP))
         for names, capacity, slot in plans:
             for name in names:
                 old = self.read(name)
-                extra = 1 if name in ("nbr", "hid") else 0
+                extra = 1 if name in ("neighbours", "contact_partners") else 0
                 new = np.zeros((old.shape[0], capacity + extra, *old.shape[2:]), old.dtype)
                 keep = min(old.shape[1], capacity + extra)
                 new[:, :keep] = old[:, :keep]
                 self.replace(name, new)
-            gi[slot] = capacity
+            globals_i[slot] = capacity
 
     def args(self, kernel) -> list:
         """The arrays ``kernel`` takes, in its parameter order."""

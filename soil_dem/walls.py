@@ -74,21 +74,21 @@ class Wall:
         return np.zeros(3)
 
     def rows(self, material_index: int) -> tuple[np.ndarray, np.ndarray]:
-        wf = np.zeros(W_WIDTH)
-        wf[:W_VEL] = self.geometry_row()
-        wf[W_VEL:W_VEL + 3] = self.velocity_m_s
-        wf[W_OMEGA:W_OMEGA + 3] = self.angular_velocity_rad_s
+        wall_params = np.zeros(W_WIDTH)
+        wall_params[:W_VEL] = self.geometry_row()
+        wall_params[W_VEL:W_VEL + 3] = self.velocity_m_s
+        wall_params[W_OMEGA:W_OMEGA + 3] = self.angular_velocity_rad_s
         centre = self.reference_point() if self.rotation_centre_m is None else self.rotation_centre_m
-        wf[W_CENTRE:W_CENTRE + 3] = centre
-        wi = np.zeros(WT_WIDTH, dtype=np.int32)
-        wi[WT_KIND], wi[WT_MAT] = self.kind, material_index
+        wall_params[W_CENTRE:W_CENTRE + 3] = centre
+        wall_tags = np.zeros(WT_WIDTH, dtype=np.int32)
+        wall_tags[WT_KIND], wall_tags[WT_MAT] = self.kind, material_index
         if self.servo is not None:
-            wi[WT_MODE] = MODE_SERVO
-            wf[W_SERVO_TARGET] = self.servo.target_force_n
-            wf[W_SERVO_GAIN] = self.servo.gain_m_s_per_n
-            wf[W_SERVO_VMAX] = self.servo.max_speed_m_s
-            wf[W_SERVO_AXIS:W_SERVO_AXIS + 3] = _unit(self.servo.axis, "servo.axis")
-        return wf, wi
+            wall_tags[WT_MODE] = MODE_SERVO
+            wall_params[W_SERVO_TARGET] = self.servo.target_force_n
+            wall_params[W_SERVO_GAIN] = self.servo.gain_m_s_per_n
+            wall_params[W_SERVO_VMAX] = self.servo.max_speed_m_s
+            wall_params[W_SERVO_AXIS:W_SERVO_AXIS + 3] = _unit(self.servo.axis, "servo.axis")
+        return wall_params, wall_tags
 
 
 @dataclass
@@ -258,22 +258,22 @@ class TriangleMesh(Wall):
 
 
 def pack_walls(walls: list[Wall], material_index) -> dict[str, np.ndarray]:
-    """The walls' rows of the engine state: ``wf`` / ``wi`` (one row per wall, at least one)
-    and the mesh triangles ``tv`` (corners) / ``tinfo`` (wall, vertex ids; at least one row).
+    """The walls' rows of the engine state: ``wall_params`` / ``wall_tags`` (one row per wall, at least one)
+    and the mesh triangles ``triangle_corners`` (corners) / ``triangle_ids`` (wall, vertex ids; at least one row).
     ``material_index(name)`` gives a material's index."""
     rows = max(len(walls), 1)
-    wf, wi = np.zeros((rows, W_WIDTH)), np.zeros((rows, WT_WIDTH), np.int32)
+    wall_params, wall_tags = np.zeros((rows, W_WIDTH)), np.zeros((rows, WT_WIDTH), np.int32)
     corners, ids = [], []
     vertex_base = 0
     for k, wall in enumerate(walls):
-        wf[k], wi[k] = wall.rows(material_index(wall.material))
+        wall_params[k], wall_tags[k] = wall.rows(material_index(wall.material))
         if wall.kind == MESH:
             corners.append(wall.vertices_m[wall.triangles])
             ids.append(np.column_stack([np.full(len(wall.triangles), k), wall.triangles + vertex_base]))
             vertex_base += len(wall.vertices_m)
-    return {"wf": wf, "wi": wi,
-            "tv": np.concatenate(corners) if corners else np.zeros((1, 3, 3)),
-            "tinfo": np.concatenate(ids).astype(np.int32) if ids else np.zeros((1, 4), np.int32)}
+    return {"wall_params": wall_params, "wall_tags": wall_tags,
+            "triangle_corners": np.concatenate(corners) if corners else np.zeros((1, 3, 3)),
+            "triangle_ids": np.concatenate(ids).astype(np.int32) if ids else np.zeros((1, 4), np.int32)}
 
 
 def triangle_count(walls: list[Wall]) -> int:
@@ -337,14 +337,14 @@ def _vec(arr: ti.template(), w, k):
 
 
 @ti.func
-def analytic_closest(wf: ti.template(), wi: ti.template(), w, pos):
+def analytic_closest(wall_params: ti.template(), wall_tags: ti.template(), w, pos):
     """(distance, unit normal towards the particle, closest point) for plane / axisymmetric."""
-    origin = _vec(wf, w, W_ORIGIN)
-    axis = _vec(wf, w, W_AXIS)
+    origin = _vec(wall_params, w, W_ORIGIN)
+    axis = _vec(wall_params, w, W_AXIS)
     dist = 0.0
     normal = axis
     point = pos
-    if wi[w, WT_KIND] == PLANE:
+    if wall_tags[w, WT_KIND] == PLANE:
         dist = (pos - origin).dot(axis)
         point = pos - dist * axis
     else:
@@ -360,7 +360,7 @@ def analytic_closest(wf: ti.template(), wi: ti.template(), w, pos):
             if ti.abs(axis[0]) > 0.9:
                 helper = ti.Vector([0.0, 1.0, 0.0])
             e_r = axis.cross(helper).normalized()
-        r0, z0, r1, z1 = wf[w, W_RHO0], wf[w, W_Z0], wf[w, W_RHO1], wf[w, W_Z1]
+        r0, z0, r1, z1 = wall_params[w, W_RHO0], wall_params[w, W_Z0], wall_params[w, W_RHO1], wall_params[w, W_Z1]
         seg_r, seg_z = r1 - r0, z1 - z0
         t = ((rho - r0) * seg_r + (z - z0) * seg_z) / (seg_r * seg_r + seg_z * seg_z)
         t = ti.math.clamp(t, 0.0, 1.0)
@@ -410,8 +410,8 @@ def triangle_closest(a, b, c, p):
 
 
 @ti.func
-def wall_velocity_at(wf: ti.template(), w, point):
-    return _vec(wf, w, W_VEL) + _vec(wf, w, W_OMEGA).cross(point - _vec(wf, w, W_CENTRE))
+def wall_velocity_at(wall_params: ti.template(), w, point):
+    return _vec(wall_params, w, W_VEL) + _vec(wall_params, w, W_OMEGA).cross(point - _vec(wall_params, w, W_CENTRE))
 
 
 @ti.func

@@ -89,13 +89,14 @@ def test_file_is_a_plain_npz_with_a_json_header(saved):
         assert npz.files[0] == checkpoint.HEADER
         header = json.loads(npz[checkpoint.HEADER].tobytes())
         assert set(npz.files) == {checkpoint.HEADER} | {spec.name for spec in ARRAYS}
-    assert header["format"] == "soil_dem checkpoint" and header["format_version"] == 1
+    assert header["format"] == "soil_dem checkpoint" and header["format_version"] == 2
     assert header["step_count"] == 600 and header["time_s"] == pytest.approx(600 * 1e-5)
     assert header["walls"][-1]["type"] == "TriangleMesh" and len(header["walls"][-1]["vertices_m"]) == 9
     assert header["walls"][-2]["servo"]["target_force_n"] == 0.05
     assert [m["name"] for m in header["materials"]["materials"]] == ["p", "w"]
     assert header["settings"]["rolling_model"] == "epsd"
-    assert header["arrays"]["x"] == {"title": "position_m", "dtype": "float64", "shape": [60, 3]}
+    assert header["arrays"]["x"] == {"holds": "positions of the particle centres (m)", "dtype": "float64",
+                                     "shape": [60, 3]}
     assert oct(os.stat(path).st_mode & 0o777) == "0o644"
 
 
@@ -169,16 +170,33 @@ def _rewritten(path, tmp_path, edit_header=None, edit_arrays=None):
     return out
 
 
+def test_version_1_checkpoint_with_the_former_array_names_restarts_bit_identically(saved, tmp_path):
+    """Files written before the arrays were renamed (format version 1: ``gf``, ``hid``, ...)."""
+    old_name = {new: old for old, new in checkpoint.VERSION_1_NAMES.items()}
+    path = _rewritten(saved[0], tmp_path, edit_header=lambda h: h.update(format_version=1),
+                      edit_arrays=lambda a: a.update({old_name.get(k, k): a.pop(k) for k in list(a)}))
+    with np.load(path, allow_pickle=False) as npz:
+        assert {"gf", "gi", "hid", "wf", "pint"} <= set(npz.files) and "globals_f" not in npz.files
+    _, reference, walls = saved
+    again = sd.Simulation.restart(path)
+    assert again.step_count == 600 and [wall_to_dict(w) for w in again.walls] == walls
+    again.run(steps=300)
+    for observe in ("positions", "velocities", "angular_velocities", "wall_forces"):
+        np.testing.assert_array_equal(getattr(again, observe)(), getattr(reference, observe)())
+    np.testing.assert_array_equal(again.bonds()["normal_force_n"], reference.bonds()["normal_force_n"])
+    assert set(checkpoint.VERSION_1_NAMES.values()) <= {spec.name for spec in ARRAYS}
+
+
 def test_future_version_is_refused(saved, tmp_path):
     path = _rewritten(saved[0], tmp_path, edit_header=lambda h: h.update(format_version=7))
     _refused(path, "version 7 not supported")
 
 
 def test_inconsistent_contents_are_refused(saved, tmp_path):
-    path = _rewritten(saved[0], tmp_path, edit_arrays=lambda a: a.pop("hvec"))
-    _refused(path, "damaged soil_dem checkpoint: engine arrays: missing hvec")
-    path = _rewritten(saved[0], tmp_path, edit_arrays=lambda a: a.update(hflag=a["hflag"][:, :3]))
-    _refused(path, "damaged soil_dem checkpoint: engine array hflag .* has shape")
+    path = _rewritten(saved[0], tmp_path, edit_arrays=lambda a: a.pop("contact_history"))
+    _refused(path, "damaged soil_dem checkpoint: engine arrays: missing contact_history")
+    path = _rewritten(saved[0], tmp_path, edit_arrays=lambda a: a.update(contact_touched=a["contact_touched"][:, :3]))
+    _refused(path, "damaged soil_dem checkpoint: engine array contact_touched has shape")
     path = _rewritten(saved[0], tmp_path, edit_header=lambda h: h["settings"].update(time_step_s=-1.0))
     _refused(path, "damaged soil_dem checkpoint: settings.time_step_s = -1.0 must be > 0")
     path = _rewritten(saved[0], tmp_path, edit_header=lambda h: h["scalars"].pop("capacity"))
@@ -219,17 +237,17 @@ def _set(name, index, value):
 
 
 @pytest.mark.parametrize("name, index, value, message", [
-    ("nbr", (0, 0), 10_000, r"nbr \(neighbours\) holds indices outside \[0, "),
-    ("hid", (0, 0), 1, r"hid \(contact_partners\) holds indices outside"),  # with a stale partner
-    ("bid", (0, 1), 60, r"bid \(bond_partners\) holds indices outside \[0, 60\)"),
-    ("pint", (5, 0), 2, r"pint \(particle_ids\) holds indices outside \[0, 2\)"),
-    ("cell_idx", 3, -1, r"cell_idx \(particles_by_cell\) holds indices outside"),
-    ("gi", 16, 3, "gi slot 16 = 3, the arrays need"),
+    ("neighbours", (0, 0), 10_000, r"neighbours holds indices outside \[0, "),
+    ("contact_partners", (0, 0), 1, r"contact_partners holds indices outside"),  # with a stale partner
+    ("bond_partners", (0, 1), 60, r"bond_partners holds indices outside \[0, 60\)"),
+    ("particle_tags", (5, 0), 2, r"particle_tags holds indices outside \[0, 2\)"),
+    ("cell_particles", 3, -1, r"cell_particles holds indices outside"),
+    ("globals_i", 16, 3, "globals_i slot 16 = 3, the arrays need"),
 ])
 def test_indices_out_of_range_are_refused(saved, tmp_path, name, index, value, message):
     """The kernels do not check bounds: a restart checks every count and index first."""
     def edit(arrays):
         _set(name, index, value)(arrays)
-        if name == "hid":  # a contact with a particle that does not exist
-            arrays["hid"][0, 1] = 60
+        if name == "contact_partners":  # a contact with a particle that does not exist
+            arrays["contact_partners"][0, 1] = 60
     _refused(_rewritten(saved[0], tmp_path, edit_arrays=edit), "damaged soil_dem checkpoint: engine array " + message)

@@ -25,27 +25,27 @@ def test_every_array_is_a_kernel_argument_and_every_kernel_argument_is_in_the_ta
         import inspect
         params = list(inspect.signature(kernel.__wrapped__).parameters)
         assert params == [*kernel_arrays(kernel), *scalars]
-    assert len({spec.title for spec in ARRAYS}) == len(ARRAYS)  # readable names are unique
+    assert len({spec.name for spec in ARRAYS}) == len(ARRAYS)
 
 
 def test_allocation_follows_the_table():
     host = zeros(SIZES)
     assert list(host) == [spec.name for spec in ARRAYS]
-    assert host["nbr"].shape == (5, 8) and host["hvec"].shape == (5, 4, 3, 3)
-    assert host["bvec"].shape == (5, 2, 4, 3) and host["pair"].shape[:2] == (3, 3)
-    assert host["x"].dtype == np.float64 and host["gi"].dtype == np.int32
+    assert host["neighbours"].shape == (5, 8) and host["contact_history"].shape == (5, 4, 3, 3)
+    assert host["bond_loads"].shape == (5, 2, 4, 3) and host["pair_params"].shape[:2] == (3, 3)
+    assert host["x"].dtype == np.float64 and host["globals_i"].dtype == np.int32
     assert sizes_of(host) == SIZES
-    assert host_shape(SPECS["tv"], SIZES) == (1, 3, 3)
+    assert host_shape(SPECS["triangle_corners"], SIZES) == (1, 3, 3)
 
 
 def test_sizes_of_names_what_does_not_fit():
     host = zeros(SIZES)
-    with pytest.raises(ValueError, match="engine arrays: missing hid; unknown extra"):
-        sizes_of({**{k: v for k, v in host.items() if k != "hid"}, "extra": np.zeros(1)})
-    with pytest.raises(ValueError, match=r"engine array hflag \(contact_touched\) has shape \(5, 3\); "
+    with pytest.raises(ValueError, match="engine arrays: missing contact_partners; unknown extra"):
+        sizes_of({**{k: v for k, v in host.items() if k != "contact_partners"}, "extra": np.zeros(1)})
+    with pytest.raises(ValueError, match=r"engine array contact_touched has shape \(5, 3\); "
                                          r"expected \(5, 4\)"):
-        sizes_of({**host, "hflag": np.zeros((5, 3), np.int32)})
-    with pytest.raises(ValueError, match=r"engine array x \(position_m\) is int32 .* expected real"):
+        sizes_of({**host, "contact_touched": np.zeros((5, 3), np.int32)})
+    with pytest.raises(ValueError, match=r"engine array x is int32 .* expected real"):
         sizes_of({**host, "x": np.zeros((5, 3), np.int32)})
 
 

@@ -26,7 +26,7 @@ from .pair_table import column_index
 from .rolling import CONSTANT_TORQUE, SDS, epsd, sds
 from .tangential import mindlin_tangential, mindlin_tangential_fast
 
-# the columns of pair[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
+# the columns of pair_params[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
 P_E = column_index("youngs_modulus_pa")
 P_G = column_index("shear_modulus_pa")
 P_BETA = column_index("damping_beta")
@@ -44,13 +44,13 @@ P_GAMMA_ROLL = column_index("rolling_damping_n_s_m")
 
 
 @ti.func
-def break_overlap(pair: ti.template(), ma, mb, r_eff):
+def break_overlap(pair_params: ti.template(), ma, mb, r_eff):
     """Overlap below which an existing contact is released (0, or JKR's d_c < 0)."""
-    return pair[ma, mb, P_DC] * ti.pow(r_eff, 1.0 / 3.0)
+    return pair_params[ma, mb, P_DC] * ti.pow(r_eff, 1.0 / 3.0)
 
 
 @ti.func
-def rolling_resistance(pair: ti.template(), ma, mb, rolling_model, mu_r, normal_force, spring_r, n, omega_rel,
+def rolling_resistance(pair_params: ti.template(), ma, mb, rolling_model, mu_r, normal_force, spring_r, n, omega_rel,
                        r_eff, k_n, inertia_roll, rolling_damping, dt):
     """(EPSD or SDS torque on i, type A rolling-resistance force mu_r F, updated rolling spring) of
     the pair's rolling model, F the convention's normal force; nothing when mu_r = 0."""
@@ -60,8 +60,8 @@ def rolling_resistance(pair: ti.template(), ma, mb, rolling_model, mu_r, normal_
         if rolling_model == CONSTANT_TORQUE:
             rolling_force = mu_r * normal_force
         elif rolling_model == SDS:
-            torque_i, spring_r = sds(spring_r, n, omega_rel, r_eff, pair[ma, mb, P_K_ROLL],
-                                     pair[ma, mb, P_GAMMA_ROLL], mu_r, normal_force, dt)
+            torque_i, spring_r = sds(spring_r, n, omega_rel, r_eff, pair_params[ma, mb, P_K_ROLL],
+                                     pair_params[ma, mb, P_GAMMA_ROLL], mu_r, normal_force, dt)
         else:
             torque_i, spring_r = epsd(spring_r, n, omega_rel, mu_r, normal_force, r_eff, k_n, inertia_roll,
                                       rolling_damping, dt)
@@ -69,7 +69,7 @@ def rolling_resistance(pair: ti.template(), ma, mb, rolling_model, mu_r, normal_
 
 
 @ti.func
-def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
+def contact_law(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
                 spring_t, spring_r, omega_i, omega_j, inertia_roll, m_tangential, rolling_model,
                 rolling_damping, dt):
     """Force on i, EPSD or SDS rolling torque on i (-it on j), the type A rolling-resistance
@@ -79,8 +79,8 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     ``n`` points from the partner to particle i; ``v_rel`` is the velocity of i's contact
     point relative to the partner's.  For a wall pass omega_j = wall spin.
     """
-    e_eff, g_eff, beta = pair[ma, mb, P_E], pair[ma, mb, P_G], pair[ma, mb, P_BETA]
-    mu_s, mu_r, gamma = pair[ma, mb, P_MU_S], pair[ma, mb, P_MU_R], pair[ma, mb, P_GAMMA]
+    e_eff, g_eff, beta = pair_params[ma, mb, P_E], pair_params[ma, mb, P_G], pair_params[ma, mb, P_BETA]
+    mu_s, mu_r, gamma = pair_params[ma, mb, P_MU_S], pair_params[ma, mb, P_MU_R], pair_params[ma, mb, P_GAMMA]
     f_el, a = elastic_normal(d, r_eff, e_eff, gamma)
     # EDEM's stiffnesses use the overlap, not the JKR contact radius: sqrt(R* d) (0 in a neck)
     a_hertz = ti.sqrt(r_eff * ti.max(d, 0.0))
@@ -89,57 +89,58 @@ def contact_law(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     v_n = v_rel.dot(n)
     f_n = f_el - damping_coefficient(beta, k_n, m_eff) * v_n
     coulomb_normal = 4.0 * e_eff * a * a * a / (3.0 * r_eff)  # repulsive part of F_JKR
-    if pair[ma, mb, P_CONVENTION] == LAMMPS:
+    if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
         coulomb_normal = lammps_critical_normal_force(f_el, f_n, gamma, r_eff)
     v_t = v_rel - v_n * n
     eta_t = damping_coefficient(beta, k_t, m_eff)
     eta_t = eta_t / (1.0 + eta_t * dt / m_tangential)
     f_t, spring_t = mindlin_tangential(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
-    torque_i, rolling_force, spring_r = rolling_resistance(pair, ma, mb, rolling_model, mu_r, coulomb_normal,
+    torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,
                                                            inertia_roll, rolling_damping, dt)
     return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r
 
 
 @ti.func
-def released(pair: ti.template(), ma, mb, d, inv_r_eff):
+def released(pair_params: ti.template(), ma, mb, d, inv_r_eff):
     """:func:`break_overlap` without a cube root or a division: d <= d_c(R*) as
     d^3 / R* <= (d_c / R*^(1/3))^3 (both sides <= 0 where it matters; the parallel driver's
     form)."""
-    return d < 0.0 and d * d * d * inv_r_eff <= pair[ma, mb, P_DC3]
+    return d < 0.0 and d * d * d * inv_r_eff <= pair_params[ma, mb, P_DC3]
 
 
 @ti.func
-def contact_law_fast(pair: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff, m_eff, spring_t,
+def contact_law_fast(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff, m_eff, spring_t,
                      spring_r, omega_i, omega_j, inv_inertia_roll, inv_m_tangential, rolling_model,
                      rolling_damping, dt):
     """:func:`contact_law` as the parallel driver evaluates it: the pair's constants
     precomputed, reciprocals of the effective radius, rolling inertia and tangential mass
     passed in, no pow, a third of the square roots and divisions.  The same law, equal to
     rounding (tests compare the two)."""
-    e_eff, beta, mu_s, mu_r = pair[ma, mb, P_E], pair[ma, mb, P_BETA], pair[ma, mb, P_MU_S], pair[ma, mb, P_MU_R]
-    jkr_c = pair[ma, mb, P_JKR_C]
+    e_eff, beta = pair_params[ma, mb, P_E], pair_params[ma, mb, P_BETA]
+    mu_s, mu_r = pair_params[ma, mb, P_MU_S], pair_params[ma, mb, P_MU_R]
+    jkr_c = pair_params[ma, mb, P_JKR_C]
     a_hertz = ti.sqrt(r_eff * ti.max(d, 0.0))
     a = a_hertz
     attraction = 0.0
     if jkr_c > 0.0:
         root = jkr_root(d, r_eff, jkr_c)
         a = root * root
-        attraction = pair[ma, mb, P_JKR_A] * a * root
+        attraction = pair_params[ma, mb, P_JKR_A] * a * root
     coulomb_normal = (4.0 / 3.0) * e_eff * a * a * a * inv_r_eff  # repulsive part of F_JKR
     k_n = 2.0 * e_eff * a_hertz
     v_n = v_rel.dot(n)
     eta_n = damping_coefficient(beta, k_n, m_eff)
     f_n = coulomb_normal - attraction - eta_n * v_n
-    if pair[ma, mb, P_CONVENTION] == LAMMPS:
+    if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
         coulomb_normal = lammps_critical_normal_force(coulomb_normal - attraction, f_n,
-                                                      pair[ma, mb, P_GAMMA], r_eff)
+                                                      pair_params[ma, mb, P_GAMMA], r_eff)
     v_t = v_rel - v_n * n
-    eta_t = eta_n * pair[ma, mb, P_T_DAMP]  # sqrt(St m*) = sqrt(4 G* / E*) sqrt(Sn m*)
+    eta_t = eta_n * pair_params[ma, mb, P_T_DAMP]  # sqrt(St m*) = sqrt(4 G* / E*) sqrt(Sn m*)
     eta_t = eta_t / (1.0 + eta_t * dt * inv_m_tangential)
-    k_t = 8.0 * pair[ma, mb, P_G] * a_hertz
+    k_t = 8.0 * pair_params[ma, mb, P_G] * a_hertz
     f_t, spring_t = mindlin_tangential_fast(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
-    torque_i, rolling_force, spring_r = rolling_resistance(pair, ma, mb, rolling_model, mu_r, coulomb_normal,
+    torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,
                                                            1.0 / inv_inertia_roll, rolling_damping, dt)
     return f_n * n + f_t, torque_i, rolling_force, spring_t, spring_r

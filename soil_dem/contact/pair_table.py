@@ -2,7 +2,7 @@
 
 :data:`COLUMNS` is the one definition of the table: each column's name (with its unit), what
 it holds and how it is computed from the two materials and their interaction.  The engine
-packs the table with :meth:`PairTable.from_materials` into ``pair[a, b, column]``, the kernels
+packs the table with :meth:`PairTable.from_materials` into ``pair_params[a, b, column]``, the kernels
 read a column through :func:`column_index` (see :mod:`soil_dem.contact.law`), and host-side
 estimates read :meth:`PairTable.row`.  Adding a pair parameter is one :class:`PairColumn`
 here plus the law that uses it.
