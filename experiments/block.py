@@ -2,7 +2,7 @@
 unconfined compression or direct tension, giving a strength and a crack pattern.
 
 The paper models the compacted, stratified saline layer with EDEM's Hertz-Mindlin with
-bonding (parallel bonds, eq. 13-14, ``[bonds]`` = :class:`soil_dem.settings.BondSettings`).
+bonding (parallel bonds, eq. 13-14, ``[bonds]`` = :class:`soil_dem.settings.BondSpec`).
 The paper gives no test of the bonded material itself; this is the usual one for a
 cemented / compacted soil, the unconfined compression test on a 2:1 cylinder (the paper
 fidelity is the standard 39.1 mm x 80 mm specimen, quick a 20 mm x 40 mm one).
@@ -55,7 +55,7 @@ import numpy as np
 from soil_dem.config import material_set
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
-from soil_dem.settings import BondSettings, SimulationSettings
+from soil_dem.settings import BondSpec, SimulationSpec
 
 from .common import (
     BondTracker,
@@ -169,9 +169,9 @@ class BlockSetup:
     particles: ParticleSpec = field(default_factory=_bonded_grains)
     pour: PourSpec = field(default_factory=lambda: PourSpec(surplus_fraction=0.15))
     fill: SettleSpec = field(default_factory=_pack_settle)
-    bonds: BondSettings = field(default_factory=BondSettings)
+    bonds: BondSpec = field(default_factory=BondSpec)
     loading: LoadingSpec = field(default_factory=LoadingSpec)
-    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
 
 
 FIDELITIES = {
@@ -201,32 +201,32 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
 
 def parse(config: dict) -> tuple[BlockSetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(BlockSetup, config)
+    setup = parse_sections(BlockSetup, config)
     mats = material_set(config)
-    check_materials(mats, **{"specimen.mould_material": test.specimen.mould_material,
-                             "loading.platen_material": test.loading.platen_material,
-                             "particles.material": test.particles.material})
-    r_max = max(test.particles.radii_m)
-    s = test.specimen
+    check_materials(mats, **{"specimen.mould_material": setup.specimen.mould_material,
+                             "loading.platen_material": setup.loading.platen_material,
+                             "particles.material": setup.particles.material})
+    r_max = max(setup.particles.radii_m)
+    s = setup.specimen
     if s.diameter_m < 6 * r_max or s.height_m < 6 * r_max:
         raise ValueError(f"specimen.diameter_m = {s.diameter_m} / specimen.height_m = {s.height_m}: "
                          f"at least 3 particle diameters ({6 * r_max:g} m) each way are needed")
-    if test.loading.glued and 2 * grip_thickness(test) >= 0.6 * s.height_m:
-        raise ValueError(f"loading.grip_thickness_m = {grip_thickness(test):g} m: the two grips "
+    if setup.loading.glued and 2 * grip_thickness(setup) >= 0.6 * s.height_m:
+        raise ValueError(f"loading.grip_thickness_m = {grip_thickness(setup):g} m: the two grips "
                          f"would take more than 60 % of specimen.height_m = {s.height_m}")
-    return test, mats
+    return setup, mats
 
 
-def grip_thickness(test: BlockSetup) -> float:
-    return test.loading.grip_thickness_m or 3.0 * max(test.particles.radii_m)
+def grip_thickness(setup: BlockSetup) -> float:
+    return setup.loading.grip_thickness_m or 3.0 * max(setup.particles.radii_m)
 
 
-def packing_materials(test: BlockSetup, mats: MaterialSet) -> MaterialSet:
+def packing_materials(setup: BlockSetup, mats: MaterialSet) -> MaterialSet:
     """The materials used while packing: the soil-soil surface energy off unless
     ``specimen.pack_with_cohesion``."""
-    if test.specimen.pack_with_cohesion:
+    if setup.specimen.pack_with_cohesion:
         return mats
-    name = test.particles.material
+    name = setup.particles.material
     out = MaterialSet(dict(mats.materials), dict(mats.interactions))
     pair = mats.interaction(name, name)
     out.interactions[pair.key] = dataclasses.replace(pair, surface_energy_j_m2=0.0)
@@ -235,27 +235,27 @@ def packing_materials(test: BlockSetup, mats: MaterialSet) -> MaterialSet:
 
 # ----------------------------------------------------------------------------- stages
 
-def pack(test: BlockSetup, mats: MaterialSet, seed: int, progress: bool = True):
+def pack(setup: BlockSetup, mats: MaterialSet, seed: int, progress: bool = True):
     """Pour the grains into the mould, settle them and trim the top at the specimen height;
     returns (positions, radii, info)."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Cylinder, Disk
-    s, p = test.specimen, test.particles
+    s, p = setup.specimen, setup.particles
     dist = p.distribution
     radius = s.diameter_m / 2
-    volume = s.area_m2 * s.height_m * (1.0 + test.pour.surplus_fraction)
-    count = p.count_for_volume(volume, test.pour.assumed_packing_fraction)
-    packing, top = fill_cylinder(radius, 0.0, count, dist, seed, test.pour.spacing_factor)
-    pack_mats = packing_materials(test, mats)
-    settings, note = fit_time_step(test.simulation, pack_mats, p.material, min(dist.radii_m))
+    volume = s.area_m2 * s.height_m * (1.0 + setup.pour.surplus_fraction)
+    count = p.count_for_volume(volume, setup.pour.assumed_packing_fraction)
+    packing, top = fill_cylinder(radius, 0.0, count, dist, seed, setup.pour.spacing_factor)
+    pack_mats = packing_materials(setup, mats)
+    settings, note = fit_time_step(setup.simulation, pack_mats, p.material, min(dist.radii_m))
     walls = [Cylinder(s.mould_material, origin_m=(0, 0, 0), radius_m=radius, height_m=top, name="mould"),
              Disk(s.mould_material, origin_m=(0, 0, 0), radius_m=radius, name="base")]
     reach = radius + 4 * max(dist.radii_m)
     sim = Simulation(pack_mats, positions_m=packing.positions_m, radii_m=packing.radii_m,
                      material=p.material, walls=walls, settings=settings,
-                     velocities_m_s=random_velocities(count, test.pour.initial_speed_m_s, seed),
+                     velocities_m_s=random_velocities(count, setup.pour.initial_speed_m_s, seed),
                      domain_min_m=(-reach, -reach, -reach), domain_max_m=(reach, reach, top + reach))
-    monitor = settle(sim, test.fill, label=f"block pack ({count} grains)", progress=progress)
+    monitor = settle(sim, setup.fill, label=f"block pack ({count} grains)", progress=progress)
     act = sim.active()
     x, r = sim.positions()[act], sim.radii()[act]
     keep = x[:, 2] <= s.height_m
@@ -269,16 +269,16 @@ def pack(test: BlockSetup, mats: MaterialSet, seed: int, progress: bool = True):
     return x, r, info
 
 
-def bonded_simulation(test: BlockSetup, mats: MaterialSet, positions_m, radii_m):
+def bonded_simulation(setup: BlockSetup, mats: MaterialSet, positions_m, radii_m):
     """The loading simulation: the packed grains at rest on the base, the top platen parked
     above them (disabled with glued ends), bonds formed; returns (sim, info)."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Disk
-    s, ld = test.specimen, test.loading
+    s, ld = setup.specimen, setup.loading
     x, r = np.asarray(positions_m, float), np.asarray(radii_m, float)
     if len(x) < 2:
         raise ValueError("the specimen has fewer than two grains")
-    settings, note = fit_time_step(test.simulation, mats, test.particles.material, float(r.min()))
+    settings, note = fit_time_step(setup.simulation, mats, setup.particles.material, float(r.min()))
     radius = s.diameter_m / 2
     r_max = float(r.max())
     top = float((x[:, 2] + r).max())
@@ -287,18 +287,18 @@ def bonded_simulation(test: BlockSetup, mats: MaterialSet, positions_m, radii_m)
              Disk(ld.platen_material, origin_m=(0, 0, top + r_max), radius_m=plate, name="platen")]
     reach = radius * 1.5 + 6 * r_max
     height = top * (1.0 + 2.0 * ld.max_strain) + 10 * r_max
-    sim = Simulation(mats, positions_m=x, radii_m=r, material=test.particles.material, walls=walls,
+    sim = Simulation(mats, positions_m=x, radii_m=r, material=setup.particles.material, walls=walls,
                      settings=settings, domain_min_m=(-reach, -reach, -4 * r_max),
                      domain_max_m=(reach, reach, height))
     sim.set_wall_enabled(PLATEN, False)
-    n_bonds = sim.form_bonds(**test.bonds.form_kwargs(r), materials=(test.particles.material,))
+    n_bonds = sim.form_bonds(**setup.bonds.form_kwargs(r), materials=(setup.particles.material,))
     return sim, {"bonds_formed": n_bonds, "bonds_per_grain": 2.0 * n_bonds / len(x),
                  "time_step_note": note}
 
 
-def relax(sim, test: BlockSetup) -> dict:
+def relax(sim, setup: BlockSetup) -> dict:
     """Let the freshly bonded specimen find its equilibrium (cohesion and gravity on)."""
-    ld = test.loading
+    ld = setup.loading
     monitor = SettleMonitor(ld.relax_speed_m_s, 0.02)
     t0 = sim.time_s
     if ld.relax_max_s > 0:
@@ -318,13 +318,13 @@ def _grips(sim, thickness_m: float):
     return low, high, float(x[high, 2].min() - x[low, 2].max())
 
 
-def load(sim, test: BlockSetup, progress: bool = False, recorder=None) -> dict:
+def load(sim, setup: BlockSetup, progress: bool = False, recorder=None) -> dict:
     """Load the bonded specimen to ``loading.max_strain`` (or past failure); returns the
     samples, the bond tracker and the loading geometry.  Strain is the end displacement over
     the specimen height between the platens, or over the gauge length between the glued grips
     (the grips are rigid)."""
-    ld = test.loading
-    area = test.specimen.area_m2
+    ld = setup.loading
+    area = setup.specimen.area_m2
     sign = 1.0 if ld.mode == "compression" else -1.0  # +: loading sense
     act = sim.active()
     x, r = sim.positions(), sim.radii()
@@ -332,7 +332,7 @@ def load(sim, test: BlockSetup, progress: bool = False, recorder=None) -> dict:
     m = sim.masses()
     height = float((x[act, 2] + r[act]).max() - (x[act, 2] - r[act]).min())
     if ld.glued:
-        low, high, length = _grips(sim, grip_thickness(test))
+        low, high, length = _grips(sim, grip_thickness(setup))
         if np.intersect1d(low, high).size or length <= 0:
             raise ValueError("loading.grip_thickness_m: the two grips overlap")
         speed = ld.strain_rate_per_s * length
@@ -406,9 +406,9 @@ def load(sim, test: BlockSetup, progress: bool = False, recorder=None) -> dict:
 
 # ----------------------------------------------------------------------------- measurement
 
-def reduce_curve(samples: dict, test: BlockSetup) -> dict:
+def reduce_curve(samples: dict, setup: BlockSetup) -> dict:
     """Binned stress-strain curve, strength, modulus and failure status."""
-    ld = test.loading
+    ld = setup.loading
     strain, stress = samples["strain"], samples["stress_pa"]
     if len(strain) == 0:
         raise ValueError("no loading samples")
@@ -448,7 +448,7 @@ def reduce_curve(samples: dict, test: BlockSetup) -> dict:
     }
 
 
-def crack_pattern(sim, tracker: BondTracker, test: BlockSetup) -> dict:
+def crack_pattern(sim, tracker: BondTracker, setup: BlockSetup) -> dict:
     """Where and how the bonds broke under load: midpoints (at the end of the run), modes,
     strain at breaking, the bond axes against the loading axis (z) and the best-fit crack
     plane.  Bonds already broken when loading began (relaxation) are counted apart."""
@@ -494,25 +494,25 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
               progress: bool = True) -> dict:
     """Pack, bond and load one block; write result.json, curve.csv, broken_bonds.csv and
     block.png to ``out_dir`` and, with ``record``, a rerun recording of the loading."""
-    test, mats = parse(config)
+    setup, mats = parse(config)
     seed = int(config.get("seed", 1))
     fidelity = config.get("fidelity", "?")
     wall_start = time.perf_counter()
-    x, r, pack_info = pack(test, mats, seed, progress)
+    x, r, pack_info = pack(setup, mats, seed, progress)
     pack_wall = time.perf_counter() - wall_start
-    sim, bond_info = bonded_simulation(test, mats, x, r)
-    relaxed = relax(sim, test)
-    recorder = _BlockRecording(record, sim, test.loading.frame_interval_s) if record else None
+    sim, bond_info = bonded_simulation(setup, mats, x, r)
+    relaxed = relax(sim, setup)
+    recorder = _BlockRecording(record, sim, setup.loading.frame_interval_s) if record else None
     try:
-        loaded = load(sim, test, progress, recorder)
+        loaded = load(sim, setup, progress, recorder)
     except BaseException:
         if recorder:
             recorder.close(success=False)
         raise
     if recorder:
         recorder.close()
-    curve = reduce_curve(loaded["samples"], test)
-    crack = crack_pattern(sim, loaded["tracker"], test)
+    curve = reduce_curve(loaded["samples"], setup)
+    crack = crack_pattern(sim, loaded["tracker"], setup)
     warnings = [n for n in (pack_info["time_step_note"], bond_info["time_step_note"]) if n]
     if not pack_info["pack_settled"]:
         warnings.append("the packing had not settled within fill.max_time_s")
@@ -520,19 +520,19 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
         warnings.append(f"top and bottom end forces differ by {100 * curve['end_force_mismatch_at_peak']:.0f} % "
                         "at the peak: not quasi-static; lower loading.strain_rate_per_s")
     if curve["status"] == "strain_limit":
-        warnings.append(f"no clear failure (a {100 * test.loading.failure_drop:g} % drop after the "
+        warnings.append(f"no clear failure (a {100 * setup.loading.failure_drop:g} % drop after the "
                         f"peak) up to a strain of {curve['max_strain']:.3g}: the strength is the "
                         "largest stress in that range (ASTM D2166)")
     if crack["broken"] == 0:
         warnings.append(f"no bond broke: the strength is carried by the contacts, not the bonds (a "
-                        f"bond breaks in pure tension after {test.bonds.breaking_stretch_m:.3g} m of "
+                        f"bond breaks in pure tension after {setup.bonds.breaking_stretch_m:.3g} m of "
                         "stretch with these bond parameters)")
     lost = sim.lost_count
     if lost:
         warnings.append(f"{lost} grains left the domain")
     result = {
-        "mode": test.loading.mode,
-        "ends": "glued" if test.loading.glued else "platens",
+        "mode": setup.loading.mode,
+        "ends": "glued" if setup.loading.glued else "platens",
         "status": curve["status"],
         "strength_kpa": curve["strength_kpa"],
         **{k: v for k, v in curve.items() if k not in ("status", "strength_kpa", "curve")},
@@ -540,11 +540,11 @@ def run_block(config: dict, out_dir: str | Path | None = None, record: str | Pat
                   "broken": crack["broken"], "broken_before_loading": crack["broken_before_loading"],
                   "broken_tension": crack["broken_tension"],
                   "broken_shear": crack["broken_shear"], "broken_fraction": crack["broken_fraction"],
-                  "breaking_stretch_m": test.bonds.breaking_stretch_m},
+                  "breaking_stretch_m": setup.bonds.breaking_stretch_m},
         "crack": {k: v for k, v in crack.items() if k != "rows"},
         "strain_length_m": loaded["strain_length_m"],
-        "specimen": {"diameter_m": test.specimen.diameter_m, "height_m": loaded["initial_height_m"],
-                     "area_m2": test.specimen.area_m2, "grains": sim.n, **pack_info},
+        "specimen": {"diameter_m": setup.specimen.diameter_m, "height_m": loaded["initial_height_m"],
+                     "area_m2": setup.specimen.area_m2, "grains": sim.n, **pack_info},
         "relaxation": relaxed,
         "loading_speed_m_s": loaded["speed_m_s"],
         "grips": loaded["grips"],

@@ -31,13 +31,13 @@ def resolve_config(defaults: dict, preset_name: str, overrides: list[str] | dict
     return apply_overrides(config, overrides or [])
 
 
-def experiment_config(test, fidelities: dict, fidelity: str, preset_name: str, overrides,
+def experiment_config(setup, fidelities: dict, fidelity: str, preset_name: str, overrides,
                       seed: int, config_file: str | Path | None = None) -> dict:
     """Test defaults + fidelity + preset materials + a TOML ``config_file`` (same keys as
     the resolved configuration) + ``--set`` overrides."""
     if fidelity not in fidelities:
         raise ValueError(f"fidelity = {fidelity!r}: allowed {', '.join(fidelities)}")
-    base = to_dict(test)
+    base = to_dict(setup)
     for section, values in fidelities[fidelity].items():
         base[section].update(copy.deepcopy(values))
     base["fidelity"] = fidelity

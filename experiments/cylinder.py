@@ -160,17 +160,17 @@ def symmetry_materials(mats, soil: str):
 WALL = 0  # the cylinder is the first wall of the simulation
 
 
-def form_heap(sim, test, geometry: CylinderSpec, *, label: str, progress: bool, recorder) -> dict:
+def form_heap(sim, setup, geometry: CylinderSpec, *, label: str, progress: bool, recorder) -> dict:
     """Fill (settle inside the cylinder), lift the cylinder clear, let the heap settle."""
-    d_max = test.particles.largest_diameter_m
-    filled = settle(sim, test.fill, label=f"{label} fill", progress=progress, recorder=recorder)
+    d_max = setup.particles.largest_diameter_m
+    filled = settle(sim, setup.fill, label=f"{label} fill", progress=progress, recorder=recorder)
     fill_top = _highest_top(sim)
     fill_end_s = sim.time_s
     sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, geometry.lift_speed_m_s))
     clear_at = geometry.clearance_grain_diameters * d_max
     curve = []
     standing = {"at_rim_m": None}
-    still = SettleMonitor(test.fill.settle_speed_m_s, 0.0)
+    still = SettleMonitor(setup.fill.settle_speed_m_s, 0.0)
 
     lift_s = (geometry.height_m + clear_at) / geometry.lift_speed_m_s
     bar = Progress(lift_s, f"{label} lift", progress)
@@ -194,7 +194,7 @@ def form_heap(sim, test, geometry: CylinderSpec, *, label: str, progress: bool, 
     cleared = standing["at_rim_m"] is not None or (curve[-1][1] > _highest_top(sim) + clear_at if curve else False)
     sim.set_wall_enabled(WALL, False)  # taken away
     lift_end_s = sim.time_s
-    monitor = settle(sim, test.run, label=f"{label} heap", progress=progress, recorder=recorder)
+    monitor = settle(sim, setup.run, label=f"{label} heap", progress=progress, recorder=recorder)
     ended_by = "settled" if monitor.settled(sim) else "max_time"
     if not cleared:
         ended_by = "not_cleared"

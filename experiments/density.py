@@ -38,7 +38,7 @@ import numpy as np
 from soil_dem.config import material_set
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet
-from soil_dem.settings import SimulationSettings
+from soil_dem.settings import SimulationSpec
 
 from .common import check_materials, experiment_config, parse_sections
 from .specimen import (
@@ -107,7 +107,7 @@ class DensitySetup:
     pour: PourSpec = field(default_factory=PourSpec)
     inverse: InverseSpec = field(default_factory=InverseSpec)
     run: SettleSpec = field(default_factory=_default_density_run)
-    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
 
 
 FIDELITIES = {
@@ -148,43 +148,43 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
 
 def parse(config: dict) -> tuple[DensitySetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(DensitySetup, config)
+    setup = parse_sections(DensitySetup, config)
     mats = material_set(config)
-    check_materials(mats, **{"ring.material": test.ring.material,
-                             "ring.base_material": test.ring.base_material,
-                             "particles.material": test.particles.material})
-    r_max = max(test.particles.radii_m)
-    if test.ring.diameter_m < 4 * r_max:
-        raise ValueError(f"ring.diameter_m = {test.ring.diameter_m} is smaller than two of the "
+    check_materials(mats, **{"ring.material": setup.ring.material,
+                             "ring.base_material": setup.ring.base_material,
+                             "particles.material": setup.particles.material})
+    r_max = max(setup.particles.radii_m)
+    if setup.ring.diameter_m < 4 * r_max:
+        raise ValueError(f"ring.diameter_m = {setup.ring.diameter_m} is smaller than two of the "
                          f"largest particles (radius {r_max} m)")
-    return test, mats
+    return setup, mats
 
 
-def particle_count(test: DensitySetup) -> int:
-    poured = test.ring.volume_m3 * (1.0 + test.pour.surplus_fraction)
-    return test.particles.count_for_volume(poured, test.pour.assumed_packing_fraction)
+def particle_count(setup: DensitySetup) -> int:
+    poured = setup.ring.volume_m3 * (1.0 + setup.pour.surplus_fraction)
+    return setup.particles.count_for_volume(poured, setup.pour.assumed_packing_fraction)
 
 
-def build(test: DensitySetup, mats: MaterialSet, seed: int):
+def build(setup: DensitySetup, mats: MaterialSet, seed: int):
     """The simulation: ring (with its collar) on a base plate, particles on a lattice inside."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Cylinder, Disk
-    ring, p = test.ring, test.particles
+    ring, p = setup.ring, setup.particles
     dist = p.distribution
     r_max, r_min = max(dist.radii_m), min(dist.radii_m)
     radius = ring.diameter_m / 2
-    packing, column_top = fill_cylinder(radius, 0.0, particle_count(test), dist, seed,
-                                        test.pour.spacing_factor)
+    packing, column_top = fill_cylinder(radius, 0.0, particle_count(setup), dist, seed,
+                                        setup.pour.spacing_factor)
     top = max(column_top, ring.height_m) + 2 * r_max
     walls = [Cylinder(ring.material, origin_m=(0, 0, 0), radius_m=radius, height_m=top,
                       name="ring"),  # ring and collar in one piece: no seam at the rim
              Disk(ring.base_material, origin_m=(0, 0, 0), radius_m=radius, name="base")]
-    settings, note = fit_time_step(test.simulation, mats, p.material, r_min)
+    settings, note = fit_time_step(setup.simulation, mats, p.material, r_min)
     pad = radius + 4 * r_max
     sim = Simulation(mats, positions_m=packing.positions_m, radii_m=packing.radii_m,
                      material=p.material, walls=walls, settings=settings,
                      velocities_m_s=random_velocities(len(packing.radii_m),
-                                                      test.pour.initial_speed_m_s, seed),
+                                                      setup.pour.initial_speed_m_s, seed),
                      domain_min_m=(-pad, -pad, -4 * r_max), domain_max_m=(pad, pad, top + 4 * r_max))
     return sim, note
 
@@ -244,21 +244,21 @@ def next_particle_density(history: list[tuple[float, float]], target: float) -> 
     return rho_k * target / bulk_k
 
 
-def _pour(test: DensitySetup, mats: MaterialSet, seed: int, density: float, record, progress: bool,
+def _pour(setup: DensitySetup, mats: MaterialSet, seed: int, density: float, record, progress: bool,
           label: str) -> dict:
     """One pour, settle and strike-off at particle density ``density``."""
     wall_start = time.perf_counter()
-    p = test.particles
-    sim, note = build(test, with_density(mats, p.material, density), seed)
-    recorder = _DensityRecording(record, sim, test.run.frame_interval_s) if record else None
-    monitor = settle(sim, test.run, label=label, progress=progress, recorder=recorder)
+    p = setup.particles
+    sim, note = build(setup, with_density(mats, p.material, density), seed)
+    recorder = _DensityRecording(record, sim, setup.run.frame_interval_s) if record else None
+    monitor = settle(sim, setup.run, label=label, progress=progress, recorder=recorder)
     ended_by = "settled" if monitor.settled(sim) else "max_time"
     act = sim.active()
-    m = measure(sim.positions()[act], sim.radii()[act], sim.masses()[act], test.ring, density)
+    m = measure(sim.positions()[act], sim.radii()[act], sim.masses()[act], setup.ring, density)
     kept = np.zeros(sim.n, bool)
     kept[np.flatnonzero(act)[m.pop("kept")]] = True
     if recorder:
-        recorder.finish(sim, kept, test.ring)
+        recorder.finish(sim, kept, setup.ring)
     m.update({
         "particles_poured": sim.n,
         "particles_lost": int((~act).sum()),
@@ -278,23 +278,23 @@ def run_density(config: dict, out_dir: str | Path | None = None, record: str | P
                 progress: bool = True) -> dict:
     """Run the ring-cutter test (and the inverse if a target is set); write result.json and
     profile.csv to ``out_dir``.  A recording holds the last pour."""
-    test, mats = parse(config)
+    setup, mats = parse(config)
     seed = int(config.get("seed", 1))
     fidelity = config.get("fidelity", "?")
     wall_start = time.perf_counter()
-    material = test.particles.material
+    material = setup.particles.material
     density = mats.materials[material].density_kg_m3
-    target = float(test.inverse.target_bulk_density_kg_m3)
+    target = float(setup.inverse.target_bulk_density_kg_m3)
     runs = []
     while True:
         k = len(runs)
         label = f"density ({fidelity}, seed {seed}, particle density {density:.0f} kg/m3)"
-        run = _pour(test, mats, seed, density, record, progress, label)
+        run = _pour(setup, mats, seed, density, record, progress, label)
         runs.append(run)
         if target <= 0:
             break
         error = run["bulk_density_kg_m3"] / target - 1.0
-        if abs(error) <= test.inverse.tolerance or k >= test.inverse.max_iterations:
+        if abs(error) <= setup.inverse.tolerance or k >= setup.inverse.max_iterations:
             break
         if run["bulk_density_kg_m3"] <= 0:
             break
@@ -308,23 +308,23 @@ def run_density(config: dict, out_dir: str | Path | None = None, record: str | P
             f"rim {final['packing_fraction_above_rim']:.3f} vs {final['packing_fraction_clipped']:.3f} "
             "in the ring); raise pour.surplus_fraction or particles.count")
     if final["ended_by"] != "settled":
-        warnings.append(f"the packing had not settled after run.max_time_s = {test.run.max_time_s} s")
+        warnings.append(f"the packing had not settled after run.max_time_s = {setup.run.max_time_s} s")
     if final["time_step_note"]:
         warnings.append(final["time_step_note"])
-    r_max = max(test.particles.radii_m)
-    ratio = test.ring.diameter_m / (2 * r_max)
+    r_max = max(setup.particles.radii_m)
+    ratio = setup.ring.diameter_m / (2 * r_max)
     if ratio < 10:
         warnings.append(f"ring diameter / largest particle diameter = {ratio:.1f} < 10: the wall "
                         "zone lowers the packing fraction noticeably")
     inverse = None
     if target > 0:
         rel = final["bulk_density_kg_m3"] / target - 1.0
-        converged = abs(rel) <= test.inverse.tolerance
+        converged = abs(rel) <= setup.inverse.tolerance
         inverse = {
             "target_bulk_density_kg_m3": target,
             "converged": converged,
             "relative_error": rel,
-            "tolerance": test.inverse.tolerance,
+            "tolerance": setup.inverse.tolerance,
             "iterations": [{k: r[k] for k in ("particle_density_kg_m3", "bulk_density_kg_m3",
                                               "packing_fraction", "particles", "fill_status",
                                               "ended_by", "simulated_s", "wall_s")}
@@ -342,8 +342,8 @@ def run_density(config: dict, out_dir: str | Path | None = None, record: str | P
         "material_density_kg_m3": mats.materials[material].density_kg_m3,
         "target_bulk_density_kg_m3": target if target > 0 else None,
         "inverse": inverse,
-        "ring": {"diameter_m": test.ring.diameter_m, "height_m": test.ring.height_m,
-                 "volume_cm3": test.ring.volume_m3 * 1e6,
+        "ring": {"diameter_m": setup.ring.diameter_m, "height_m": setup.ring.height_m,
+                 "volume_cm3": setup.ring.volume_m3 * 1e6,
                  "diameter_to_largest_particle": ratio},
         "layers": final["layers"],
         "warnings": warnings,

@@ -72,10 +72,10 @@ def run_export(args) -> int:
     from .campaign import check_output_folder
     if args.test == "collapse":
         config = lammps_decks.collapse_config(args.preset, args.overrides, args.seed, args.config_file, args.fidelity)
-        test, _ = lammps_decks.parse_collapse(config)
+        setup, _ = lammps_decks.parse_collapse(config)
     else:
         config = repose.default_config(args.fidelity, args.preset, args.overrides, args.seed, args.config_file)
-        test, _ = repose.parse(config)
+        setup, _ = repose.parse(config)
     if args.print_config:
         print(json.dumps(config, indent=2))
         return 0
@@ -85,7 +85,7 @@ def run_export(args) -> int:
         raise ValueError(f"--ranks = {args.ranks} must be >= 1")
     check_output_folder(args.out)
     options = ExportOptions(reference_speed_m_s=args.reference_speed_m_s, damping=args.damping,
-                            rolling_damping_ratio=test.simulation.rolling_damping_ratio)
+                            rolling_damping_ratio=setup.simulation.rolling_damping_ratio)
     exported = lammps_decks.export_test(args.test, config, args.out, options)
     for warning in exported.warnings:
         print(f"warning: {warning}", file=sys.stderr)

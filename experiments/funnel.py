@@ -105,14 +105,14 @@ def walls(geometry: FunnelSpec) -> list:
                         height_m=f.height_m, name="funnel")]
 
 
-def form_heap(sim, test, geometry: FunnelSpec, *, label: str, progress: bool, recorder) -> dict:
+def form_heap(sim, setup, geometry: FunnelSpec, *, label: str, progress: bool, recorder) -> dict:
     """Let the charge pour through the funnel; how the pour ended and what stayed inside."""
     outlet_z = geometry.outlet_height_m
 
     def in_funnel(s) -> int:
         return int(np.sum(s.positions()[s.active()][:, 2] > outlet_z))
 
-    monitor = settle(sim, test.run, label=f"{label} pour", progress=progress, recorder=recorder,
+    monitor = settle(sim, setup.run, label=f"{label} pour", progress=progress, recorder=recorder,
                      status=lambda s: f"in funnel {in_funnel(s):6d}/{s.n}")
     retained = in_funnel(sim)
     ended_by = "max_time"

@@ -40,7 +40,7 @@ import numpy as np
 from soil_dem.config import from_dict, load_toml, material_set, to_dict
 from soil_dem.lammps import deck
 from soil_dem.lammps.export import EXPORT_FILE, MATERIALS_FILE, TYPES_FILE, export_simulation, walls_lines, write_script
-from soil_dem.settings import SimulationSettings
+from soil_dem.settings import SimulationSpec
 
 from . import cylinder, repose
 from .common import check_materials, check_number, experiment_config, parse_sections
@@ -78,7 +78,7 @@ class CollapseSetup:
     collapse: CollapseSpec = field(default_factory=CollapseSpec)
     particles: ParticleSpec = field(default_factory=lambda: ParticleSpec(count=5000))
     measurement: MeasurementSpec = field(default_factory=MeasurementSpec)
-    simulation: SimulationSettings = field(default_factory=lambda: SimulationSettings(rolling_model="epsd"))
+    simulation: SimulationSpec = field(default_factory=lambda: SimulationSpec(rolling_model="epsd"))
 
 
 def collapse_config(preset_name: str = "saline-soil", overrides=None, seed: int = 1,
@@ -88,21 +88,21 @@ def collapse_config(preset_name: str = "saline-soil", overrides=None, seed: int 
 
 
 def parse_collapse(config: dict) -> tuple[CollapseSetup, object]:
-    test = parse_sections(CollapseSetup, config)
+    setup = parse_sections(CollapseSetup, config)
     mats = material_set(config)
-    check_materials(mats, **{"particles.material": test.particles.material,
-                             "collapse.floor_material": test.collapse.floor_material})
-    if test.particles.count < 1:
-        raise ValueError(f"particles.count = {test.particles.count} must be an integer >= 1")
-    return test, mats
+    check_materials(mats, **{"particles.material": setup.particles.material,
+                             "collapse.floor_material": setup.collapse.floor_material})
+    if setup.particles.count < 1:
+        raise ValueError(f"particles.count = {setup.particles.count} must be an integer >= 1")
+    return setup, mats
 
 
-def build_collapse(test: CollapseSetup, mats, seed: int):
+def build_collapse(setup: CollapseSetup, mats, seed: int):
     """The soil_dem simulation of the column at rest on its floor."""
     from soil_dem.particles import BoxRegion, fill_region
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Plane
-    c, p = test.collapse, test.particles
+    c, p = setup.collapse, setup.particles
     d_max = p.largest_diameter_m
     spacing = c.spacing_factor * d_max
     per_row = max(1, int((c.column_width_m - d_max) / spacing) + 1)
@@ -114,17 +114,17 @@ def build_collapse(test: CollapseSetup, mats, seed: int):
     w = c.domain_half_width_m
     return Simulation(mats, positions_m=packing.positions_m, radii_m=packing.radii_m, material=p.material,
                       walls=[Plane(c.floor_material, point_m=(0, 0, 0), normal=(0, 0, 1), name="floor")],
-                      settings=test.simulation, domain_min_m=(-w, -w, -2 * d_max), domain_max_m=(w, w, top))
+                      settings=setup.simulation, domain_min_m=(-w, -w, -2 * d_max), domain_max_m=(w, w, top))
 
 
-def measure_collapse(sim, test: CollapseSetup) -> dict:
+def measure_collapse(sim, setup: CollapseSetup) -> dict:
     """Heap of a collapsed column (either engine's state as a Simulation): angle, height,
     R95 about the column axis, status, and the mean of the sector readings also where the
     status is ``flat`` (no angle of repose, but the flanks still compare)."""
     act = sim.active()
     x, r = sim.positions()[act], sim.radii()[act]
-    m = test.measurement
-    heap = measure_heap(x, r, plate_centre_xy=(0.0, 0.0), plate_radius_m=test.collapse.domain_half_width_m,
+    m = setup.measurement
+    heap = measure_heap(x, r, plate_centre_xy=(0.0, 0.0), plate_radius_m=setup.collapse.domain_half_width_m,
                         plate_top_z_m=0.0, n_sectors=m.n_sectors, lower_fraction=m.lower_fraction,
                         upper_fraction=m.upper_fraction, axis="centroid", refine_axis=True).to_dict()
     readings = [a for a in heap["angles_deg"] if a is not None]
@@ -138,13 +138,13 @@ def measure_collapse(sim, test: CollapseSetup) -> dict:
 def run_collapse(config: dict, *, progress: bool = False) -> dict:
     """The collapse in soil_dem: measurement plus wall and CPU time of the time stepping (the
     first step, which loads the kernels, left out of the times)."""
-    test, mats = parse_collapse(config)
-    sim = build_collapse(test, mats, int(config.get("seed", 1)))
+    setup, mats = parse_collapse(config)
+    sim = build_collapse(setup, mats, int(config.get("seed", 1)))
     sim.step(1)
     wall, cpu = time.perf_counter(), time.process_time()
-    sim.step(test.collapse.steps - 1)
-    return {**measure_collapse(sim, test), "wall_s": time.perf_counter() - wall,
-            "cpu_s": time.process_time() - cpu, "timed_steps": test.collapse.steps - 1}
+    sim.step(setup.collapse.steps - 1)
+    return {**measure_collapse(sim, setup), "wall_s": time.perf_counter() - wall,
+            "cpu_s": time.process_time() - cpu, "timed_steps": setup.collapse.steps - 1}
 
 
 def _r95(positions_m: np.ndarray) -> float:
@@ -157,44 +157,44 @@ def _r95(positions_m: np.ndarray) -> float:
 
 
 def export_collapse(config: dict, folder: str | Path, options=None):
-    test, mats = parse_collapse(config)
-    sim = build_collapse(test, mats, int(config.get("seed", 1)))
-    title = (f"soil_dem column collapse: {sim.n} grains in a {test.collapse.column_width_m * 1e3:g} mm square "
-             f"column onto a {test.collapse.floor_material} floor, {test.collapse.steps} steps")
+    setup, mats = parse_collapse(config)
+    sim = build_collapse(setup, mats, int(config.get("seed", 1)))
+    title = (f"soil_dem column collapse: {sim.n} grains in a {setup.collapse.column_width_m * 1e3:g} mm square "
+             f"column onto a {setup.collapse.floor_material} floor, {setup.collapse.steps} steps")
     exported = export_simulation(folder, sim, title=title, options=options)
-    dt = test.simulation.time_step_s
+    dt = setup.simulation.time_step_s
     lines, _ = walls_lines(exported, sim.walls, float(sim.radii().max()))
-    lines += deck.motion_lines(test.simulation.gravity_m_s2)
+    lines += deck.motion_lines(setup.simulation.gravity_m_s2)
     lines += deck.monitor_lines(deck.steps_of(THERMO_EVERY_S, dt))
-    lines += deck.run_lines(test.collapse.steps, "collapse") + deck.final_dump_lines()
-    return write_script(exported, "collapse", lines, _description("collapse", title, config, test))
+    lines += deck.run_lines(setup.collapse.steps, "collapse") + deck.final_dump_lines()
+    return write_script(exported, "collapse", lines, _description("collapse", title, config, setup))
 
 
 def export_cylinder(config: dict, folder: str | Path, options=None):
-    test, mats = repose.parse(config)
-    if test.repose.apparatus != "cylinder":
-        raise ValueError(f"repose.apparatus = {test.repose.apparatus!r}: only the lifting cylinder is exported "
+    setup, mats = repose.parse(config)
+    if setup.repose.apparatus != "cylinder":
+        raise ValueError(f"repose.apparatus = {setup.repose.apparatus!r}: only the lifting cylinder is exported "
                          "to LAMMPS (set repose.apparatus=cylinder)")
-    sim, geometry, plate = repose.build(test, mats, int(config.get("seed", 1)))
+    sim, geometry, plate = repose.build(setup, mats, int(config.get("seed", 1)))
     title = (f"soil_dem lifting cylinder: {sim.n} grains in a {geometry.diameter_m * 1e3:.4g} mm glass cylinder "
-             f"({geometry.sector_deg:g} deg sector) on a {plate * 1e3:.4g} mm {test.plate.material} plate, lifted "
+             f"({geometry.sector_deg:g} deg sector) on a {plate * 1e3:.4g} mm {setup.plate.material} plate, lifted "
              f"at {geometry.lift_speed_m_s:g} m/s")
     exported = export_simulation(folder, sim, title=title, options=options)
-    dt = test.simulation.time_step_s
-    d_max = test.particles.largest_diameter_m
+    dt = setup.simulation.time_step_s
+    d_max = setup.particles.largest_diameter_m
     lines = [f"variable        {LIFT_VARIABLE} equal 0.0", ""]
     wall_lines, fix_ids = walls_lines(exported, sim.walls, d_max / 2, moved={cylinder.WALL: LIFT_VARIABLE})
     lines += wall_lines
-    lines += deck.motion_lines(test.simulation.gravity_m_s2)
+    lines += deck.motion_lines(setup.simulation.gravity_m_s2)
     lines += deck.monitor_lines(deck.steps_of(THERMO_EVERY_S, dt)) + [""]
-    lines += deck.settle_lines("fill", time_step_s=dt, **_settle(test.fill)) + [""]
+    lines += deck.settle_lines("fill", time_step_s=dt, **_settle(setup.fill)) + [""]
     lines += deck.lift_lines(LIFT_VARIABLE, speed_m_s=geometry.lift_speed_m_s, time_step_s=dt,
                              check_interval_s=cylinder.LIFT_CHECK_S,
                              clearance_m=geometry.clearance_grain_diameters * d_max, height_m=geometry.height_m)
     lines += [f"unfix           {fix_id}" for fix_id in fix_ids[cylinder.WALL]] + [""]
-    lines += deck.settle_lines("heap", time_step_s=dt, **_settle(test.run)) + [""]
+    lines += deck.settle_lines("heap", time_step_s=dt, **_settle(setup.run)) + [""]
     lines += deck.final_dump_lines()
-    description = _description("cylinder", title, config, test)
+    description = _description("cylinder", title, config, setup)
     description.update(geometry=dataclasses.asdict(geometry), plate_diameter_m=plate)
     return write_script(exported, "cylinder", lines, description)
 
@@ -210,8 +210,8 @@ def _settle(spec) -> dict:
             "settle_speed_m_s": spec.settle_speed_m_s, "settle_hold_s": spec.settle_hold_s}
 
 
-def _description(name: str, title: str, config: dict, test) -> dict:
-    return {"test": name, "title": title, "config": config, "settings": to_dict(test.simulation)}
+def _description(name: str, title: str, config: dict, setup) -> dict:
+    return {"test": name, "title": title, "config": config, "settings": to_dict(setup.simulation)}
 
 
 # ---------------------------------------------------------------------------- back in
@@ -232,21 +232,21 @@ def measure_dump(dump: str | Path, folder: str | Path | None = None) -> dict:
     if name not in TESTS:
         raise ValueError(f"{folder / EXPORT_FILE}: test {name!r} has no heap to measure (tests: {', '.join(TESTS)})")
     mats = material_set(load_toml(folder / MATERIALS_FILE))
-    settings = from_dict(SimulationSettings, description["settings"], "settings")
+    settings = from_dict(SimulationSpec, description["settings"], "settings")
     sim = simulation_from_dump(dump, folder / TYPES_FILE, mats, settings=settings)
     if name == "collapse":
-        test, _ = parse_collapse(description["config"])
-        return {**measure_collapse(sim, test), "test": name, "dump": str(dump)}
-    test, _ = repose.parse(description["config"])
+        setup, _ = parse_collapse(description["config"])
+        return {**measure_collapse(sim, setup), "test": name, "dump": str(dump)}
+    setup, _ = repose.parse(description["config"])
     geometry = cylinder.CylinderSpec(**description["geometry"])
     plate = float(description["plate_diameter_m"])
     x, r, axis = cylinder.heap(sim, geometry)
-    m = test.measurement
+    m = setup.measurement
     heap = measure_heap(x, r, plate_centre_xy=(0.0, 0.0), plate_radius_m=plate / 2, plate_top_z_m=0.0,
                         n_sectors=m.n_sectors, lower_fraction=m.lower_fraction, upper_fraction=m.upper_fraction,
                         axis=axis, refine_axis=axis == "centroid").to_dict()
     status, angle, message = heap["status"], heap["angle_of_repose_deg"], heap["message"]
-    if status == "heap" and cylinder.stood(geometry, heap["base_radius_m"], test.particles.largest_diameter_m):
+    if status == "heap" and cylinder.stood(geometry, heap["base_radius_m"], setup.particles.largest_diameter_m):
         status, angle = "plug", None
         message = f"the soil stood as a column (heap base radius {heap['base_radius_m'] * 1e3:.1f} mm): {message}"
     if status == "flat":

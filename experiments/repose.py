@@ -42,7 +42,7 @@ import numpy as np
 
 from soil_dem.config import material_set
 from soil_dem.io_utils import atomic_write_json
-from soil_dem.settings import SimulationSettings
+from soil_dem.settings import SimulationSpec
 
 from . import cylinder, funnel
 from .common import check_materials, experiment_config, parse_sections
@@ -110,7 +110,7 @@ class ReposeSetup:
     fill: SettleSpec = field(default_factory=lambda: SettleSpec(max_time_s=2.0, settle_hold_s=0.1))
     run: SettleSpec = field(default_factory=SettleSpec)
     measurement: MeasurementSpec = field(default_factory=MeasurementSpec)
-    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
 
     @property
     def geometry(self):
@@ -140,74 +140,74 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
 def parse(config: dict) -> tuple[ReposeSetup, object]:
     """Validate a resolved configuration into the test description and its materials; the
     apparatus and plate dimensions are resolved too, so bad ones are refused here."""
-    test = parse_sections(ReposeSetup, config)
+    setup = parse_sections(ReposeSetup, config)
     mats = material_set(config)
-    if test.repose.apparatus == "cylinder" and test.cylinder.fraction < 1.0:
-        check_materials(mats, **{"particles.material": test.particles.material})
-        mats = cylinder.symmetry_materials(mats, test.particles.material)
-    check_materials(mats, **{f"{test.repose.apparatus}.material": test.geometry.material,
-                             "plate.material": test.plate.material,
-                             "particles.material": test.particles.material})
-    if test.particles.count < 1:
-        raise ValueError(f"particles.count = {test.particles.count} must be an integer >= 1 (the "
+    if setup.repose.apparatus == "cylinder" and setup.cylinder.fraction < 1.0:
+        check_materials(mats, **{"particles.material": setup.particles.material})
+        mats = cylinder.symmetry_materials(mats, setup.particles.material)
+    check_materials(mats, **{f"{setup.repose.apparatus}.material": setup.geometry.material,
+                             "plate.material": setup.plate.material,
+                             "particles.material": setup.particles.material})
+    if setup.particles.count < 1:
+        raise ValueError(f"particles.count = {setup.particles.count} must be an integer >= 1 (the "
                          "test has no container volume to choose it from; the whole test's charge)")
-    resolve(test)
-    return test, mats
+    resolve(setup)
+    return setup, mats
 
 
-def resolve(test: ReposeSetup) -> tuple[object, float]:
+def resolve(setup: ReposeSetup) -> tuple[object, float]:
     """(the apparatus geometry with every dimension concrete, the plate diameter), sized for
     the whole test's charge (also when a cylinder simulates a quarter of it)."""
-    d_max = test.particles.largest_diameter_m
-    volume = test.bulk_volume_m3()
-    geometry = test.geometry.resolve(d_max, volume)
+    d_max = setup.particles.largest_diameter_m
+    volume = setup.bulk_volume_m3()
+    geometry = setup.geometry.resolve(d_max, volume)
     radius, _ = cone_radius_height(volume, PLATE_ANGLE_DEG)
-    plate = test.plate.diameter_m or max(2.0 * radius, geometry.opening_m + 4.0 * d_max)
+    plate = setup.plate.diameter_m or max(2.0 * radius, geometry.opening_m + 4.0 * d_max)
     if plate <= geometry.opening_m:
         raise ValueError(f"plate.diameter_m = {plate:.4g} m must exceed the "
-                         f"{test.repose.apparatus} opening ({geometry.opening_m:.4g} m)")
+                         f"{setup.repose.apparatus} opening ({geometry.opening_m:.4g} m)")
     return geometry, float(plate)
 
 
-def build(test: ReposeSetup, mats, seed: int):
+def build(setup: ReposeSetup, mats, seed: int):
     """(simulation, concrete geometry, plate diameter): apparatus and plate walls, the charge."""
     from soil_dem.simulation import Simulation
     from soil_dem.walls import Disk
-    apparatus = APPARATUS[test.repose.apparatus]
-    geometry, plate = resolve(test)
+    apparatus = APPARATUS[setup.repose.apparatus]
+    geometry, plate = resolve(setup)
     if apparatus is cylinder:
-        packing, velocities, geometry = cylinder.insert(geometry, test.particles, seed)
+        packing, velocities, geometry = cylinder.insert(geometry, setup.particles, seed)
     else:
-        packing, velocities = funnel.insert(geometry, test.particles, seed)
-    r_max = test.particles.largest_diameter_m / 2
+        packing, velocities = funnel.insert(geometry, setup.particles, seed)
+    r_max = setup.particles.largest_diameter_m / 2
     top = max(float(packing.positions_m[:, 2].max()) + r_max, getattr(geometry, "height_m", 0.0)) + 0.01
-    if test.repose.domain_height_m:
-        if getattr(geometry, "height_m", 0.0) > test.repose.domain_height_m and apparatus is cylinder:
+    if setup.repose.domain_height_m:
+        if getattr(geometry, "height_m", 0.0) > setup.repose.domain_height_m and apparatus is cylinder:
             raise ValueError(f"cylinder.height_m = {geometry.height_m:.4g} m is taller than the "
-                             f"domain (repose.domain_height_m = {test.repose.domain_height_m:.4g} m)")
-        if top - 0.01 > test.repose.domain_height_m:
+                             f"domain (repose.domain_height_m = {setup.repose.domain_height_m:.4g} m)")
+        if top - 0.01 > setup.repose.domain_height_m:
             raise ValueError(f"the charge reaches {top - 0.01:.4g} m, above repose.domain_height_m "
-                             f"= {test.repose.domain_height_m:.4g} m")
-        top = test.repose.domain_height_m
+                             f"= {setup.repose.domain_height_m:.4g} m")
+        top = setup.repose.domain_height_m
     walls = apparatus.walls(geometry) + [
-        Disk(test.plate.material, origin_m=(0, 0, 0), radius_m=plate / 2, name="plate")]
+        Disk(setup.plate.material, origin_m=(0, 0, 0), radius_m=plate / 2, name="plate")]
     half = max(plate, geometry.opening_m, getattr(geometry, "top_diameter_m", 0.0)) / 2 + 0.01
     low_xy = -half if getattr(geometry, "fraction", 1.0) == 1.0 else -4 * r_max  # a quarter: x, y > 0
     sim = Simulation(mats, positions_m=packing.positions_m, radii_m=packing.radii_m,
-                     material=test.particles.material, walls=walls, settings=test.simulation,
+                     material=setup.particles.material, walls=walls, settings=setup.simulation,
                      velocities_m_s=velocities,
                      domain_min_m=(low_xy, low_xy, -4 * r_max), domain_max_m=(half, half, top))
     return sim, geometry, plate
 
 
-def dimensionless(test: ReposeSetup, mats, geometry, heap_base_radius_m: float | None) -> dict:
+def dimensionless(setup: ReposeSetup, mats, geometry, heap_base_radius_m: float | None) -> dict:
     """Bond number, opening over the largest grain diameter, heap radius in mean diameters
     (definitions in the module docstring)."""
-    p = test.particles
+    p = setup.particles
     r = p.mean_radius_m
     soil = mats.materials[p.material]
     gamma = mats.interaction(p.material, p.material).surface_energy_j_m2
-    g = float(np.linalg.norm(test.simulation.gravity_m_s2))
+    g = float(np.linalg.norm(setup.simulation.gravity_m_s2))
     pull_off = 3.0 * math.pi * gamma * (r / 2.0)
     weight = soil.density_kg_m3 * 4.0 / 3.0 * math.pi * r**3 * g
     radius = heap_base_radius_m if heap_base_radius_m and math.isfinite(heap_base_radius_m) else None
@@ -227,23 +227,23 @@ def dimensionless(test: ReposeSetup, mats, geometry, heap_base_radius_m: float |
 def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Path | None = None,
                progress: bool = True) -> dict:
     """Run one angle-of-repose test; write result.json, profile.csv and heap.png to ``out_dir``."""
-    test, mats = parse(config)
+    setup, mats = parse(config)
     seed = int(config.get("seed", 1))
-    name = test.repose.apparatus
+    name = setup.repose.apparatus
     apparatus = APPARATUS[name]
     wall_start, cpu_start = time.perf_counter(), time.process_time()
-    sim, geometry, plate = build(test, mats, seed)
-    recorder = _HeapRecording(record, sim, test.run.frame_interval_s) if record else None
+    sim, geometry, plate = build(setup, mats, seed)
+    recorder = _HeapRecording(record, sim, setup.run.frame_interval_s) if record else None
     label = f"{name} ({config.get('fidelity', '?')}, seed {seed})"
     try:
-        formed = apparatus.form_heap(sim, test, geometry, label=label, progress=progress, recorder=recorder)
+        formed = apparatus.form_heap(sim, setup, geometry, label=label, progress=progress, recorder=recorder)
     except BaseException:
         if recorder:
             recorder.rec.close(success=False)
         raise
     monitor = formed.pop("monitor")
     x_heap, r_heap, axis = apparatus.heap(sim, geometry)
-    m = test.measurement
+    m = setup.measurement
     measurement = measure_heap(x_heap, r_heap, plate_centre_xy=(0.0, 0.0), plate_radius_m=plate / 2,
                                plate_top_z_m=0.0, n_sectors=m.n_sectors, lower_fraction=m.lower_fraction,
                                upper_fraction=m.upper_fraction, axis=axis, refine_axis=axis == "centroid")
@@ -265,7 +265,7 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
                    f"(more than its diameter) it was at rest and none had run out; a cohesive plug, not an "
                    f"angle of repose")
     elif (apparatus is cylinder and status == "heap"
-          and cylinder.stood(geometry, md.get("base_radius_m"), test.particles.largest_diameter_m)):
+          and cylinder.stood(geometry, md.get("base_radius_m"), setup.particles.largest_diameter_m)):
         status, angle = "plug", None
         message = (f"the soil stood as a column when the cylinder was lifted (heap base radius "
                    f"{1e3 * md['base_radius_m']:.1f} mm, cylinder radius {500 * geometry.diameter_m:.1f} mm): "
@@ -280,9 +280,9 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         "apparatus": name,
         "geometry": dataclasses.asdict(geometry),
         "plate_diameter_m": plate,
-        "dimensionless": dimensionless(test, mats, geometry, md.get("base_radius_m")),
+        "dimensionless": dimensionless(setup, mats, geometry, md.get("base_radius_m")),
         "particles": sim.n,
-        "whole_test_particles": test.particles.count,
+        "whole_test_particles": setup.particles.count,
         "particles_lost": _lost(sim, plate),
         "particles_in_apparatus": int(formed.pop("particles_in_apparatus")),
         "simulated_s": sim.time_s,

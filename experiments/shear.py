@@ -66,7 +66,7 @@ import numpy as np
 from soil_dem.contact.jkr import jkr_overlap_of_force
 from soil_dem.io_utils import atomic_write_json, atomic_write_text
 from soil_dem.materials import MaterialSet, effective_youngs_modulus
-from soil_dem.settings import BondSettings, SimulationSettings
+from soil_dem.settings import BondSpec, SimulationSpec
 from soil_dem.walls import Cylinder, Disk, Servo
 
 from .common import (
@@ -230,7 +230,7 @@ BOND_STAGES = ("seated", "consolidated")
 
 
 @dataclass(frozen=True)
-class ShearBondSpec(BondSettings):
+class ShearBondSpec(BondSpec):
     """A bonded specimen (the compacted layer): bonds form once the poured specimen is seated
     (``form_at = "seated"``: one bonded specimen for every stress, as a cut sample) or after
     consolidation at each stress (``"consolidated"``)."""
@@ -265,7 +265,7 @@ class ShearSetup:
     checks: ChecksSpec = field(default_factory=ChecksSpec)
     lab: LabSpec = field(default_factory=LabSpec)
     bonds: ShearBondSpec = field(default_factory=ShearBondSpec)
-    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
 
 
 FIDELITIES = {
@@ -297,95 +297,95 @@ def default_config(fidelity: str = "quick", preset_name: str = "saline-soil",
 
 def parse(config: dict) -> tuple[ShearSetup, MaterialSet]:
     """Validate a resolved configuration into the test description and its materials."""
-    test = parse_sections(ShearSetup, config)
+    setup = parse_sections(ShearSetup, config)
     from soil_dem.config import material_set
     mats = material_set(config)
-    check_materials(mats, **{"box.material": test.box.material,
-                             "particles.material": test.particles.material})
-    r_min, r_max = min(test.particles.radii_m), max(test.particles.radii_m)
-    if test.box.ring_gap_m >= 2 * r_min:
-        raise ValueError(f"box.ring_gap_m = {test.box.ring_gap_m} must be smaller than the "
+    check_materials(mats, **{"box.material": setup.box.material,
+                             "particles.material": setup.particles.material})
+    r_min, r_max = min(setup.particles.radii_m), max(setup.particles.radii_m)
+    if setup.box.ring_gap_m >= 2 * r_min:
+        raise ValueError(f"box.ring_gap_m = {setup.box.ring_gap_m} must be smaller than the "
                          f"smallest particle diameter {2 * r_min:g} m (particles would escape)")
-    if test.box.diameter_m < 6 * r_max or test.box.height_m < 4 * r_max:
-        raise ValueError(f"box.diameter_m = {test.box.diameter_m} / box.height_m = "
-                         f"{test.box.height_m}: the box holds too few particles of radius {r_max} m")
+    if setup.box.diameter_m < 6 * r_max or setup.box.height_m < 4 * r_max:
+        raise ValueError(f"box.diameter_m = {setup.box.diameter_m} / box.height_m = "
+                         f"{setup.box.height_m}: the box holds too few particles of radius {r_max} m")
     try:
-        lab_points(test)
+        lab_points(setup)
     except (OSError, ValueError) as exc:
-        raise ValueError(f"lab.table_csv = {test.lab.table_csv!r}: {exc}") from None
-    for k, sigma in enumerate(test.consolidation.stresses_kpa):
-        plan = shear_plan(test, mats, float(sigma))
-        if plan["inertial_number"] > test.shear.max_inertial_number and not test.shear.allow_dynamic:
+        raise ValueError(f"lab.table_csv = {setup.lab.table_csv!r}: {exc}") from None
+    for k, sigma in enumerate(setup.consolidation.stresses_kpa):
+        plan = shear_plan(setup, mats, float(sigma))
+        if plan["inertial_number"] > setup.shear.max_inertial_number and not setup.shear.allow_dynamic:
             raise ValueError(
                 f"shear.velocity_m_s = {plan['velocity_m_s']:.4g} m/s gives the inertial number "
                 f"I = {plan['inertial_number']:.3g} at {sigma:g} kPa "
                 f"(consolidation.stresses_kpa[{k}]), above shear.max_inertial_number = "
-                f"{test.shear.max_inertial_number:g}: not quasi-static. Lower the speed (0 = "
+                f"{setup.shear.max_inertial_number:g}: not quasi-static. Lower the speed (0 = "
                 "automatic) or set shear.allow_dynamic = true")
-    return test, mats
+    return setup, mats
 
 
 # ----------------------------------------------------------------------------- estimates
 
-def mean_diameter_m(test: ShearSetup) -> float:
+def mean_diameter_m(setup: ShearSetup) -> float:
     """Mass-mean particle diameter (the 1.5 mm grains of the saline soil: 2.98 mm)."""
-    p = test.particles
+    p = setup.particles
     return 2.0 * float(np.dot(p.radii_m, p.mass_fractions))
 
 
-def shear_band_m(test: ShearSetup) -> float:
-    return min(test.box.height_m, 10.0 * mean_diameter_m(test))
+def shear_band_m(setup: ShearSetup) -> float:
+    return min(setup.box.height_m, 10.0 * mean_diameter_m(setup))
 
 
-def inertial_number(velocity_m_s: float, sigma_pa: float, test: ShearSetup, density: float) -> float:
+def inertial_number(velocity_m_s: float, sigma_pa: float, setup: ShearSetup, density: float) -> float:
     """I = gamma_dot d sqrt(rho_p / sigma) with gamma_dot = v / h (see module)."""
     if sigma_pa <= 0:
         return math.inf
-    return velocity_m_s / shear_band_m(test) * mean_diameter_m(test) * math.sqrt(density / sigma_pa)
+    return velocity_m_s / shear_band_m(setup) * mean_diameter_m(setup) * math.sqrt(density / sigma_pa)
 
 
-def shear_plan(test: ShearSetup, mats: MaterialSet, sigma_kpa: float) -> dict:
+def shear_plan(setup: ShearSetup, mats: MaterialSet, sigma_kpa: float) -> dict:
     """Shear speed and its inertial number at ``sigma_kpa``."""
-    density = mats.materials[test.particles.material].density_kg_m3
+    density = mats.materials[setup.particles.material].density_kg_m3
     sigma = sigma_kpa * 1e3
-    v = test.shear.velocity_m_s
+    v = setup.shear.velocity_m_s
     if v <= 0:
-        v = (test.shear.target_inertial_number * shear_band_m(test) / mean_diameter_m(test)
+        v = (setup.shear.target_inertial_number * shear_band_m(setup) / mean_diameter_m(setup)
              * math.sqrt(sigma / density))
-    return {"velocity_m_s": v, "inertial_number": inertial_number(v, sigma, test, density),
-            "shear_band_m": shear_band_m(test), "velocity_source":
-                "shear.velocity_m_s" if test.shear.velocity_m_s > 0 else "shear.target_inertial_number"}
+    return {"velocity_m_s": v, "inertial_number": inertial_number(v, sigma, setup, density),
+            "shear_band_m": shear_band_m(setup), "velocity_source":
+                "shear.velocity_m_s" if setup.shear.velocity_m_s > 0 else "shear.target_inertial_number"}
 
 
 jkr_overlap = jkr_overlap_of_force  # overlap carrying a force: the engine's host-side JKR law
 
 
-def contact_estimate(test: ShearSetup, mats: MaterialSet, sigma_pa: float, phi: float = 0.6,
+def contact_estimate(setup: ShearSetup, mats: MaterialSet, sigma_pa: float, phi: float = 0.6,
                      coordination: float = 6.0) -> dict:
     """Mean contact force, overlap, contact stiffness and the specimen's constrained modulus at
     a vertical stress, for two particles of the mass-mean size (see module)."""
-    name = test.particles.material
+    name = setup.particles.material
     mat = mats.materials[name]
     inter = mats.interaction(name, name)
     e_eff = effective_youngs_modulus(mat, mat)
-    d = mean_diameter_m(test)
+    d = mean_diameter_m(setup)
     r_eff = d / 4.0
     force = math.pi * d**2 * sigma_pa / (phi * coordination)
     overlap = jkr_overlap(force, r_eff, e_eff, inter.surface_energy_j_m2)
     k_n = 2.0 * e_eff * math.sqrt(r_eff * max(overlap, 1e-12))
     modulus = phi * coordination * k_n / (math.pi * d)
-    wave_s = test.box.height_m / math.sqrt(modulus / (phi * mat.density_kg_m3))
+    wave_s = setup.box.height_m / math.sqrt(modulus / (phi * mat.density_kg_m3))
     return {"contact_force_n": force, "overlap_m": overlap, "overlap_ratio": overlap / (d / 2),
             "contact_stiffness_n_m": k_n, "constrained_modulus_pa": modulus,
             "wave_crossing_s": wave_s}
 
 
-def servo_setup(test: ShearSetup, mats: MaterialSet, dt: float) -> dict:
+def servo_setup(setup: ShearSetup, mats: MaterialSet, dt: float) -> dict:
     """Servo gain and time constant (at the largest stress, see module)."""
-    sigma_max = max(test.consolidation.stresses_kpa) * 1e3
-    est = contact_estimate(test, mats, sigma_max)
-    stiffness = est["constrained_modulus_pa"] * test.box.area_m2 / test.box.height_m
-    tau = test.consolidation.servo_time_constant_s or max(SERVO_WAVE_FACTOR * est["wave_crossing_s"], 20 * dt)
+    sigma_max = max(setup.consolidation.stresses_kpa) * 1e3
+    est = contact_estimate(setup, mats, sigma_max)
+    stiffness = est["constrained_modulus_pa"] * setup.box.area_m2 / setup.box.height_m
+    tau = setup.consolidation.servo_time_constant_s or max(SERVO_WAVE_FACTOR * est["wave_crossing_s"], 20 * dt)
     return {"gain_m_s_per_n": 1.0 / (stiffness * tau), "time_constant_s": tau,
             "stiffness_estimate_n_m": stiffness}
 
@@ -405,14 +405,14 @@ def overlap_stats(x: np.ndarray, r: np.ndarray) -> dict:
             "p95": float(np.percentile(ratio, 95)), "max": float(ratio.max())}
 
 
-def preflight(test: ShearSetup, mats: MaterialSet) -> dict:
+def preflight(setup: ShearSetup, mats: MaterialSet) -> dict:
     """Box/particle ratios and the estimated overlaps, with warnings, before anything runs."""
-    d_max = 2 * max(test.particles.radii_m)
-    c = test.checks
+    d_max = 2 * max(setup.particles.radii_m)
+    c = setup.checks
     warnings = []
-    ratios = {"diameter_to_largest_particle": test.box.diameter_m / d_max,
-              "height_to_largest_particle": test.box.height_m / d_max,
-              "diameter_to_mean_particle": test.box.diameter_m / mean_diameter_m(test)}
+    ratios = {"diameter_to_largest_particle": setup.box.diameter_m / d_max,
+              "height_to_largest_particle": setup.box.height_m / d_max,
+              "diameter_to_mean_particle": setup.box.diameter_m / mean_diameter_m(setup)}
     if ratios["diameter_to_largest_particle"] < c.min_diameter_ratio:
         warnings.append(f"box diameter / largest particle diameter = "
                         f"{ratios['diameter_to_largest_particle']:.1f} < {c.min_diameter_ratio:g} "
@@ -422,42 +422,42 @@ def preflight(test: ShearSetup, mats: MaterialSet) -> dict:
                         f"{ratios['height_to_largest_particle']:.1f} < {c.min_height_ratio:g} "
                         "(ASTM D3080 minimum): the shear zone is only a few grains thick")
     estimates = {}
-    for sigma in test.consolidation.stresses_kpa:
-        est = contact_estimate(test, mats, float(sigma) * 1e3)
+    for sigma in setup.consolidation.stresses_kpa:
+        est = contact_estimate(setup, mats, float(sigma) * 1e3)
         estimates[f"{float(sigma):g}"] = est
         if est["overlap_ratio"] > c.max_mean_overlap_ratio:
             warnings.append(
                 f"at {float(sigma):g} kPa the estimated contact overlap is "
                 f"{100 * est['overlap_ratio']:.1f} % of a radius (safe <= "
                 f"{100 * c.max_mean_overlap_ratio:g} %): particles too soft for this stress "
-                f"(shear modulus {mats.materials[test.particles.material].shear_modulus:.3g} Pa)")
+                f"(shear modulus {mats.materials[setup.particles.material].shear_modulus:.3g} Pa)")
     return {"ratios": ratios, "overlap_estimates": estimates, "warnings": warnings}
 
 
 # ----------------------------------------------------------------------------- building
 
-def specimen_count(test: ShearSetup, mats: MaterialSet) -> int:
+def specimen_count(setup: ShearSetup, mats: MaterialSet) -> int:
     """Particles for a specimen of height H at the largest stress (taller at lower ones): the
     consolidated packing fraction, raised by the estimated 1-D overlap strain."""
-    sigma_max = max(test.consolidation.stresses_kpa) * 1e3
-    est = contact_estimate(test, mats, sigma_max)
-    strain = min(0.4, est["overlap_m"] / mean_diameter_m(test))
-    phi = test.specimen.packing_fraction / (1.0 - strain)
-    return test.particles.count_for_volume(test.box.area_m2 * test.box.height_m, phi)
+    sigma_max = max(setup.consolidation.stresses_kpa) * 1e3
+    est = contact_estimate(setup, mats, sigma_max)
+    strain = min(0.4, est["overlap_m"] / mean_diameter_m(setup))
+    phi = setup.specimen.packing_fraction / (1.0 - strain)
+    return setup.particles.count_for_volume(setup.box.area_m2 * setup.box.height_m, phi)
 
 
-def build(test: ShearSetup, mats: MaterialSet, seed: int):
+def build(setup: ShearSetup, mats: MaterialSet, seed: int):
     """The box, its particles on a lattice and the parked platen; returns (sim, info)."""
     from soil_dem.simulation import Simulation
-    b, p = test.box, test.particles
+    b, p = setup.box, setup.particles
     dist = p.distribution
     r_min, r_max = min(dist.radii_m), max(dist.radii_m)
     R, H, g = b.radius_m, b.height_m, b.ring_gap_m
-    count = specimen_count(test, mats)
-    packing, column_top = fill_cylinder(R, 0.0, count, dist, seed, test.pour.spacing_factor)
-    settings, note = fit_time_step(test.simulation, mats, p.material, r_min,
+    count = specimen_count(setup, mats)
+    packing, column_top = fill_cylinder(R, 0.0, count, dist, seed, setup.pour.spacing_factor)
+    settings, note = fit_time_step(setup.simulation, mats, p.material, r_min,
                                    fraction=AUTO_RAYLEIGH_FRACTION)
-    servo = servo_setup(test, mats, settings.time_step_s)
+    servo = servo_setup(setup, mats, settings.time_step_s)
     z_low, z_up = H / 2 - g / 2, H / 2 + g / 2
     platen_z = max(float((packing.positions_m[:, 2] + packing.radii_m).max()), H) + 0.5 * r_max
     top = platen_z + 2 * r_max
@@ -474,35 +474,35 @@ def build(test: ShearSetup, mats: MaterialSet, seed: int):
         Disk(b.material, origin_m=(0, 0, platen_z), radius_m=R - 0.2 * r_min, name="platen",
              servo=Servo(axis=(0.0, 0.0, 1.0), target_force_n=0.0,
                          gain_m_s_per_n=servo["gain_m_s_per_n"],
-                         max_speed_m_s=test.consolidation.approach_speed_m_s)),
+                         max_speed_m_s=setup.consolidation.approach_speed_m_s)),
     ]
-    reach = R + b.flange_width_m + test.shear.max_displacement_m + 4 * r_max
+    reach = R + b.flange_width_m + setup.shear.max_displacement_m + 4 * r_max
     sim = Simulation(mats, positions_m=packing.positions_m, radii_m=packing.radii_m,
                      material=p.material, walls=walls, settings=settings,
-                     velocities_m_s=random_velocities(count, test.pour.initial_speed_m_s, seed),
+                     velocities_m_s=random_velocities(count, setup.pour.initial_speed_m_s, seed),
                      domain_min_m=(-reach, -reach, -4 * r_max), domain_max_m=(reach, reach, top + 4 * r_max))
     return sim, {"time_step_note": note, "servo": servo, "particles": count}
 
 
-def fill(test: ShearSetup, mats: MaterialSet, seed: int, progress: bool = True, record=None):
+def fill(setup: ShearSetup, mats: MaterialSet, seed: int, progress: bool = True, record=None):
     """Pour and settle the specimen under gravity (platen parked), then seat it under the
     seating stress; returns (sim, info).  ``record``: a rerun recording of the pour."""
-    sim, info = build(test, mats, seed)
-    recorder = PourRecording(record, sim, test.fill.frame_interval_s) if record else None
+    sim, info = build(setup, mats, seed)
+    recorder = PourRecording(record, sim, setup.fill.frame_interval_s) if record else None
     bar = Progress(math.inf, f"shear box seating ({sim.n} particles)", progress)
     try:
-        settled = settle(sim, test.fill, label=f"shear box fill ({sim.n} particles)", progress=progress,
+        settled = settle(sim, setup.fill, label=f"shear box fill ({sim.n} particles)", progress=progress,
                          recorder=recorder).settled(sim)
-        seat_kpa = test.consolidation.seating_fraction * min(test.consolidation.stresses_kpa)
+        seat_kpa = setup.consolidation.seating_fraction * min(setup.consolidation.stresses_kpa)
 
         def on_check(s, phase, stress):
             bar.show(s.time_s, f"seating {phase:8s} {stress / 1e3:7.2f} kPa")
             if recorder:
                 recorder.frame(s, None)
 
-        seat, _ = consolidate(sim, test, seat_kpa, info["servo"], approach=True, on_check=on_check)
-        if test.bonds.enabled and test.bonds.form_at == "seated":
-            info["bonds_formed"] = form_specimen_bonds(sim, test)
+        seat, _ = consolidate(sim, setup, seat_kpa, info["servo"], approach=True, on_check=on_check)
+        if setup.bonds.enabled and setup.bonds.form_at == "seated":
+            info["bonds_formed"] = form_specimen_bonds(sim, setup)
     except BaseException:
         if recorder:
             recorder.rec.close(success=False)
@@ -543,14 +543,14 @@ class PlatenController:
             sim.set_servo_target(PLATEN, self.target + self.integral)
 
 
-def consolidate(sim, test: ShearSetup, sigma_kpa: float, servo: dict, on_check=None,
+def consolidate(sim, setup: ShearSetup, sigma_kpa: float, servo: dict, on_check=None,
                 approach: bool = False):
     """Servo consolidation to ``sigma_kpa`` (with ``approach``: first a fast approach of the
     parked platen, checked every few steps, until it carries half the load): done when, after
     at least max(6 tau, integral time), the mean platen stress over the last window is within
     the tolerance.  Returns the verdict and the platen controller (kept for the shear)."""
-    c = test.consolidation
-    area = test.box.area_m2
+    c = setup.consolidation
+    area = setup.box.area_m2
     target = sigma_kpa * 1e3 * area
     gain, tau = servo["gain_m_s_per_n"], servo["time_constant_s"]
     integral_time = c.servo_integral_factor * tau
@@ -627,10 +627,10 @@ def step_alternation(sim, reference_force_n: float, steps: int = 64) -> dict:
             "ratio": float(diff[k] / reference_force_n) if reference_force_n > 0 else math.inf}
 
 
-def shear_phase(sim, test: ShearSetup, velocity: float, control: PlatenController | None = None,
+def shear_phase(sim, setup: ShearSetup, velocity: float, control: PlatenController | None = None,
                 on_sample=None) -> dict:
     """Move the lower box at ``velocity`` to the maximum displacement; sample the wall forces."""
-    s = test.shear
+    s = setup.shear
     for k in LOWER_BOX:
         sim.set_wall_motion(k, velocity_m_s=(velocity, 0.0, 0.0))
     x0 = float(sim.wall_state()[BOTTOM, 0])
@@ -659,10 +659,10 @@ def shear_phase(sim, test: ShearSetup, velocity: float, control: PlatenControlle
     return {k: np.array([r[i] for r in rows]) for i, k in enumerate(cols)}
 
 
-def reduce_curve(samples: dict, test: ShearSetup) -> dict:
+def reduce_curve(samples: dict, setup: ShearSetup) -> dict:
     """Bin the samples by displacement; the peak and the normal stress up to it."""
-    area = test.box.area_m2
-    width = test.shear.bin_width_m
+    area = setup.box.area_m2
+    width = setup.shear.bin_width_m
     disp = samples["displacement_m"]
     edges = np.arange(0.0, disp.max() + width, width)
     idx = np.clip(np.digitize(disp, edges) - 1, 0, len(edges) - 2)
@@ -701,13 +701,13 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
                    record: str | None = None, progress: bool = False) -> dict:
     """Consolidate and shear the checkpointed specimen at ``sigma_kpa`` (runs in a worker)."""
     from soil_dem.simulation import Simulation
-    test, mats = parse(config)
+    setup, mats = parse(config)
     wall_start = time.perf_counter()
     sim = Simulation.restart(checkpoint)
-    servo = servo_setup(test, mats, sim.settings.time_step_s)  # as built into the platen
-    plan = shear_plan(test, mats, sigma_kpa)
-    rec = _ShearRecording(record, sim, test.shear.frame_interval_s) if record else None
-    total = test.consolidation.max_time_s + 1.5 * test.shear.max_displacement_m / plan["velocity_m_s"]
+    servo = servo_setup(setup, mats, sim.settings.time_step_s)  # as built into the platen
+    plan = shear_plan(setup, mats, sigma_kpa)
+    rec = _ShearRecording(record, sim, setup.shear.frame_interval_s) if record else None
+    total = setup.consolidation.max_time_s + 1.5 * setup.shear.max_displacement_m / plan["velocity_m_s"]
     bar = Progress(total, f"shear {sigma_kpa:g} kPa", progress)
     t_start = sim.time_s
 
@@ -724,18 +724,18 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
             rec.frame(s)
 
     try:
-        cons, control = consolidate(sim, test, sigma_kpa, servo, on_check, approach=False)
-        if test.bonds.enabled and test.bonds.form_at == "consolidated":
-            form_specimen_bonds(sim, test)
-        tracker = BondTracker(sim) if test.bonds.enabled else None
-        alternation = step_alternation(sim, sigma_kpa * 1e3 * test.box.area_m2)
+        cons, control = consolidate(sim, setup, sigma_kpa, servo, on_check, approach=False)
+        if setup.bonds.enabled and setup.bonds.form_at == "consolidated":
+            form_specimen_bonds(sim, setup)
+        tracker = BondTracker(sim) if setup.bonds.enabled else None
+        alternation = step_alternation(sim, sigma_kpa * 1e3 * setup.box.area_m2)
         act = sim.active()
         x, r = sim.positions()[act], sim.radii()[act]
         overlaps = overlap_stats(x, r)
         height = cons["platen_z_m"]
-        upper_weight = float((sim.masses()[act] * (x[:, 2] > test.box.height_m / 2)).sum()
+        upper_weight = float((sim.masses()[act] * (x[:, 2] > setup.box.height_m / 2)).sum()
                              * abs(sim.settings.gravity_m_s2[2]))
-        samples = shear_phase(sim, test, plan["velocity_m_s"], control, on_sample)
+        samples = shear_phase(sim, setup, plan["velocity_m_s"], control, on_sample)
     except BaseException:
         if rec:
             rec.close(success=False)
@@ -744,13 +744,13 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         bar.done()
     if rec:
         rec.close()
-    curve = reduce_curve(samples, test)
+    curve = reduce_curve(samples, setup)
     if tracker is not None:  # bonds broken in shearing up to each bin's end
-        half_bin_mm = test.shear.bin_width_m * 1e3 / 2
+        half_bin_mm = setup.shear.bin_width_m * 1e3 / 2
         for row in curve["curve"]:
             row["bonds_broken"] = int(np.sum(tracker.broken_at * 1e3 <= row["displacement_mm"] + half_bin_mm))
-    density = mats.materials[test.particles.material].density_kg_m3
-    area = test.box.area_m2
+    density = mats.materials[setup.particles.material].density_kg_m3
+    area = setup.box.area_m2
     plane = (samples["normal_force_n"] + samples["upper_ring_z_force_n"]) / area / 1e3 \
         + upper_weight / area / 1e3
     result = {
@@ -767,7 +767,7 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         "velocity_m_s": plan["velocity_m_s"],
         "velocity_source": plan["velocity_source"],
         "inertial_number": inertial_number(plan["velocity_m_s"], curve["normal_stress_kpa"] * 1e3,
-                                           test, density),
+                                           setup, density),
         "consolidation": cons,
         "specimen_height_mm": height * 1e3,
         "overlap_ratio": overlaps,
@@ -777,7 +777,7 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
         "simulated_s": sim.time_s - t_start,
         "wall_s": time.perf_counter() - wall_start,
         "curve": curve["curve"],
-        "bonds": bond_summary(sim, tracker, test) if tracker is not None else None,
+        "bonds": bond_summary(sim, tracker, setup) if tracker is not None else None,
         "recording": record,
     }
     if out_dir is not None:
@@ -788,20 +788,20 @@ def run_one_stress(config: dict, checkpoint: str, sigma_kpa: float, out_dir: str
     return result
 
 
-def form_specimen_bonds(sim, test: ShearSetup) -> int:
+def form_specimen_bonds(sim, setup: ShearSetup) -> int:
     """Bond the specimen's touching grains (``[bonds]``); returns the number of bonds."""
-    return sim.form_bonds(**test.bonds.form_kwargs(sim.radii()), materials=(test.particles.material,))
+    return sim.form_bonds(**setup.bonds.form_kwargs(sim.radii()), materials=(setup.particles.material,))
 
 
-def bond_summary(sim, tracker: BondTracker, test: ShearSetup) -> dict:
+def bond_summary(sim, tracker: BondTracker, setup: ShearSetup) -> dict:
     """Bonds broken before / during shearing (``broken_tension`` / ``broken_shear``: all
     broken bonds by mode, before and during) and how closely the breaks in shearing gather at
     the shear plane: ``localisation`` = (share of the bonds broken in shearing that lie within one
     largest grain diameter of the plane) / (share of all bonds there); 1 = no localisation."""
     b = sim.bonds()
     x = sim.positions()
-    dist = np.abs(0.5 * (x[b["i"], 2] + x[b["j"], 2]) - test.box.height_m / 2)
-    band = 2.0 * max(test.particles.radii_m)
+    dist = np.abs(0.5 * (x[b["i"], 2] + x[b["j"], 2]) - setup.box.height_m / 2)
+    band = 2.0 * max(setup.particles.radii_m)
     during = ~np.isnan(tracker.broken_at)
     near_all = float(np.mean(dist <= band)) if len(dist) else 0.0
     near_broken = float(np.mean(dist[during] <= band)) if during.any() else None
@@ -820,12 +820,12 @@ def bond_summary(sim, tracker: BondTracker, test: ShearSetup) -> dict:
 
 # ----------------------------------------------------------------------------- the series
 
-def lab_points(test: ShearSetup) -> dict | None:
+def lab_points(setup: ShearSetup) -> dict | None:
     """The lab's peak strengths and Mohr-Coulomb fit (``soil_dem.experiments.lab``), or None."""
-    if test.lab.table_csv.lower() == "none":
+    if setup.lab.table_csv.lower() == "none":
         return None
     from .lab.tables import read_sheet, reduce_direct_shear
-    path = Path(test.lab.table_csv) if test.lab.table_csv else LAB_TABLE
+    path = Path(setup.lab.table_csv) if setup.lab.table_csv else LAB_TABLE
     reduced = reduce_direct_shear(read_sheet(path))
     return {"source": str(path), "points": reduced["points"], "mohr_coulomb": reduced["mohr_coulomb"]}
 
@@ -845,22 +845,22 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
     stresses in parallel processes (spawned: a calling script needs the usual
     ``if __name__ == "__main__":`` guard); the engine's serial mode makes them identical to
     in-process runs."""
-    test, mats = parse(config)
+    setup, mats = parse(config)
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers = {workers!r} must be an integer >= 1")
     seed = int(config.get("seed", 1))
     fidelity = config.get("fidelity", "?")
     wall_start = time.perf_counter()
-    pre = preflight(test, mats)
+    pre = preflight(setup, mats)
     warnings = list(pre["warnings"])
-    lab = lab_points(test)
+    lab = lab_points(setup)
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    stresses = [float(s) for s in test.consolidation.stresses_kpa]
+    stresses = [float(s) for s in setup.consolidation.stresses_kpa]
     work = tempfile.mkdtemp(prefix="soil_dem_shear_")
     try:
-        sim, info = fill(test, mats, seed, progress, _record_path(record, "fill") if record else None)
+        sim, info = fill(setup, mats, seed, progress, _record_path(record, "fill") if record else None)
         checkpoint = os.path.join(work, "specimen.ckpt")
         sim.checkpoint(checkpoint)
         fill_wall_s = time.perf_counter() - wall_start
@@ -880,13 +880,13 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
                 runs = list(pool.map(run_one_stress, *zip(*args)))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    c = test.checks
+    c = setup.checks
     for run in runs:
         s = run["target_normal_stress_kpa"]
         cons = run["consolidation"]
         if not cons["converged"]:
             warnings.append(f"{s:g} kPa: consolidation did not reach the target within "
-                            f"{100 * test.consolidation.tolerance:g} % in consolidation.max_time_s "
+                            f"{100 * setup.consolidation.tolerance:g} % in consolidation.max_time_s "
                             f"(error {100 * cons['steady_stress_error']:+.1f} %)")
         ov = run["overlap_ratio"]
         if ov["mean"] > c.max_mean_overlap_ratio or ov["max"] > c.max_overlap_ratio:
@@ -900,17 +900,17 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
                             f"{100 * alt['ratio']:.1f} % of the normal load (on the {alt['wall']}): "
                             "the time step is too large for the loaded contacts; lower "
                             "simulation.time_step_s (odd sampling keeps the means unbiased)")
-        if run["inertial_number"] > test.shear.max_inertial_number:
+        if run["inertial_number"] > setup.shear.max_inertial_number:
             warnings.append(f"{s:g} kPa: inertial number {run['inertial_number']:.2g} above "
-                            f"{test.shear.max_inertial_number:g}: not quasi-static")
-        upper = run["specimen_height_mm"] / 1e3 - test.box.height_m / 2
-        if upper < 2 * max(test.particles.radii_m) * 1.5:
+                            f"{setup.shear.max_inertial_number:g}: not quasi-static")
+        upper = run["specimen_height_mm"] / 1e3 - setup.box.height_m / 2
+        if upper < 2 * max(setup.particles.radii_m) * 1.5:
             warnings.append(f"{s:g} kPa: the upper half of the specimen is only {upper * 1e3:.1f} mm "
                             "thick; raise specimen.packing_fraction's count (particles.count)")
         if run["particles_lost"]:
             warnings.append(f"{s:g} kPa: {run['particles_lost']} particles left the box")
         if not run["clear_peak"]:
-            warnings.append(f"{s:g} kPa: no clear peak within {test.shear.max_displacement_m * 1e3:g} "
+            warnings.append(f"{s:g} kPa: no clear peak within {setup.shear.max_displacement_m * 1e3:g} "
                             "mm; the maximum shear stress is reported")
     sigma = np.array([r["normal_stress_kpa"] for r in runs])
     tau = np.array([r["peak_shear_kpa"] for r in runs])
@@ -922,7 +922,7 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
         lm = lab["mohr_coulomb"]
         comparison = {"cohesion_difference_kpa": fit["cohesion_kpa"] - lm["cohesion_kpa"],
                       "friction_angle_difference_deg": fit["friction_angle_deg"] - lm["friction_angle_deg"]}
-    mats_soil = mats.materials[test.particles.material]
+    mats_soil = mats.materials[setup.particles.material]
     result = {
         "cohesion_kpa": fit["cohesion_kpa"] if fit else None,
         "friction_angle_deg": fit["friction_angle_deg"] if fit else None,
@@ -940,12 +940,12 @@ def run_shear(config: dict, out_dir: str | Path | None = None, record: str | Pat
                               "min_height_ratio": c.min_height_ratio,
                               "max_mean_overlap_ratio": c.max_mean_overlap_ratio,
                               "max_overlap_ratio": c.max_overlap_ratio,
-                              "max_inertial_number": test.shear.max_inertial_number}},
+                              "max_inertial_number": setup.shear.max_inertial_number}},
         "warnings": warnings,
-        "box": {"diameter_m": test.box.diameter_m, "height_m": test.box.height_m,
-                "ring_gap_m": test.box.ring_gap_m, "area_m2": test.box.area_m2},
+        "box": {"diameter_m": setup.box.diameter_m, "height_m": setup.box.height_m,
+                "ring_gap_m": setup.box.ring_gap_m, "area_m2": setup.box.area_m2},
         "particles": info["particles"],
-        "bonded": test.bonds.enabled,
+        "bonded": setup.bonds.enabled,
         "bonds_formed_seated": info.get("bonds_formed"),
         "particle_shear_modulus_pa": mats_soil.shear_modulus,
         "particle_density_kg_m3": mats_soil.density_kg_m3,

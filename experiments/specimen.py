@@ -12,7 +12,7 @@ import numpy as np
 
 from soil_dem.materials import MaterialSet, rayleigh_time_step
 from soil_dem.particles import CylinderRegion, SizeDistribution, fill_region
-from soil_dem.settings import SimulationSettings
+from soil_dem.settings import SimulationSpec
 
 from .common import Progress, SettleMonitor, check_number
 
@@ -140,9 +140,9 @@ def settle(sim, spec: SettleSpec, *, label: str, progress: bool = True, recorder
     return monitor
 
 
-def fit_time_step(settings: SimulationSettings, mats: MaterialSet, material: str,
+def fit_time_step(settings: SimulationSpec, mats: MaterialSet, material: str,
                   min_radius_m: float, fraction: float | None = None
-                  ) -> tuple[SimulationSettings, str | None]:
+                  ) -> tuple[SimulationSpec, str | None]:
     """Keep ``settings.time_step_s`` where the engine allows it (<= max_rayleigh_fraction x
     Rayleigh of the smallest particle), else reduce it to ``fraction`` x Rayleigh (default
     0.9 x the allowed fraction); returns the settings to use and a note when changed."""

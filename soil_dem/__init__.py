@@ -7,11 +7,11 @@ _os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 from .config import apply_overrides, load_toml, material_set, preset
 from .materials import Interaction, Material, MaterialSet
 from .particles import BoxRegion, ConeFrustumRegion, CylinderRegion, SizeDistribution, fill_region
-from .settings import BondSettings, SimulationSettings
+from .settings import BondSpec, SimulationSpec
 from .walls import ConeFrustum, Cylinder, Disk, Plane, Servo, TriangleMesh, box
 
 __all__ = [
-    "Simulation", "SimulationBlowUp", "SimulationSettings", "BondSettings", "Material", "Interaction",
+    "Simulation", "SimulationBlowUp", "SimulationSpec", "BondSpec", "Material", "Interaction",
     "MaterialSet", "SizeDistribution", "BoxRegion", "CylinderRegion", "ConeFrustumRegion",
     "fill_region", "Plane", "Disk", "Cylinder", "ConeFrustum", "TriangleMesh", "Servo", "box",
     "preset", "material_set", "load_toml", "apply_overrides",

@@ -211,8 +211,8 @@ def measure(*, state: str, particles: int, threads: int, steps: int | None = Non
     raw = sd.preset("saline-soil")
     if not jkr:
         raw = sd.apply_overrides(raw, ["soil-soil.surface_energy_j_m2=0"])
-    settings = sd.SimulationSettings(time_step_s=TIME_STEP_S, parallel=driver, precision=precision,
-                                     arch=arch, threads=threads)
+    settings = sd.SimulationSpec(time_step_s=TIME_STEP_S, parallel=driver, precision=precision,
+                                 arch=arch, threads=threads)
     lo, hi = domain_around(x, r)
     peak0 = _peak_rss_bytes()
     start = time.perf_counter()

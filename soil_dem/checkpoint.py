@@ -10,7 +10,7 @@ is the header, UTF-8 JSON stored as bytes (uint8):
     materials         MaterialSet.to_dict(): the materials in index order, the interactions
     walls             walls.wall_to_dict() of each wall: its type and fields (a mesh with its
                       vertices and triangles, a servo with its fields)
-    settings          the SimulationSettings fields
+    settings          the SimulationSpec fields
     scalars           n, started, rayleigh_time_step_s, initial_max_overlap_ratio, domain_m,
                       capacity, parallel: what the Simulation keeps besides the arrays
     time_s, step_count  for a reader (the clock itself is in the arrays)
@@ -37,7 +37,7 @@ import numpy as np
 from .config import from_dict, to_dict
 from .io_utils import atomic_write, json_default
 from .materials import MaterialSet
-from .settings import SimulationSettings
+from .settings import SimulationSpec
 from .state import GF_TIME, GI_STEP, SPECS, check_indices, sizes_of
 from .walls import Wall, wall_from_dict, wall_to_dict
 
@@ -65,7 +65,7 @@ class Saved:
 
     materials: MaterialSet
     walls: list[Wall]
-    settings: SimulationSettings
+    settings: SimulationSpec
     scalars: dict
     arrays: dict[str, np.ndarray]
 
@@ -150,7 +150,7 @@ def _header(raw) -> dict:
 
 
 def _saved(header: dict, arrays: dict[str, np.ndarray]) -> Saved:
-    settings = from_dict(SimulationSettings, header["settings"], "settings")
+    settings = from_dict(SimulationSpec, header["settings"], "settings")
     materials = MaterialSet.from_dict(header["materials"], "materials")
     walls = [wall_from_dict(data, f"walls[{k}]") for k, data in enumerate(header["walls"])]
     scalars = {key: header["scalars"][key] for key in _SCALARS}

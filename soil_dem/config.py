@@ -3,6 +3,12 @@
 Every configuration section maps onto a dataclass; :func:`from_dict` builds it and refuses
 unknown keys and missing keys with the full key path, while each dataclass checks its own
 ranges in ``__post_init__``.  Nothing is simulated before a configuration has passed.
+
+Names: a section's class ends in ``Spec`` (the engine's ``SimulationSpec`` and ``BondSpec``,
+a virtual test's ``ParticleSpec``, ``SettleSpec``, ``CylinderSpec``, ...), a virtual test's
+whole description (all its sections) in ``Setup`` (``ReposeSetup``, ``ShearSetup``, ...,
+held in variables named ``setup``); a registered virtual test is a
+:class:`~soil_dem.experiments.virtual_test.VirtualTest` (variables named ``test``).
 """
 from __future__ import annotations
 

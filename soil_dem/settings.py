@@ -1,4 +1,5 @@
-"""Engine settings (the ``[simulation]`` table of a configuration)."""
+"""The engine's configuration sections: ``[simulation]`` (:class:`SimulationSpec`) and
+``[bonds]`` (:class:`BondSpec`)."""
 from __future__ import annotations
 
 import math
@@ -11,7 +12,7 @@ from .validation import check_choice, check_integer, check_number
 
 
 @dataclass(frozen=True)
-class SimulationSettings:
+class SimulationSpec:
     time_step_s: float = 1.2e-5
     gravity_m_s2: tuple = (0.0, 0.0, -9.8)
     rolling_model: str = "constant_torque"  # EDEM type A; "epsd" = type C; "sds" = LAMMPS rolling sds
@@ -57,7 +58,7 @@ class SimulationSettings:
 
 
 @dataclass(frozen=True)
-class BondSettings:
+class BondSpec:
     """Parallel-bond parameters (a ``[bonds]`` table), for :meth:`Simulation.form_bonds`.
 
     Defaults: the paper's compacted saline layer (eq. 13-14): bonded-disk radius 2 mm on

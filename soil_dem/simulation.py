@@ -1,7 +1,7 @@
 """The :class:`Simulation`: owner of the state, the walls and the time loop.
 
     sim = Simulation(materials, positions_m=..., radii_m=..., material="soil",
-                     walls=[Disk("steel", radius_m=0.1)], settings=SimulationSettings())
+                     walls=[Disk("steel", radius_m=0.1)], settings=SimulationSpec())
     sim.run(duration_s=0.5, callback=print_progress, every=1000)
     x = sim.positions()
 
@@ -26,7 +26,7 @@ from . import bonds, checkpoint, drivers, grid, runtime
 from .contact.pair_table import PairTable
 from .contact.rolling import MODELS as ROLLING_MODELS
 from .materials import MaterialSet, rayleigh_time_step
-from .settings import SimulationSettings
+from .settings import SimulationSpec
 from .state import (
     ACTIVE,
     FIXED,
@@ -108,8 +108,8 @@ class SimulationBlowUp(RuntimeError):
 class Simulation:
     def __init__(self, materials: MaterialSet, *, positions_m, radii_m, material="soil",
                  velocities_m_s=None, angular_velocities_rad_s=None, walls: list[Wall] = (),
-                 settings: SimulationSettings | None = None, domain_min_m=None, domain_max_m=None):
-        settings = settings or SimulationSettings()
+                 settings: SimulationSpec | None = None, domain_min_m=None, domain_max_m=None):
+        settings = settings or SimulationSpec()
         runtime.init(settings.arch, settings.precision, settings.threads)
         walls = list(walls)
         x, r, mat_ids = _checked_particles(materials, positions_m, radii_m, material, walls)
@@ -138,7 +138,7 @@ class Simulation:
             "initial_max_overlap_ratio": overlap, "domain_m": (lo, hi), "capacity": capacity,
             "parallel": uses_parallel_driver(settings.parallel, n, runtime.threads())})
 
-    def _assemble(self, materials: MaterialSet, walls: list[Wall], settings: SimulationSettings,
+    def _assemble(self, materials: MaterialSet, walls: list[Wall], settings: SimulationSpec,
                   state: EngineState, scalars: dict) -> None:
         """Attach the pieces (construction and restart)."""
         self.materials, self.walls, self.settings, self.state = materials, walls, settings, state
@@ -522,7 +522,7 @@ def _checked_particles(materials: MaterialSet, positions_m, radii_m, material, w
 
 
 def _checked_time_step(materials: MaterialSet, r: np.ndarray, mat_ids: np.ndarray,
-                       settings: SimulationSettings) -> float:
+                       settings: SimulationSpec) -> float:
     """The Rayleigh time step of the smallest particle of each material (s); a time step
     above ``max_rayleigh_fraction`` of it is refused unless forced."""
     rayleigh = min(rayleigh_time_step(float(r[mat_ids == k].min()), materials.materials[name])
@@ -551,7 +551,7 @@ def _set_particles(host: dict, x, r, mat_ids, materials: MaterialSet, velocities
     host["particle_tags"][:, STATE] = ACTIVE
 
 
-def _set_globals(host: dict, settings: SimulationSettings, cells: grid.Grid, skin: float,
+def _set_globals(host: dict, settings: SimulationSpec, cells: grid.Grid, skin: float,
                  reach: float, capacity: dict, n_walls: int, n_triangles: int) -> None:
     globals_f, globals_i = host["globals_f"], host["globals_i"]
     globals_f[GF_DT] = settings.time_step_s

@@ -101,7 +101,7 @@ class Sizes:
 
 
 @dataclass(frozen=True)
-class ArraySpec:
+class EngineArray:
     name: str  # kernel-side name
     dtype: str  # REAL or INT
     shape: tuple  # Sizes field names (optionally "+1") or ints
@@ -110,62 +110,62 @@ class ArraySpec:
 
 
 ARRAYS = (
-    ArraySpec("x", REAL, ("particles",), True, "positions of the particle centres (m)"),
-    ArraySpec("v", REAL, ("particles",), True, "velocities (m/s)"),
-    ArraySpec("w", REAL, ("particles",), True, "angular velocities (rad/s)"),
-    ArraySpec("f", REAL, ("particles",), True, "total forces of the last step (N)"),
-    ArraySpec("torque", REAL, ("particles",), True, "total torques of the last step (N m)"),
-    ArraySpec("roll_resistance", REAL, ("particles",), False,
-              "type A rolling resistance: sum of mu_r F R_i over the contacts (N m), applied "
-              "in the kicks as a spin deceleration"),
-    ArraySpec("pos_at_build", REAL, ("particles",), True,
-              "positions the neighbour lists were built from (m)"),
-    ArraySpec("bond_partners", INT, ("particles", "bonds+1"), False,
-              "[bond count, partner ids]: each bond stored once, by its lower-id particle"),
-    ArraySpec("bond_state", INT, ("particles", "bonds"), False,
-              "contact.bond INTACT / BROKEN_NORMAL / BROKEN_SHEAR"),
-    ArraySpec("bond_loads", REAL, ("particles", "bonds", 4), True,
-              "normal force, shear force (N), twisting, bending moment (N m) on the lower-id particle"),
-    ArraySpec("bond_radius", REAL, ("particles", "bonds"), False, "bond radii (m)"),
-    ArraySpec("particle_props", REAL, ("particles", 3), False,
-              "radius (m), mass (kg), moment of inertia (kg m^2): slots RADIUS, MASS, INERTIA"),
-    ArraySpec("particle_tags", INT, ("particles", 2), False,
-              "material index, state (INACTIVE / ACTIVE / LOST / FIXED): slots MAT, STATE"),
-    ArraySpec("neighbours", INT, ("particles", "neighbours+1"), False,
-              "[count, ids]: Verlet list of the particles j > i and triangle codes near i"),
-    ArraySpec("contact_partners", INT, ("particles", "contacts+1"), False,
-              "[count, partner codes]: particle id >= 0, wall k -1 - k, triangle t -1 - wall rows - t"),
-    ArraySpec("contact_touched", INT, ("particles", "contacts"), False,
-              "1 for a contact resolved in this step; the others are dropped"),
-    ArraySpec("contact_history", REAL, ("particles", "contacts", 3), True,
-              "tangential spring (m), EPSD rolling spring (N m), last contact force on i (N)"),
-    ArraySpec("cell_end", INT, ("cells",), False,
-              "end of each cell's range in cell_particles (a fill pointer while the grid is built)"),
-    ArraySpec("cell_start", INT, ("cells",), False, "start of each cell's range in cell_particles"),
-    ArraySpec("cell_particles", INT, ("particles",), False,
-              "particle ids sorted by cell, ascending inside a cell"),
-    ArraySpec("pair_params", REAL, ("materials", "materials", pair_table.WIDTH), False,
-              "contact parameters of each material pair: contact.pair_table.COLUMNS"),
-    ArraySpec("wall_params", REAL, ("wall_rows", W_WIDTH), False,
-              "geometry, motion and servo of each wall: walls.W_*"),
-    ArraySpec("wall_tags", INT, ("wall_rows", WT_WIDTH), False, "kind, material, mode: walls.WT_*"),
-    ArraySpec("wall_loads", REAL, ("wall_rows", 6), False,
-              "force (N) and torque about the wall's reference point (N m) from the particles"),
-    ArraySpec("triangle_corners", REAL, ("triangle_rows", 3), True,
-              "current corners of every mesh triangle (m)"),
-    ArraySpec("triangle_ids", INT, ("triangle_rows", 4), False,
-              "wall index and the three vertex ids (shared edges and vertices count once)"),
-    ArraySpec("globals_f", REAL, (GF_SIZE,), False, "slots GF_*: time step, clock, grid, bonds"),
-    ArraySpec("globals_i", INT, (GI_SIZE,), False, "slots GI_*: counts, grid, flags, diagnostics"),
+    EngineArray("x", REAL, ("particles",), True, "positions of the particle centres (m)"),
+    EngineArray("v", REAL, ("particles",), True, "velocities (m/s)"),
+    EngineArray("w", REAL, ("particles",), True, "angular velocities (rad/s)"),
+    EngineArray("f", REAL, ("particles",), True, "total forces of the last step (N)"),
+    EngineArray("torque", REAL, ("particles",), True, "total torques of the last step (N m)"),
+    EngineArray("roll_resistance", REAL, ("particles",), False,
+                "type A rolling resistance: sum of mu_r F R_i over the contacts (N m), applied "
+                "in the kicks as a spin deceleration"),
+    EngineArray("pos_at_build", REAL, ("particles",), True,
+                "positions the neighbour lists were built from (m)"),
+    EngineArray("bond_partners", INT, ("particles", "bonds+1"), False,
+                "[bond count, partner ids]: each bond stored once, by its lower-id particle"),
+    EngineArray("bond_state", INT, ("particles", "bonds"), False,
+                "contact.bond INTACT / BROKEN_NORMAL / BROKEN_SHEAR"),
+    EngineArray("bond_loads", REAL, ("particles", "bonds", 4), True,
+                "normal force, shear force (N), twisting, bending moment (N m) on the lower-id particle"),
+    EngineArray("bond_radius", REAL, ("particles", "bonds"), False, "bond radii (m)"),
+    EngineArray("particle_props", REAL, ("particles", 3), False,
+                "radius (m), mass (kg), moment of inertia (kg m^2): slots RADIUS, MASS, INERTIA"),
+    EngineArray("particle_tags", INT, ("particles", 2), False,
+                "material index, state (INACTIVE / ACTIVE / LOST / FIXED): slots MAT, STATE"),
+    EngineArray("neighbours", INT, ("particles", "neighbours+1"), False,
+                "[count, ids]: Verlet list of the particles j > i and triangle codes near i"),
+    EngineArray("contact_partners", INT, ("particles", "contacts+1"), False,
+                "[count, partner codes]: particle id >= 0, wall k -1 - k, triangle t -1 - wall rows - t"),
+    EngineArray("contact_touched", INT, ("particles", "contacts"), False,
+                "1 for a contact resolved in this step; the others are dropped"),
+    EngineArray("contact_history", REAL, ("particles", "contacts", 3), True,
+                "tangential spring (m), EPSD rolling spring (N m), last contact force on i (N)"),
+    EngineArray("cell_end", INT, ("cells",), False,
+                "end of each cell's range in cell_particles (a fill pointer while the grid is built)"),
+    EngineArray("cell_start", INT, ("cells",), False, "start of each cell's range in cell_particles"),
+    EngineArray("cell_particles", INT, ("particles",), False,
+                "particle ids sorted by cell, ascending inside a cell"),
+    EngineArray("pair_params", REAL, ("materials", "materials", pair_table.WIDTH), False,
+                "contact parameters of each material pair: contact.pair_table.COLUMNS"),
+    EngineArray("wall_params", REAL, ("wall_rows", W_WIDTH), False,
+                "geometry, motion and servo of each wall: walls.W_*"),
+    EngineArray("wall_tags", INT, ("wall_rows", WT_WIDTH), False, "kind, material, mode: walls.WT_*"),
+    EngineArray("wall_loads", REAL, ("wall_rows", 6), False,
+                "force (N) and torque about the wall's reference point (N m) from the particles"),
+    EngineArray("triangle_corners", REAL, ("triangle_rows", 3), True,
+                "current corners of every mesh triangle (m)"),
+    EngineArray("triangle_ids", INT, ("triangle_rows", 4), False,
+                "wall index and the three vertex ids (shared edges and vertices count once)"),
+    EngineArray("globals_f", REAL, (GF_SIZE,), False, "slots GF_*: time step, clock, grid, bonds"),
+    EngineArray("globals_i", INT, (GI_SIZE,), False, "slots GI_*: counts, grid, flags, diagnostics"),
 )
 SPECS = {spec.name: spec for spec in ARRAYS}
 
 
-def host_dtype(spec: ArraySpec):
+def host_dtype(spec: EngineArray):
     return runtime.numpy_float() if spec.dtype == REAL else np.int32
 
 
-def host_shape(spec: ArraySpec, sizes: Sizes) -> tuple[int, ...]:
+def host_shape(spec: EngineArray, sizes: Sizes) -> tuple[int, ...]:
     dims = []
     for dim in spec.shape:
         if isinstance(dim, str):
@@ -211,7 +211,7 @@ def sizes_of(host: dict[str, np.ndarray]) -> Sizes:
     return sizes
 
 
-def _axes(spec: ArraySpec) -> str:
+def _axes(spec: EngineArray) -> str:
     return " x ".join(map(str, spec.shape + ((3,) if spec.vec3 else ())))
 
 
@@ -342,7 +342,7 @@ class EngineState:
         return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self._arrays.values()))
 
 
-def _to_device(spec: ArraySpec, values: np.ndarray):
+def _to_device(spec: EngineArray, values: np.ndarray):
     import taichi as ti
     arr = np.ascontiguousarray(np.asarray(values).astype(host_dtype(spec)))
     if spec.vec3:

@@ -180,7 +180,7 @@ def test_settling_ignores_clamped_grains():
     from soil_dem.experiments.common import SettleMonitor
     sim = sd.Simulation(materials(), positions_m=[[0, 0, 0.001], [0.01, 0, 0.001]], radii_m=[1e-3, 1e-3],
                         material="p", walls=[sd.Disk("w", radius_m=0.05)],
-                        settings=sd.SimulationSettings(time_step_s=1e-5))
+                        settings=sd.SimulationSpec(time_step_s=1e-5))
     sim.set_fixed([1], velocity_m_s=(0.0, 0.0, 0.5))
     monitor = SettleMonitor(speed_m_s=0.01, hold_s=0.001)
     sim.run(steps=300, callback=monitor.update, every=50)

@@ -24,7 +24,7 @@ BOND = dict(bond_radius_m=RB, normal_stiffness_n_m3=KN, shear_stiffness_n_m3=KT,
 def _pair(gravity=(0, 0, 0), dt=1e-6, **bond):
     mats = materials(shear_modulus_pa=5.74e6, density=1622.5)
     sim = sd.Simulation(mats, positions_m=[[0, 0, 0], [GAP, 0, 0]], radii_m=[R, R], material="p",
-                        settings=sd.SimulationSettings(time_step_s=dt, gravity_m_s2=gravity),
+                        settings=sd.SimulationSpec(time_step_s=dt, gravity_m_s2=gravity),
                         domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
     assert sim.form_bonds(**{**BOND, **bond}) == 1
     return sim
@@ -124,7 +124,7 @@ def test_bonded_cantilever_deflects_like_euler_bernoulli():
     # 10x stiffer bonds and g = 0.2 m/s^2 keep the load small (tip deflection ~1 % of length)
     kn, kt, g = 10 * KN, 10 * KT, 0.2
     sim = sd.Simulation(mats, positions_m=x, radii_m=np.full(n, R), material="p",
-                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=(0, 0, -g)),
+                        settings=sd.SimulationSpec(time_step_s=1e-5, gravity_m_s2=(0, 0, -g)),
                         domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.06, 0.01, 0.01))
     assert sim.form_bonds(**{**BOND, "normal_stiffness_n_m3": kn, "shear_stiffness_n_m3": kt}) == n - 1
     sim.set_fixed([0])

@@ -47,7 +47,7 @@ def _sim(tmp_path, n=60):
         radii_m=(1e-3, 1.3e-3), mass_fractions=(0.5, 0.5)), 3, count=n)
     return sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
                          walls=_every_wall_kind(tmp_path),
-                         settings=sd.SimulationSettings(time_step_s=1e-5, rolling_model="epsd"))
+                         settings=sd.SimulationSpec(time_step_s=1e-5, rolling_model="epsd"))
 
 
 @pytest.fixture(scope="module")

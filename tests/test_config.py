@@ -60,11 +60,11 @@ def test_overrides_accept_short_and_full_paths():
 
 def test_settings_refuse_bad_values():
     with pytest.raises(ValueError, match="simulation.rolling_model"):
-        from_dict(sd.SimulationSettings, {"rolling_model": "magic"}, "simulation")
+        from_dict(sd.SimulationSpec, {"rolling_model": "magic"}, "simulation")
     with pytest.raises(ValueError, match="unknown key simulation.time_stepp"):
-        from_dict(sd.SimulationSettings, {"time_stepp": 1e-5}, "simulation")
+        from_dict(sd.SimulationSpec, {"time_stepp": 1e-5}, "simulation")
     with pytest.raises(ValueError, match="simulation.time_step_s"):
-        from_dict(sd.SimulationSettings, {"time_step_s": -1.0}, "simulation")
+        from_dict(sd.SimulationSpec, {"time_step_s": -1.0}, "simulation")
 
 
 def test_interaction_needs_known_materials_and_simulation_needs_pairs():
@@ -133,4 +133,4 @@ def test_one_validation_vocabulary_names_key_value_and_range():
     with pytest.raises(ValueError, match=r"m = 'x': allowed a, b"):
         check_choice("x", "m", ("a", "b"))
     with pytest.raises(ValueError, match=r"simulation\.skin_fraction = 3 must be > 0 and <= 2"):
-        sd.SimulationSettings(skin_fraction=3)
+        sd.SimulationSpec(skin_fraction=3)

@@ -36,14 +36,14 @@ def _unit(r_eff, e_eff, gamma):
 
 def test_settings_name_the_field_and_the_allowed_values():
     with pytest.raises(ValueError, match=r"simulation\.jkr_convention = 'ansys': allowed edem, lammps"):
-        sd.SimulationSettings(jkr_convention="ansys")
+        sd.SimulationSpec(jkr_convention="ansys")
     with pytest.raises(ValueError, match=r"simulation\.rolling_model = 'x': allowed constant_torque, epsd, sds"):
-        sd.SimulationSettings(rolling_model="x")
+        sd.SimulationSpec(rolling_model="x")
     with pytest.raises(ValueError, match=r"simulation\.rolling_stiffness_n_m = 0\.0 must be > 0"):
-        sd.SimulationSettings(rolling_stiffness_n_m=0.0)
+        sd.SimulationSpec(rolling_stiffness_n_m=0.0)
     with pytest.raises(ValueError, match=r"simulation\.rolling_damping_n_s_m = -1\.0 must be >= 0"):
-        sd.SimulationSettings(rolling_damping_n_s_m=-1.0)
-    assert sd.SimulationSettings().jkr_convention == "edem"  # EDEM stays the default
+        sd.SimulationSpec(rolling_damping_n_s_m=-1.0)
+    assert sd.SimulationSpec().jkr_convention == "edem"  # EDEM stays the default
 
 
 def test_host_side_release_points_are_the_analytic_ones():
@@ -72,7 +72,7 @@ def test_quasi_static_pull_off_and_release_point(convention, driver):
     r_eff = radius / 2
     mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.5, surface_energy=gamma)
     sim = sd.Simulation(mats, positions_m=[[-radius, 0, 0], [radius, 0, 0]], radii_m=[radius, radius],
-                        material="p", settings=sd.SimulationSettings(
+                        material="p", settings=sd.SimulationSpec(
                             time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention, parallel=driver),
                         domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
     assert sim.driver == driver
@@ -119,8 +119,8 @@ def test_sliding_limit_uses_the_conventions_normal_force(convention, driver):
     mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.3, friction=mu_s,
                      surface_energy=gamma)
     a0, d0 = _jkr_zero_force(radius, E_WALL, gamma)
-    settings = sd.SimulationSettings(time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention,
-                                     parallel=driver)
+    settings = sd.SimulationSpec(time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention,
+                                 parallel=driver)
     sim = _on_plate(mats, radius, d0, settings, slide=(0.01, 0.0, 0.0))
     sim.step(2000)  # 20 um of sliding, ~5 x the tangential spring's reach
     f = sim.forces()[0]
@@ -132,9 +132,9 @@ def test_sliding_limit_uses_the_conventions_normal_force(convention, driver):
 
 
 def _sds_settings(convention, driver, k_roll, gamma_roll):
-    return sd.SimulationSettings(time_step_s=1e-6, gravity_m_s2=ZERO_G, rolling_model="sds",
-                                 jkr_convention=convention, rolling_stiffness_n_m=k_roll,
-                                 rolling_damping_n_s_m=gamma_roll, parallel=driver)
+    return sd.SimulationSpec(time_step_s=1e-6, gravity_m_s2=ZERO_G, rolling_model="sds",
+                             jkr_convention=convention, rolling_stiffness_n_m=k_roll,
+                             rolling_damping_n_s_m=gamma_roll, parallel=driver)
 
 
 @pytest.mark.parametrize("driver", DRIVERS)
@@ -205,7 +205,7 @@ def test_the_parallel_law_equals_the_reference_law_with_the_lammps_convention_an
     inp = random_contacts(2000, seed=2, rolling_spring_scale=1e-7)
     sliding = 0
     for convention in ("lammps", "edem"):
-        table = PairTable.from_materials(mats, sd.SimulationSettings(jkr_convention=convention)).values
+        table = PairTable.from_materials(mats, sd.SimulationSpec(jkr_convention=convention)).values
         for model in (MODELS["sds"], MODELS["constant_torque"]):
             for mat in (0, 1):
                 out = compare_laws(table, inp, model, mat)

@@ -19,7 +19,7 @@ def _impact(mats, radius, v, wall, dt):
         x = np.array([[-radius * 1.0001, 0, 0], [radius * 1.0001, 0, 0]])
         vel = np.array([[v, 0, 0], [-v, 0, 0]])
         walls = []
-    settings = sd.SimulationSettings(time_step_s=dt, gravity_m_s2=ZERO_G)
+    settings = sd.SimulationSpec(time_step_s=dt, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=x, radii_m=np.full(len(x), radius), material="p",
                         velocities_m_s=vel, walls=walls, settings=settings,
                         domain_min_m=(-0.1, -0.1, -0.1), domain_max_m=(0.1, 0.1, 0.1))
@@ -88,7 +88,7 @@ def test_restitution_coefficient_is_the_input(restitution, radius, wall):
 def _jkr_pair(gamma, radius=1.5e-3):
     mats = materials(shear_modulus_pa=5.74e6, density=1622.5, restitution=0.5, surface_energy=gamma)
     x = np.array([[-radius, 0, 0], [radius, 0, 0]])
-    settings = sd.SimulationSettings(time_step_s=1e-6, gravity_m_s2=ZERO_G)
+    settings = sd.SimulationSpec(time_step_s=1e-6, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=x, radii_m=[radius, radius], material="p",
                         settings=settings, domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
     e_eff = 2 * 5.74e6 * 1.3 / (2 * (1 - 0.09))
@@ -135,7 +135,7 @@ def test_jkr_quasi_static_separation():
 def test_jkr_sphere_on_plate_settles_at_zero_force_overlap():
     gamma, radius = 2.0, 1.5e-3
     mats = materials(shear_modulus_pa=5.74e6, density=1622.5, restitution=0.3, surface_energy=gamma)
-    settings = sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G)
+    settings = sd.SimulationSpec(time_step_s=2e-6, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=[[0, 0, radius]], radii_m=[radius], material="p",
                         walls=[sd.Plane("w")], settings=settings,
                         domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
@@ -148,7 +148,7 @@ def test_jkr_sphere_on_plate_settles_at_zero_force_overlap():
 
 
 def _single_sphere_on_plate(mats, radius, v0=(0, 0, 0), w0=(0, 0, 0), gravity=(0, 0, -9.81), dt=2e-6):
-    settings = sd.SimulationSettings(time_step_s=dt, gravity_m_s2=gravity, rolling_model="constant_torque")
+    settings = sd.SimulationSpec(time_step_s=dt, gravity_m_s2=gravity, rolling_model="constant_torque")
     return settings, dict(positions_m=[[0, 0, radius * 0.99995]], radii_m=[radius], material="p",
                           velocities_m_s=[v0], angular_velocities_rad_s=[w0], walls=[sd.Plane("w")],
                           domain_min_m=(-1, -1, -0.01), domain_max_m=(1, 1, 0.05))
@@ -193,7 +193,7 @@ def test_rolling_friction_type_c_holds_sphere_on_slope_below_threshold(tan_ratio
     theta = math.atan(tan_ratio * mu_r)
     gravity = (g * math.sin(theta), 0.0, -g * math.cos(theta))  # slope = tilted gravity
     mats = materials(friction=0.8, rolling=mu_r, restitution=0.3)
-    settings = sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=gravity, rolling_model="epsd")
+    settings = sd.SimulationSpec(time_step_s=2e-6, gravity_m_s2=gravity, rolling_model="epsd")
     _, kw = _single_sphere_on_plate(mats, radius)
     sim = sd.Simulation(mats, settings=settings, **kw)
     sim.run(duration_s=0.2)

@@ -23,7 +23,7 @@ def _heap(parallel, n=120, surface_energy=0.5, rolling_model="constant_torque", 
         radii_m=(1e-3, 1.4e-3), mass_fractions=(0.5, 0.5)), seed, count=n)
     walls = [sd.Cylinder("w", radius_m=0.01, height_m=0.05), sd.Disk("w", radius_m=0.03)]
     return sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
-                         walls=walls, settings=sd.SimulationSettings(
+                         walls=walls, settings=sd.SimulationSpec(
                              time_step_s=1e-5, parallel=parallel, rolling_model=rolling_model))
 
 
@@ -41,7 +41,7 @@ def test_driver_choice():
     side = int(np.ceil(PARALLEL_THRESHOLD ** (1 / 3)))
     x = np.stack(np.meshgrid(*[np.arange(side) * 3e-3] * 3, indexing="ij"), -1).reshape(-1, 3)[:PARALLEL_THRESHOLD]
     big = sd.Simulation(materials(), positions_m=x, radii_m=np.full(len(x), 1e-3), material="p",
-                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G))
+                        settings=sd.SimulationSpec(time_step_s=1e-5, gravity_m_s2=ZERO_G))
     from soil_dem import runtime
     expected = "parallel" if runtime.threads() > 1 else "serial"
     assert big.driver == expected and big.stats()["driver"] == expected
@@ -51,7 +51,7 @@ def test_driver_choice():
     assert not uses_parallel_driver("auto", 10 ** 6, 1)
     assert uses_parallel_driver("parallel", 10, 1) and not uses_parallel_driver("serial", 10 ** 6, 8)
     with pytest.raises(ValueError, match="simulation.threads"):
-        sd.SimulationSettings(threads=-1)
+        sd.SimulationSpec(threads=-1)
 
 
 @pytest.mark.parametrize("rolling_model", ["constant_torque", "epsd"])
@@ -106,8 +106,8 @@ def test_parallel_driver_conserves_momentum_to_round_off():
     v = np.random.default_rng(5).normal(0, 0.3, size=(80, 3))
     sim = sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
                         velocities_m_s=v - v.mean(0), domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3,
-                        settings=sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G,
-                                                       parallel="parallel"))
+                        settings=sd.SimulationSpec(time_step_s=2e-6, gravity_m_s2=ZERO_G,
+                                                   parallel="parallel"))
     assert_conserves_momentum(sim, 0.02)
 
 
@@ -118,7 +118,7 @@ def test_parallel_driver_with_bonds_mesh_and_servo():
         n, r, gap = 10, 1e-3, 2.04e-3
         x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
         sim = sd.Simulation(materials(), positions_m=x, radii_m=np.full(n, r), material="p",
-                            settings=sd.SimulationSettings(time_step_s=2e-6, parallel=parallel),
+                            settings=sd.SimulationSpec(time_step_s=2e-6, parallel=parallel),
                             domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
         assert sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7,
                               shear_stiffness_n_m3=2.4e7, critical_normal_stress_pa=3.1e4,
@@ -137,7 +137,7 @@ def test_parallel_driver_with_bonds_mesh_and_servo():
                                  servo=sd.Servo(target_force_n=0.05, gain_m_s_per_n=0.2))]
         sim = sd.Simulation(materials(friction=0.4, surface_energy=0.2), positions_m=pk.positions_m,
                             radii_m=pk.radii_m, material="p", walls=walls,
-                            settings=sd.SimulationSettings(time_step_s=1e-5, parallel=parallel),
+                            settings=sd.SimulationSpec(time_step_s=1e-5, parallel=parallel),
                             domain_min_m=(-0.05,) * 3, domain_max_m=(0.05,) * 3)
         sim.run(steps=2000)
         return sim
@@ -226,8 +226,8 @@ def test_run_every_seconds():
 def test_blow_up_is_diagnosed_by_either_driver(parallel):
     mats = materials(shear_modulus_pa=1e9)
     x = np.array([[0, 0, 0], [1.2e-3, 0, 0]])
-    settings = sd.SimulationSettings(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
-                                     gravity_m_s2=ZERO_G, check_every=10, parallel=parallel)
+    settings = sd.SimulationSpec(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
+                                 gravity_m_s2=ZERO_G, check_every=10, parallel=parallel)
     sim = sd.Simulation(mats, positions_m=x, radii_m=[1e-3, 1e-3], material="p", settings=settings,
                         domain_min_m=(-0.2,) * 3, domain_max_m=(0.2,) * 3)
     with pytest.raises(sd.SimulationBlowUp, match=r"step \d+.*particle \d.*Rayleigh.*overlap"):

@@ -34,7 +34,7 @@ def _hertz_energy(sim, mats):
 def test_elastic_frictionless_cloud_conserves_energy():
     mats = materials(restitution=1.0, friction=0.0)
     x, r, v = _cloud(60, seed=3, box=0.012)
-    settings = sd.SimulationSettings(time_step_s=2e-7, gravity_m_s2=ZERO_G)
+    settings = sd.SimulationSpec(time_step_s=2e-7, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=x, radii_m=r, material="p", velocities_m_s=v,
                         settings=settings, domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3)
     e0 = _hertz_energy(sim, mats)
@@ -47,7 +47,7 @@ def test_elastic_frictionless_cloud_conserves_energy():
 def test_free_cloud_conserves_linear_momentum_to_round_off():
     mats = materials(restitution=0.3, friction=0.5, rolling=0.2, surface_energy=1.0)
     x, r, v = _cloud(80, seed=5, box=0.01)
-    settings = sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G)
+    settings = sd.SimulationSpec(time_step_s=2e-6, gravity_m_s2=ZERO_G)
     sim = sd.Simulation(mats, positions_m=x, radii_m=r, material="p", velocities_m_s=v - v.mean(0),
                         settings=settings, domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3)
     assert_conserves_momentum(sim, 0.02)
@@ -55,7 +55,7 @@ def test_free_cloud_conserves_linear_momentum_to_round_off():
 
 def _resting_wall_force(walls, x0, radius=2e-3, duration=0.15, rolling=0.0):
     mats = materials(restitution=0.2, friction=0.5, rolling=rolling)
-    settings = sd.SimulationSettings(time_step_s=5e-6, rolling_model="epsd")
+    settings = sd.SimulationSpec(time_step_s=5e-6, rolling_model="epsd")
     sim = sd.Simulation(mats, positions_m=[x0], radii_m=[radius], material="p", walls=walls,
                         settings=settings)
     sim.run(duration_s=duration)
@@ -107,7 +107,7 @@ def _heap(seed, n=150):
     mats = materials(restitution=0.4, friction=0.5, rolling=0.1, surface_energy=0.5)
     pk = sd.fill_region(sd.CylinderRegion((0, 0), 0.0, 0.05, 0.01), sd.SizeDistribution(
         radii_m=(1e-3, 1.5e-3), mass_fractions=(0.5, 0.5)), seed, count=n)
-    settings = sd.SimulationSettings(time_step_s=1e-5)
+    settings = sd.SimulationSpec(time_step_s=1e-5)
     return sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
                          walls=[sd.Disk("w", radius_m=0.03)], settings=settings)
 
@@ -145,7 +145,7 @@ def test_servo_wall_holds_target_force():
                      servo=sd.Servo(axis=(0, 0, 1), target_force_n=target, gain_m_s_per_n=1e-2,
                                     max_speed_m_s=0.05))]
     sim = sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
-                        walls=walls, settings=sd.SimulationSettings(time_step_s=5e-6))
+                        walls=walls, settings=sd.SimulationSpec(time_step_s=5e-6))
     sim.run(duration_s=0.3)
     samples = []
     sim.run(duration_s=0.05, callback=lambda s: samples.append(s.wall_forces()[2, 2]), every=200)
@@ -156,7 +156,7 @@ def test_prescribed_wall_motion_moves_the_wall():
     mats = materials()
     walls = [sd.Plane("w", point_m=(0, 0, 0), normal=(0, 0, 1), velocity_m_s=(0, 0, 0.1))]
     sim = sd.Simulation(mats, positions_m=[[0, 0, 0.05]], radii_m=[1e-3], material="p", walls=walls,
-                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G))
+                        settings=sd.SimulationSpec(time_step_s=1e-5, gravity_m_s2=ZERO_G))
     sim.run(steps=1000)
     assert sim.wall_state()[0, 2] == pytest.approx(0.1 * 1000 * 1e-5, rel=1e-9)
 
@@ -189,7 +189,7 @@ def test_clamped_particle_moves_at_its_prescribed_velocity():
     released, it falls freely again."""
     mats = materials()
     sim = sd.Simulation(mats, positions_m=[[0, 0, 0.01], [0, 0, 0.0121]], radii_m=[1e-3, 1e-3],
-                        material="p", settings=sd.SimulationSettings(time_step_s=1e-5))
+                        material="p", settings=sd.SimulationSpec(time_step_s=1e-5))
     sim.set_fixed([0], velocity_m_s=(0.0, 0.0, 0.2))  # drives into particle 1 above it
     sim.run(steps=1000)
     assert sim.positions()[0] == pytest.approx([0.0, 0.0, 0.01 + 0.2 * 1000 * 1e-5], abs=1e-12)
@@ -207,8 +207,8 @@ def test_blow_up_is_diagnosed():
     and is stopped with a message naming step, particle and cause."""
     mats = materials(shear_modulus_pa=1e9)
     x = np.array([[0, 0, 0], [1.2e-3, 0, 0]])
-    settings = sd.SimulationSettings(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
-                                     gravity_m_s2=ZERO_G, check_every=10)
+    settings = sd.SimulationSpec(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
+                                 gravity_m_s2=ZERO_G, check_every=10)
     sim = sd.Simulation(mats, positions_m=x, radii_m=[1e-3, 1e-3], material="p", settings=settings,
                         domain_min_m=(-0.2,) * 3, domain_max_m=(0.2,) * 3)
     with pytest.raises(sd.SimulationBlowUp, match=r"step \d+.*particle \d.*Rayleigh.*overlap"):
@@ -219,7 +219,7 @@ def test_time_step_above_rayleigh_refused():
     mats = materials()
     with pytest.raises(ValueError, match="time_step_s.*Rayleigh"):
         sd.Simulation(mats, positions_m=[[0, 0, 0]], radii_m=[1e-3], material="p",
-                      settings=sd.SimulationSettings(time_step_s=1e-3))
+                      settings=sd.SimulationSpec(time_step_s=1e-3))
 
 
 @pytest.mark.parametrize("radius", [0.0, -1e-3, float("nan")])
@@ -232,7 +232,7 @@ def test_particles_leaving_domain_are_counted_lost():
     mats = materials()
     sim = sd.Simulation(mats, positions_m=[[0, 0, 0.0], [0.005, 0, 0]], radii_m=[1e-3, 1e-3],
                         material="p", velocities_m_s=[[0, 0, -1.0], [0, 0, 0]],
-                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G),
+                        settings=sd.SimulationSpec(time_step_s=1e-5, gravity_m_s2=ZERO_G),
                         domain_min_m=(-0.01, -0.01, -0.01), domain_max_m=(0.01, 0.01, 0.01))
     sim.run(steps=2000)
     assert sim.lost_count == 1

@@ -35,7 +35,7 @@ except ImportError:
     _WHY = "the lammps module is not importable"
 needs_lammps = pytest.mark.skipif(_WHY is not None, reason=f"LAMMPS is not installed ({_WHY}; "
                                   "pip install lammps mpich): the checks through an exported deck are skipped")
-NO_GRAVITY = sd.SimulationSettings(gravity_m_s2=(0.0, 0.0, 0.0))
+NO_GRAVITY = sd.SimulationSpec(gravity_m_s2=(0.0, 0.0, 0.0))
 R_GRAIN = 1.5e-3
 
 
@@ -183,7 +183,7 @@ def _two_grains(tmp_path, **kw):
     (dict(positions_m=[[0, 0, 0.002]]), "radii_m has 2 entries for 1 particles"),
     (dict(material=["soil", "clay"]), "material 'clay'"),
     (dict(walls=[sd.Plane("wood")]), "material 'wood'"),
-    (dict(settings=sd.SimulationSettings(time_step_s=1e-4)), "simulation.time_step_s"),
+    (dict(settings=sd.SimulationSpec(time_step_s=1e-4)), "simulation.time_step_s"),
     (dict(walls=[sd.ConeFrustum("glass")]), "walls[0] (ConeFrustum"),
     (dict(walls=[sd.Plane("steel", velocity_m_s=(0, 0, 0.1))]), "walls[0] (Plane"),
     (dict(walls=[sd.Disk("steel", axis=(1, 1, 0))]), "axis [1, 1, 0] is not along x, y or z"),
@@ -275,7 +275,7 @@ def test_normal_restitution_through_the_exported_deck(tmp_path, partner, damping
     e_eff = sd.materials.effective_youngs_modulus(mats.materials["soil"], mats.materials[
         "soil" if partner == "grain" else "steel"])
     duration = 2.9432 * restitution.impact_overlap_m(r_eff, m_eff, e_eff, speed) / speed
-    settings = sd.SimulationSettings(gravity_m_s2=(0.0, 0.0, 0.0), time_step_s=duration / 1000)
+    settings = sd.SimulationSpec(gravity_m_s2=(0.0, 0.0, 0.0), time_step_s=duration / 1000)
     steps = int((1e-4 / speed + 3 * duration) / settings.time_step_s)
     export_packing(tmp_path, mats, material="soil", settings=settings, steps=steps, options=options, **kw)
     _run(tmp_path, "in.packing")

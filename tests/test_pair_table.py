@@ -95,7 +95,7 @@ def test_kernel_force_equals_host_law():
     for d in (2e-7, 3e-6, 2e-5):
         sim = sd.Simulation(mats, positions_m=[[-radius + d / 2, 0, 0], [radius - d / 2, 0, 0]],
                             radii_m=[radius, radius], material="p",
-                            settings=sd.SimulationSettings(time_step_s=1e-12, gravity_m_s2=(0, 0, 0)),
+                            settings=sd.SimulationSpec(time_step_s=1e-12, gravity_m_s2=(0, 0, 0)),
                             domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
         sim.step(1)
         assert sim.forces()[1, 0] == pytest.approx(jkr.jkr_force_of_overlap(d, r_eff, e_eff, gamma), rel=1e-8)

@@ -57,7 +57,7 @@ def test_a_running_simulation_passes_the_index_checks():
                             triangles=[[0, 1, 2]])
     sim = sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
                         walls=[plate, sd.Cylinder("w", radius_m=0.008, height_m=0.02)],
-                        settings=sd.SimulationSettings(time_step_s=1e-5))
+                        settings=sd.SimulationSpec(time_step_s=1e-5))
     sim.run(steps=6000)
     assert sim.contacts()["is_wall"].any() and sim.contact_count() > sim.contacts()["is_wall"].sum()
     host = sim.state.to_host()

@@ -51,7 +51,7 @@ def make(out: Path) -> Path:
         "soil-soil.static_friction=0", "soil-soil.rolling_friction=0",
         "soil-soil.surface_energy_j_m2=0"])
     lo, hi = domain_around(x, r)
-    settings = sd.SimulationSettings(time_step_s=1.2e-5, parallel="serial")
+    settings = sd.SimulationSpec(time_step_s=1.2e-5, parallel="serial")
     sim = sd.Simulation(sd.material_set(slick), positions_m=x, radii_m=r, material="soil",
                         walls=sd.box("soil", (-half, -half, 0.0), (half, half, 0.2)),
                         settings=settings, domain_min_m=lo, domain_max_m=hi)

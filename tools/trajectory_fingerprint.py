@@ -77,7 +77,7 @@ def jkr_heap(checkpoint_dir: Path | None = None, parallel: str = "serial") -> st
     walls = [sd.Cylinder("steel", radius_m=0.012, height_m=0.06), sd.Disk("steel", radius_m=0.03)]
     sim = sd.Simulation(_materials(0.5), positions_m=pk.positions_m, radii_m=pk.radii_m,
                         material=material, walls=walls,
-                        settings=sd.SimulationSettings(time_step_s=1e-5, parallel=parallel))
+                        settings=sd.SimulationSpec(time_step_s=1e-5, parallel=parallel))
     sim.run(steps=6000)
     sim.set_wall_motion(0, velocity_m_s=(0.0, 0.0, 0.05))
     if checkpoint_dir is not None:
@@ -103,7 +103,7 @@ def stl_mesh(folder: Path) -> str:
                         sd.SizeDistribution(radii_m=(1e-3,), mass_fractions=(1.0,)), 5, count=60)
     sim = sd.Simulation(_materials(0.0), positions_m=pk.positions_m, radii_m=pk.radii_m,
                         material="soil", walls=[plate],
-                        settings=sd.SimulationSettings(time_step_s=1e-5, rolling_model="epsd"),
+                        settings=sd.SimulationSpec(time_step_s=1e-5, rolling_model="epsd"),
                         domain_min_m=(-0.05, -0.05, -0.05), domain_max_m=(0.05, 0.05, 0.05))
     sim.run(steps=8000)
     return _digest(sim)
@@ -113,7 +113,7 @@ def bonded_beam() -> str:
     n, r, gap = 10, 1e-3, 2.04e-3
     x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
     sim = sd.Simulation(_materials(0.0), positions_m=x, radii_m=np.full(n, r), material="soil",
-                        settings=sd.SimulationSettings(time_step_s=2e-6),
+                        settings=sd.SimulationSpec(time_step_s=2e-6),
                         domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
     sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7, shear_stiffness_n_m3=2.4e7,
                    critical_normal_stress_pa=3.1e3, critical_shear_stress_pa=2.1e3,
@@ -133,7 +133,7 @@ def servo() -> str:
                                          gain_m_s_per_n=0.4, max_speed_m_s=0.2)))
     sim = sd.Simulation(_materials(0.0), positions_m=pk.positions_m, radii_m=pk.radii_m,
                         material="soil", walls=walls,
-                        settings=sd.SimulationSettings(time_step_s=1e-5, rolling_model="epsd"))
+                        settings=sd.SimulationSpec(time_step_s=1e-5, rolling_model="epsd"))
     sim.run(steps=4000)
     sim.set_servo_target(len(walls) - 1, 1.0)
     sim.run(steps=4000)

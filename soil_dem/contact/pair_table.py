@@ -103,11 +103,11 @@ class PairTable:
 
     @classmethod
     def from_materials(cls, materials: MaterialSet, settings=None) -> "PairTable":
-        """The table of ``materials`` under ``settings`` (a SimulationSettings; default ones
+        """The table of ``materials`` under ``settings`` (a SimulationSpec; default ones
         if None: the JKR convention and the rolling sds constants)."""
         if settings is None:
-            from ..settings import SimulationSettings
-            settings = SimulationSettings()
+            from ..settings import SimulationSpec
+            settings = SimulationSpec()
         mats = list(materials.materials.values())
         values = np.zeros((len(mats), len(mats), WIDTH))
         defined = np.zeros((len(mats), len(mats)), bool)

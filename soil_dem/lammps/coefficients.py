@@ -70,7 +70,7 @@ class ExportOptions:
     damping: str = "auto"
     rolling_damping_ratio: float = 0.3
     # soil_dem's settings the deck stands for (export.write_model copies them from the
-    # SimulationSettings): the rolling model, its sds constants, the JKR convention
+    # SimulationSpec): the rolling model, its sds constants, the JKR convention
     rolling_model: str = "epsd"
     rolling_stiffness_n_m: float = 360.0
     rolling_damping_n_s_m: float = 0.09
@@ -85,9 +85,9 @@ class ExportOptions:
         eta = self.rolling_damping_ratio
         if not (isinstance(eta, (int, float)) and math.isfinite(eta) and 0 <= eta <= 10):
             raise ValueError(f"rolling_damping_ratio = {eta!r} must be in [0, 10]")
-        from ..settings import SimulationSettings
-        SimulationSettings(rolling_model=self.rolling_model, rolling_stiffness_n_m=self.rolling_stiffness_n_m,
-                           rolling_damping_n_s_m=self.rolling_damping_n_s_m, jkr_convention=self.jkr_convention)
+        from ..settings import SimulationSpec
+        SimulationSpec(rolling_model=self.rolling_model, rolling_stiffness_n_m=self.rolling_stiffness_n_m,
+                       rolling_damping_n_s_m=self.rolling_damping_n_s_m, jkr_convention=self.jkr_convention)
 
     @classmethod
     def of_settings(cls, settings, **choices) -> "ExportOptions":

@@ -52,7 +52,7 @@ fix per wall and atom type. soil_dem's walls are two-sided thin shells; a LAMMPS
 
 
 @dataclass(frozen=True)
-class ModelSpec:
+class DeckModel:
     """What model.lmp needs: the particles' types and materials, and the engine settings."""
 
     types: TypeTable
@@ -62,46 +62,46 @@ class ModelSpec:
     skin_m: float
 
 
-def pair_coefficients(spec: ModelSpec) -> list[tuple[int, int, ContactCoefficients]]:
+def pair_coefficients(model: DeckModel) -> list[tuple[int, int, ContactCoefficients]]:
     """(I, J, coefficients) for every type pair I <= J."""
     out = []
-    types = spec.types.types
+    types = model.types.types
     for a in types:
         for b in types[a.type_id - 1:]:
-            inter = spec.materials.interaction(a.material, b.material)
+            inter = model.materials.interaction(a.material, b.material)
             out.append((a.type_id, b.type_id, contact_coefficients(
-                f"{a.label} - {b.label}", spec.materials.materials[a.material], a.radius_m,
-                spec.materials.materials[b.material], b.radius_m, inter, spec.options)))
+                f"{a.label} - {b.label}", model.materials.materials[a.material], a.radius_m,
+                model.materials.materials[b.material], b.radius_m, inter, model.options)))
     return out
 
 
-def model_lines(spec: ModelSpec, title: str) -> list[str]:
+def model_lines(model: DeckModel, title: str) -> list[str]:
     lines = comment(f"{title}\nWritten by soil_dem (soil_dem.lammps); LAMMPS 2025 (GRANULAR), units si. "
                     f"Include it from a test script run in this folder.") + [""]
     lines += comment(CONVENTIONS) + [""]
-    o = spec.options
+    o = model.options
     lines += comment(f"soil_dem settings: jkr_convention {o.jkr_convention!r}, rolling_model {o.rolling_model!r}"
                      + (f" (k_roll {o.rolling_stiffness_n_m:g} N/m, gamma_roll {o.rolling_damping_n_s_m:g} N s/m)"
                         if o.rolling_model == "sds" else f", rolling damping ratio eta_r {o.rolling_damping_ratio:g}")
                      + f"; reference impact speed {o.reference_speed_m_s:g} m/s.") + [""]
-    for warning in model_warnings(spec):
+    for warning in model_warnings(model):
         lines += comment(f"WARNING: {warning}")
     lines += [""]
     lines += ["units           si", "atom_style      sphere", "atom_modify     map array",
               "boundary        f f f", "comm_modify     vel yes", f"read_data       {DATA_FILE}", ""]
-    lines += [f"group           {group_name(t.type_id)} type {t.type_id}  # {t.label}" for t in spec.types.types]
+    lines += [f"group           {group_name(t.type_id)} type {t.type_id}  # {t.label}" for t in model.types.types]
     lines += ["", "pair_style      granular"]
-    for i, j, c in pair_coefficients(spec):
+    for i, j, c in pair_coefficients(model):
         lines += [c.comment(), f"pair_coeff      {i} {j} {c.granular_args()}"]
-    lines += ["", f"neighbor        {number(spec.skin_m)} bin", "neigh_modify    delay 0 every 1 check yes",
-              f"timestep        {number(spec.time_step_s)}"]
+    lines += ["", f"neighbor        {number(model.skin_m)} bin", "neigh_modify    delay 0 every 1 check yes",
+              f"timestep        {number(model.time_step_s)}"]
     return lines
 
 
-def model_warnings(spec: ModelSpec) -> tuple[str, ...]:
+def model_warnings(model: DeckModel) -> tuple[str, ...]:
     """Where the deck's LAMMPS model is not the one soil_dem runs with these settings."""
-    cohesive = any(c.surface_energy_j_m2 > 0 for _, _, c in pair_coefficients(spec))
-    return spec.options.warnings(cohesive)
+    cohesive = any(c.surface_energy_j_m2 > 0 for _, _, c in pair_coefficients(model))
+    return model.options.warnings(cohesive)
 
 
 def group_name(type_id: int) -> str:
@@ -117,7 +117,7 @@ class WallFixes:
     fix_ids: list  # one per atom type: unfix them all to take the wall away
 
 
-def wall_lines(wall, index: int, spec: ModelSpec, largest_radius_m: float,
+def wall_lines(wall, index: int, model: DeckModel, largest_radius_m: float,
                move_z_variable: str | None = None) -> WallFixes:
     """``fix wall/gran`` (planes along an axis) or ``fix wall/gran/region`` (other planes,
     disks, cylinders) for soil_dem wall ``wall`` (``index``-th), one fix per atom type;
@@ -128,10 +128,10 @@ def wall_lines(wall, index: int, spec: ModelSpec, largest_radius_m: float,
     if region:
         lines.append(region)
     fix_ids = []
-    for t in spec.types.types:
-        inter = spec.materials.interaction(t.material, wall.material)
-        c = contact_coefficients(f"{t.label} - wall {name}", spec.materials.materials[t.material], t.radius_m,
-                                 spec.materials.materials[wall.material], None, inter, spec.options)
+    for t in model.types.types:
+        inter = model.materials.interaction(t.material, wall.material)
+        c = contact_coefficients(f"{t.label} - wall {name}", model.materials.materials[t.material], t.radius_m,
+                                 model.materials.materials[wall.material], None, inter, model.options)
         fix_id = f"wall_{name}_{t.type_id}"
         style = "wall/gran/region" if region else "wall/gran"
         lines += [c.comment(), f"fix             {fix_id} {group_name(t.type_id)} {style} granular "

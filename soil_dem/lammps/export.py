@@ -1,7 +1,7 @@
 """A deck folder for a packing: data file, model, type table, materials and one test script.
 
     folder = export_packing("deck", mats, positions_m=x, radii_m=r, material="soil",
-                            walls=[Plane("steel")], settings=SimulationSettings(), steps=10000)
+                            walls=[Plane("steel")], settings=SimulationSpec(), steps=10000)
     # cd deck && mpirun -np 2 lmp -in in.packing   ->  final.dump
 
 :func:`write_model` writes what every test script of the folder shares (``packing.data``,
@@ -22,7 +22,7 @@ import numpy as np
 from ..config import materials_toml
 from ..io_utils import atomic_write_json, atomic_write_text
 from ..materials import MaterialSet, rayleigh_time_step
-from ..settings import SimulationSettings
+from ..settings import SimulationSpec
 from . import deck
 from .atom_types import TypeTable
 from .coefficients import ExportOptions
@@ -35,10 +35,10 @@ EXPORT_FILE = "export.json"
 
 @dataclass(frozen=True)
 class DeckFolder:
-    """An exported deck: its folder, the model's spec and the files written."""
+    """An exported deck: its folder, its model and the files written."""
 
     folder: Path
-    model: deck.ModelSpec
+    model: deck.DeckModel
     files: tuple = ()
     warnings: tuple = ()
 
@@ -47,7 +47,7 @@ class DeckFolder:
 
 
 def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radii_m, material,
-                settings: SimulationSettings, box_min_m, box_max_m, title: str, walls=(),
+                settings: SimulationSpec, box_min_m, box_max_m, title: str, walls=(),
                 velocities_m_s=None, angular_velocities_rad_s=None,
                 options: ExportOptions | None = None) -> DeckFolder:
     """packing.data, model.lmp, types.json and materials.toml in ``folder``."""
@@ -70,8 +70,8 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
     _check_materials(materials, types, walls)
     deck.check_walls(walls, float(r.max()))
     _check_time_step(materials, types, settings)
-    spec = deck.ModelSpec(types=types, materials=materials, options=options,
-                          time_step_s=settings.time_step_s, skin_m=settings.skin_fraction * float(r.min()))
+    model = deck.DeckModel(types=types, materials=materials, options=options,
+                           time_step_s=settings.time_step_s, skin_m=settings.skin_fraction * float(r.min()))
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     type_ids = types.type_ids(material, r)
@@ -80,13 +80,13 @@ def write_model(folder: str | Path, materials: MaterialSet, *, positions_m, radi
                     positions_m=x, radii_m=r, densities_kg_m3=densities, box_min_m=box_min_m,
                     box_max_m=box_max_m, velocities_m_s=velocities_m_s,
                     angular_velocities_rad_s=angular_velocities_rad_s)
-    atomic_write_text(folder / deck.MODEL_FILE, "\n".join(deck.model_lines(spec, title)) + "\n")
+    atomic_write_text(folder / deck.MODEL_FILE, "\n".join(deck.model_lines(model, title)) + "\n")
     types.write(folder / TYPES_FILE)
     atomic_write_text(folder / MATERIALS_FILE, materials_toml(
         materials, f"Materials and interactions of this deck ({title}); read them with\n"
                    "soil_dem.material_set(soil_dem.load_toml(path)), or pass the file as --config."))
-    warnings = deck.model_warnings(spec)
-    return DeckFolder(folder, spec, (deck.DATA_FILE, deck.MODEL_FILE, TYPES_FILE, MATERIALS_FILE), warnings)
+    warnings = deck.model_warnings(model)
+    return DeckFolder(folder, model, (deck.DATA_FILE, deck.MODEL_FILE, TYPES_FILE, MATERIALS_FILE), warnings)
 
 
 def write_script(exported: DeckFolder, name: str, lines: list[str], description: dict) -> DeckFolder:
@@ -106,13 +106,13 @@ def write_script(exported: DeckFolder, name: str, lines: list[str], description:
 
 
 def export_packing(folder: str | Path, materials: MaterialSet, *, positions_m, radii_m, material="soil",
-                   walls=(), settings: SimulationSettings | None = None, steps: int = 0,
+                   walls=(), settings: SimulationSpec | None = None, steps: int = 0,
                    velocities_m_s=None, angular_velocities_rad_s=None, box_min_m=None, box_max_m=None,
                    options: ExportOptions | None = None, title: str = "soil_dem packing",
                    thermo_every: int = 1000) -> DeckFolder:
     """The deck of a packing at rest (or with the given velocities) among static walls, run
     for ``steps`` under the settings' gravity: ``in.packing`` -> final.dump."""
-    settings = settings or SimulationSettings()
+    settings = settings or SimulationSpec()
     if not (isinstance(steps, int) and steps >= 0):
         raise ValueError(f"steps = {steps!r} must be an integer >= 0")
     x = np.asarray(positions_m, float).reshape(-1, 3)
@@ -183,7 +183,7 @@ def _check_materials(materials: MaterialSet, types: TypeTable, walls) -> None:
                                  "material's interaction with every particle and wall material") from None
 
 
-def _check_time_step(materials: MaterialSet, types: TypeTable, settings: SimulationSettings) -> None:
+def _check_time_step(materials: MaterialSet, types: TypeTable, settings: SimulationSpec) -> None:
     """The limit soil_dem's Simulation applies: max_rayleigh_fraction x Rayleigh of the
     smallest grain of each material, unless force_time_step."""
     limit = min(rayleigh_time_step(min(t.radius_m for t in types.types if t.material == name),
