@@ -66,7 +66,7 @@ def compare_laws(table, inp, model, mat):
         nd = ti.types.ndarray
 
         @ti.kernel
-        def compare(pair: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
+        def compare(pair_params: nd(ndim=3), inp: nd(ndim=2), out: nd(ndim=2), model: ti.i32, mat: ti.i32):
             for k in range(inp.shape[0]):
                 d, r, m = inp[k, 0], inp[k, 1], inp[k, 2]
                 n = ti.Vector([inp[k, 3], inp[k, 4], inp[k, 5]]).normalized()
@@ -75,9 +75,9 @@ def compare_laws(table, inp, model, mat):
                 sr = ti.Vector([inp[k, 12], inp[k, 13], inp[k, 14]])
                 wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
                 wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
-                f1, t1, rf1, s1, q1 = contact_law(pair, mat, mat, d, n, v, r, m, st, sr, wi, wj,
+                f1, t1, rf1, s1, q1 = contact_law(pair_params, mat, mat, d, n, v, r, m, st, sr, wi, wj,
                                                   inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
-                f2, t2, rf2, s2, q2 = contact_law_fast(pair, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
+                f2, t2, rf2, s2, q2 = contact_law_fast(pair_params, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
                                                        wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
                                                        model, 0.3, 1.2e-5)
                 for c in ti.static(range(3)):

@@ -174,10 +174,10 @@ def test_parallel_law_equals_the_reference_law():
 
     # the JKR contact radius: the parallel law's closed-form root against the reference's
     @ti.kernel
-    def roots(pair: ti.types.ndarray(ndim=3), inp: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2)):
+    def roots(pair_params: ti.types.ndarray(ndim=3), inp: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2)):
         for k in range(inp.shape[0]):
             d, r = inp[k, 0], inp[k, 1]
-            e = pair[0, 0, 0]
+            e = pair_params[0, 0, 0]
             root = jkr_root(d, r, ti.sqrt(4.0 * 3.141592653589793 * 10.0 / e))
             out[k, 0], out[k, 1] = jkr_contact_radius(d, r, e, 10.0), root * root
 
