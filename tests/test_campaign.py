@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from campaign_helpers import dies_once, flaky, square, threads_seen
+from locations import REPO_ROOT, TESTS_DIR
 
 from soil_dem.experiments.campaign import (
     MAX_ATTEMPTS,
@@ -23,8 +24,6 @@ from soil_dem.experiments.campaign import (
     execute,
     worker_threads,
 )
-
-TESTS_DIR = Path(__file__).parent
 
 
 def _specs(n=5):
@@ -103,7 +102,7 @@ def test_campaign_identity_resumes_the_same_and_refuses_another(tmp_path):
 def test_a_folder_in_use_is_refused(tmp_path):
     script = textwrap.dedent(f"""
         import sys, time
-        sys.path.insert(0, {str(TESTS_DIR.parent)!r})
+        sys.path.insert(0, {str(REPO_ROOT)!r})
         from soil_dem.experiments.campaign import CampaignFolder
         with CampaignFolder({str(tmp_path)!r}, {{"a": 1}}):
             print("locked", flush=True)
@@ -168,7 +167,7 @@ def _alive(pid: int) -> bool:
 def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_path, sig):
     script = textwrap.dedent(f"""
         import sys
-        sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
+        sys.path[:0] = [{str(TESTS_DIR)!r}, {str(REPO_ROOT)!r}]
         from campaign_helpers import pid_then_sleep
         from soil_dem.experiments.campaign import Interrupted, RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])
@@ -201,7 +200,7 @@ def test_a_signal_to_the_main_process_stops_the_campaign_and_its_workers(tmp_pat
 def test_workers_end_when_the_main_process_is_killed(tmp_path):
     script = textwrap.dedent(f"""
         import sys
-        sys.path[:0] = [{str(TESTS_DIR)!r}, {str(TESTS_DIR.parent)!r}]
+        sys.path[:0] = [{str(TESTS_DIR)!r}, {str(REPO_ROOT)!r}]
         from campaign_helpers import pid_then_sleep
         from soil_dem.experiments.campaign import RunLog, PlannedRun, execute
         log = RunLog.open({str(tmp_path)!r}, ["x"], [])

@@ -15,10 +15,10 @@
 import importlib
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from locations import REPO_ROOT
 from physics_helpers import assert_laws_agree, compare_laws, materials, pull_apart, random_contacts
 
 import soil_dem as sd
@@ -250,7 +250,7 @@ _NOT_YET = ("not yet within tolerance, measured on 2026-12-15 (1,500 grains, 40,
 ])
 def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, tmp_path):
     """Same column, same measurement: heap angle within 2 deg, height and R95 within 5 %."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
     import lammps_crosscheck as xc
     rows = xc.crosscheck(gamma, tmp_path, particles=CROSSCHECK_PARTICLES, steps=CROSSCHECK_STEPS, seed=1,
                          ranks=[1], models=[("lammps", "sds")])

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from locations import TESTS_DIR
 from physics_helpers import assert_conserves_momentum, assert_laws_agree, compare_laws, materials, random_contacts
 
 import soil_dem as sd
@@ -90,10 +91,10 @@ def test_parallel_driver_does_not_depend_on_the_thread_count():
     """A gather-only force loop: the result on one thread equals the result on all of them."""
     here = _heap("parallel")
     here.run(steps=600)
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+    code = ("import sys; sys.path[:0] = sys.argv[1:]; import test_drivers as t; "
             "s = t._heap('parallel'); s.run(steps=600); print(t._digest(s))")
     env = dict(os.environ, SOIL_DEM_THREADS="1")
-    done = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__)], env=env,
+    done = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__), str(TESTS_DIR)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == _digest(here)
@@ -193,9 +194,10 @@ def test_bound_kernels_take_the_fast_path():
     bound = sim._driver._bound  # noqa: SLF001 - the launcher's own check
     assert bound and all(kernel.fast_path_error is None for kernel in bound.values())
     plain = subprocess.run(
-        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+        [sys.executable, "-c", "import sys; sys.path[:0] = sys.argv[1:]; import test_drivers as t; "
          "s = t._heap('parallel', n=30); s.run(steps=10); print(t._digest(s)); "
-         "print(all(k.fast_path_error for k in s._driver._bound.values()))", os.path.dirname(__file__)],
+         "print(all(k.fast_path_error for k in s._driver._bound.values()))", os.path.dirname(__file__),
+         str(TESTS_DIR)],
         env=dict(os.environ, SOIL_DEM_PLAIN_LAUNCH="1"), capture_output=True, text=True, timeout=600)
     assert plain.returncode == 0, plain.stderr[-2000:]
     digest, all_plain = plain.stdout.strip().splitlines()[-2:]
