@@ -16,7 +16,7 @@ and the table at the end (angle, heap height, R95, wall time of the time steppin
 average at the start of the run); writes
 ``crosscheck.csv`` and ``crosscheck.json`` (and each deck with its dumps) to ``--out``.
 The whole process runs at ``--nice`` (default 10).  Needs ``pip install lammps mpich``.
-:func:`compare` is the agreement the test (tests/test_contact_conventions.py) asks for.
+:func:`compare` is the agreement the test (tests/engine/test_contact_conventions.py) asks for.
 """
 from __future__ import annotations
 

@@ -77,7 +77,7 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     out = tmp_path / "c"
     script = textwrap.dedent(f"""
         import sys
-        sys.path.insert(0, {str(Path(__file__).parent.parent)!r})
+        sys.path.insert(0, {str(Path(__file__).parents[2])!r})
         from soil_dem.experiments.pipeline import calibrate_pipeline
         calibrate_pipeline(preset="synthetic", factors={FACTORS!r}, response="synthetic_angle_deg", target=36.6,
                            tolerance=0.5, out={str(out)!r}, seed=4, workers=2, progress=False,
