@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from locations import TESTS_DIR
 from physics_helpers import assert_conserves_momentum, assert_laws_agree, compare_laws, materials, random_contacts
 
 import soil_dem as sd
@@ -23,7 +24,7 @@ def _heap(parallel, n=120, surface_energy=0.5, rolling_model="constant_torque", 
         radii_m=(1e-3, 1.4e-3), mass_fractions=(0.5, 0.5)), seed, count=n)
     walls = [sd.Cylinder("w", radius_m=0.01, height_m=0.05), sd.Disk("w", radius_m=0.03)]
     return sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
-                         walls=walls, settings=sd.SimulationSettings(
+                         walls=walls, settings=sd.SimulationSpec(
                              time_step_s=1e-5, parallel=parallel, rolling_model=rolling_model))
 
 
@@ -41,7 +42,7 @@ def test_driver_choice():
     side = int(np.ceil(PARALLEL_THRESHOLD ** (1 / 3)))
     x = np.stack(np.meshgrid(*[np.arange(side) * 3e-3] * 3, indexing="ij"), -1).reshape(-1, 3)[:PARALLEL_THRESHOLD]
     big = sd.Simulation(materials(), positions_m=x, radii_m=np.full(len(x), 1e-3), material="p",
-                        settings=sd.SimulationSettings(time_step_s=1e-5, gravity_m_s2=ZERO_G))
+                        settings=sd.SimulationSpec(time_step_s=1e-5, gravity_m_s2=ZERO_G))
     from soil_dem import runtime
     expected = "parallel" if runtime.threads() > 1 else "serial"
     assert big.driver == expected and big.stats()["driver"] == expected
@@ -51,7 +52,7 @@ def test_driver_choice():
     assert not uses_parallel_driver("auto", 10 ** 6, 1)
     assert uses_parallel_driver("parallel", 10, 1) and not uses_parallel_driver("serial", 10 ** 6, 8)
     with pytest.raises(ValueError, match="simulation.threads"):
-        sd.SimulationSettings(threads=-1)
+        sd.SimulationSpec(threads=-1)
 
 
 @pytest.mark.parametrize("rolling_model", ["constant_torque", "epsd"])
@@ -90,10 +91,10 @@ def test_parallel_driver_does_not_depend_on_the_thread_count():
     """A gather-only force loop: the result on one thread equals the result on all of them."""
     here = _heap("parallel")
     here.run(steps=600)
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+    code = ("import sys; sys.path[:0] = sys.argv[1:]; import test_drivers as t; "
             "s = t._heap('parallel'); s.run(steps=600); print(t._digest(s))")
     env = dict(os.environ, SOIL_DEM_THREADS="1")
-    done = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__)], env=env,
+    done = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__), str(TESTS_DIR)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == _digest(here)
@@ -106,8 +107,8 @@ def test_parallel_driver_conserves_momentum_to_round_off():
     v = np.random.default_rng(5).normal(0, 0.3, size=(80, 3))
     sim = sd.Simulation(mats, positions_m=pk.positions_m, radii_m=pk.radii_m, material="p",
                         velocities_m_s=v - v.mean(0), domain_min_m=(-0.1,) * 3, domain_max_m=(0.1,) * 3,
-                        settings=sd.SimulationSettings(time_step_s=2e-6, gravity_m_s2=ZERO_G,
-                                                       parallel="parallel"))
+                        settings=sd.SimulationSpec(time_step_s=2e-6, gravity_m_s2=ZERO_G,
+                                                   parallel="parallel"))
     assert_conserves_momentum(sim, 0.02)
 
 
@@ -118,7 +119,7 @@ def test_parallel_driver_with_bonds_mesh_and_servo():
         n, r, gap = 10, 1e-3, 2.04e-3
         x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
         sim = sd.Simulation(materials(), positions_m=x, radii_m=np.full(n, r), material="p",
-                            settings=sd.SimulationSettings(time_step_s=2e-6, parallel=parallel),
+                            settings=sd.SimulationSpec(time_step_s=2e-6, parallel=parallel),
                             domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
         assert sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7,
                               shear_stiffness_n_m3=2.4e7, critical_normal_stress_pa=3.1e4,
@@ -137,7 +138,7 @@ def test_parallel_driver_with_bonds_mesh_and_servo():
                                  servo=sd.Servo(target_force_n=0.05, gain_m_s_per_n=0.2))]
         sim = sd.Simulation(materials(friction=0.4, surface_energy=0.2), positions_m=pk.positions_m,
                             radii_m=pk.radii_m, material="p", walls=walls,
-                            settings=sd.SimulationSettings(time_step_s=1e-5, parallel=parallel),
+                            settings=sd.SimulationSpec(time_step_s=1e-5, parallel=parallel),
                             domain_min_m=(-0.05,) * 3, domain_max_m=(0.05,) * 3)
         sim.run(steps=2000)
         return sim
@@ -174,10 +175,10 @@ def test_parallel_law_equals_the_reference_law():
 
     # the JKR contact radius: the parallel law's closed-form root against the reference's
     @ti.kernel
-    def roots(pair: ti.types.ndarray(ndim=3), inp: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2)):
+    def roots(pair_params: ti.types.ndarray(ndim=3), inp: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2)):
         for k in range(inp.shape[0]):
             d, r = inp[k, 0], inp[k, 1]
-            e = pair[0, 0, 0]
+            e = pair_params[0, 0, 0]
             root = jkr_root(d, r, ti.sqrt(4.0 * 3.141592653589793 * 10.0 / e))
             out[k, 0], out[k, 1] = jkr_contact_radius(d, r, e, 10.0), root * root
 
@@ -193,9 +194,10 @@ def test_bound_kernels_take_the_fast_path():
     bound = sim._driver._bound  # noqa: SLF001 - the launcher's own check
     assert bound and all(kernel.fast_path_error is None for kernel in bound.values())
     plain = subprocess.run(
-        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import test_drivers as t; "
+        [sys.executable, "-c", "import sys; sys.path[:0] = sys.argv[1:]; import test_drivers as t; "
          "s = t._heap('parallel', n=30); s.run(steps=10); print(t._digest(s)); "
-         "print(all(k.fast_path_error for k in s._driver._bound.values()))", os.path.dirname(__file__)],
+         "print(all(k.fast_path_error for k in s._driver._bound.values()))", os.path.dirname(__file__),
+         str(TESTS_DIR)],
         env=dict(os.environ, SOIL_DEM_PLAIN_LAUNCH="1"), capture_output=True, text=True, timeout=600)
     assert plain.returncode == 0, plain.stderr[-2000:]
     digest, all_plain = plain.stdout.strip().splitlines()[-2:]
@@ -226,8 +228,8 @@ def test_run_every_seconds():
 def test_blow_up_is_diagnosed_by_either_driver(parallel):
     mats = materials(shear_modulus_pa=1e9)
     x = np.array([[0, 0, 0], [1.2e-3, 0, 0]])
-    settings = sd.SimulationSettings(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
-                                     gravity_m_s2=ZERO_G, check_every=10, parallel=parallel)
+    settings = sd.SimulationSpec(time_step_s=5e-5, force_time_step=True, max_speed_m_s=20.0,
+                                 gravity_m_s2=ZERO_G, check_every=10, parallel=parallel)
     sim = sd.Simulation(mats, positions_m=x, radii_m=[1e-3, 1e-3], material="p", settings=settings,
                         domain_min_m=(-0.2,) * 3, domain_max_m=(0.2,) * 3)
     with pytest.raises(sd.SimulationBlowUp, match=r"step \d+.*particle \d.*Rayleigh.*overlap"):
