@@ -37,7 +37,10 @@ def dies_once(spec, folder):
 
 def pid_then_sleep(spec, folder):
     """Records its pid, then runs for a long time (to be interrupted)."""
-    (Path(folder) / f"pid-{spec.run_id}").write_text(str(os.getpid()))
+    # written whole, then renamed: a test that polls for the file never reads it half-written
+    part = Path(folder) / f".pid-{spec.run_id}.part"
+    part.write_text(str(os.getpid()))
+    part.rename(Path(folder) / f"pid-{spec.run_id}")
     time.sleep(60)
     return {"status": "ok", "response": 0.0}
 
