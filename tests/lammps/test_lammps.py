@@ -337,11 +337,12 @@ def test_the_virtual_test_decks_run_unchanged_on_one_and_two_ranks(small_decks, 
 @needs_lammps
 @pytest.mark.slow
 def test_the_full_size_decks_parse_in_lammps(tmp_path):
-    """The default 5,000-grain collapse and quick cylinder: LAMMPS reads the data file and
-    every pair coefficient (``include model.lmp`` + ``run 0``)."""
+    """The default 5,000-grain collapse and the reference-fidelity cylinder (5,000 grains): LAMMPS
+    reads the data file and every pair coefficient (``include model.lmp`` + ``run 0``)."""
     from soil_dem.experiments import lammps_decks, repose
+    assert repose.PAPER_COUNT == 5000
     decks = {"collapse": lammps_decks.export_collapse(lammps_decks.collapse_config(), tmp_path / "collapse"),
-             "cylinder": lammps_decks.export_cylinder(repose.default_config("quick"), tmp_path / "cylinder")}
+             "cylinder": lammps_decks.export_cylinder(repose.default_config("paper"), tmp_path / "cylinder")}
     for name, exported in decks.items():
         (exported.folder / "in.parse").write_text(
             f"include {deck.MODEL_FILE}\nrun 0\nprint \"soil_dem: $(count(all)) atoms\"\n")
