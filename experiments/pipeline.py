@@ -105,10 +105,6 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         check_target(t.target, t.tolerance, t.name if responses else "")
     workers = check_workers(workers)
     out = check_output_folder(out)
-    for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
-                             ("--correction-budget", correction_budget, 3)):
-        if not (value is None and name != "--reference-seeds") and (not isinstance(value, int) or value < low):
-            raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     if not (isinstance(screen_margin, (int, float)) and math.isfinite(screen_margin) and screen_margin >= 0):
         raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
     if fidelity == reference:
@@ -119,6 +115,10 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     reference_plan = plan_tests(names, specs, fidelity=reference, preset=preset, overrides=overrides, seed=seed)
     search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
     correction_budget = CORRECTION_BUDGET * len(plan) if correction_budget is None else correction_budget
+    for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
+                             ("--correction-budget", correction_budget, 3)):
+        if not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
     if n_screen < len(specs) + 2:
         raise ValueError(f"--screen-points {n_screen}: need at least {len(specs) + 2} for {len(specs)} factors")
@@ -410,8 +410,8 @@ def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dic
         if part:
             execute(part, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
                     progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1}{what})")
-    ids = {r.run_id for r in runs}
-    rows = [r for r in log.rows if r["run_id"] in ids]
+    by_id = {r["run_id"]: r for r in log.rows}
+    rows = [by_id[r.run_id] for r in runs if r.run_id in by_id]  # in seed order, as "seeds" lists them
     out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True,
            "engines": [f"{r.get('driver') or '?'} driver, {r.get('threads') or '?'} thread(s)" for r in rows]}
     for t in job.targets:

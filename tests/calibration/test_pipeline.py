@@ -107,6 +107,9 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     reference = {r["run_id"]: r for r in RunLog.open(out, [], []).rows if r["kind"] == "reference"}
     assert [int(reference[f"ref0s{j}"]["threads"]) for j in range(3)] == [worker_threads(2)] * 2 + [worker_threads(1)]
     assert "none (synthetic) driver, " in (out / "report.md").read_text()
+    # the round's values are listed in seed order, whichever run finished first
+    values = report["rounds"][0]["reference"]["responses"]["synthetic_angle_deg"]["values"]
+    assert values == [float(reference[f"ref0s{j}"]["synthetic_angle_deg"]) for j in range(3)]
     assert (out / "report.md").exists()
 
 
