@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .common import help_formatter, seed_number
-from .pipeline import CORRECTION_BUDGET
+from .pipeline import CORRECTION_BUDGET, REFERENCE_ROUNDS
 
 
 def add_command(subparsers) -> None:
@@ -54,6 +54,9 @@ def add_command(subparsers) -> None:
                    help=f"quick simulations of the search for the corrected target (default {CORRECTION_BUDGET} "
                         "per virtual test)")
     g.add_argument("--reference-seeds", type=int, default=3, help="seeds of each reference round")
+    g.add_argument("--reference-rounds", type=int, default=REFERENCE_ROUNDS,
+                   help=f"most reference rounds (default {REFERENCE_ROUNDS}: the quick optimum, the corrected "
+                        "search's optimum, then secant steps on the reference means)")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
                    help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
@@ -83,7 +86,8 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "acquisition": ("ei", ("bayes",)), "verify_probability": (0.5, ("bayes",)),
          "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
          "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
-         "correction_budget": (None, ("pipeline",)), "reference_seeds": (3, ("pipeline",))}
+         "correction_budget": (None, ("pipeline",)), "reference_seeds": (3, ("pipeline",)),
+         "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",))}
 
 
 def run(args) -> int:
@@ -118,7 +122,7 @@ def _run_pipeline(args) -> int:
         reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
         scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
         search_budget=args.budget, correction_budget=args.correction_budget,
-        reference_seeds=args.reference_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
+        reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds, screen_margin=args.screen_margin, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")
     if cs and cs.get("n_hits"):

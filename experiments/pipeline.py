@@ -21,6 +21,12 @@ resumable campaign in ``DIR``:
    If the reference mean is within tolerance, that is the verification.  Otherwise the search
    is resumed for the corrected quick target ``target - offset`` (``DIR/search2``), and the
    reference fidelity verifies the new point with another ``reference_seeds`` fresh seeds.
+   Rounds after that (up to ``reference_rounds``, default :data:`REFERENCE_ROUNDS`) are steered
+   by the reference means alone (:func:`secant_step`): the quick-to-reference offset changes
+   over the box (measured on the saline soil: +3.4, -4.4, -2.4 deg at three points), so once
+   two reference rounds exist, the next point lies where a straight line through their means
+   meets the target, between them when they bracket it.  Each round has fresh seeds; the
+   first round within tolerance is the verification, else the report gives the closest one.
 4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
    means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
    effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``
@@ -63,6 +69,8 @@ DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.
 SCREEN_MARGIN_DEG = 5.0  # the quick fidelity reads up to about this much below the reference (README: size convergence)
 SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
 CORRECTION_BUDGET = 6  # quick simulations of the corrected search per virtual test
+REFERENCE_ROUNDS = 3  # most reference rounds: the quick optimum, the corrected one, then secant steps
+SECANT_EXTRAPOLATION = 1.0  # a secant step outside its two rounds goes at most this far beyond (segment lengths)
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
 STAGES = ("screen", "search", "reference", "report")
 
@@ -92,7 +100,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                        seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
                        screen_points: int | None = None, search_budget: int | None = None,
                        correction_budget: int | None = None, reference_seeds: int = 3,
-                       screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
+                       reference_rounds: int = REFERENCE_ROUNDS, screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
     """Screen, search, correct and verify (module docstring); returns the report dict.  The
     budgets count simulations; by default :data:`SEARCH_BUDGET` and :data:`CORRECTION_BUDGET`
     for each virtual test the responses need (every point runs each of them)."""
@@ -116,7 +124,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
     correction_budget = CORRECTION_BUDGET * len(plan) if correction_budget is None else correction_budget
     for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
-                             ("--correction-budget", correction_budget, 3)):
+                             ("--correction-budget", correction_budget, 3), ("--reference-rounds", reference_rounds, 1)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
@@ -128,6 +136,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
                 "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
                 "correction_budget": correction_budget, "reference_seeds": reference_seeds,
+                "reference_rounds": reference_rounds,
                 "screen_margin": screen_margin,
                 "configs": {n: b for n, (_, b, _) in plan.items()},
                 "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()}}
@@ -144,7 +153,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
             report.update(calibrated=False, message=screen["message"])
         else:
             _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, correction_budget,
-                               reference_seeds)
+                               reference_seeds, reference_rounds)
         report["simulations"] = _simulation_counts(log, report)
         report["wall_s"] = time.perf_counter() - start
         _write_outputs(job, log, report, preset)
@@ -315,7 +324,7 @@ def _search(job: _Job, log, box: dict, targets, folder: str, budget: int, preset
 
 
 def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, fidelity: str,
-                       search_budget: int, correction_budget: int, reference_seeds: int) -> None:
+                       search_budget: int, correction_budget: int, reference_seeds: int, max_rounds: int) -> None:
     box = screen["search_box"]
     prior = [r for r in log.of_kind("screen")]
     search = _search(job, log, box, job.targets, "search", search_budget, preset, fidelity, prior, job.seed + 100)
@@ -328,9 +337,10 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     quick = _quick_at(search)
     ref = _reference_round(job, log, point, 0, reference_seeds)
     offset = _offsets(job.targets, quick, ref)
-    rounds.append({"round": 0, "point": point, "quick": quick, "reference": ref, "offset": offset})
+    rounds.append({"round": 0, "point": point, "quick": quick, "reference": ref, "offset": offset,
+                   "how": "the quick search's optimum"})
     report["rounds"] = rounds
-    if not ref["within_tolerance"]:
+    if not ref["within_tolerance"] and max_rounds > 1:
         corrected = [ResponseTarget(t.name, t.target - (offset[t.name]["mean"] or 0.0), t.tolerance, t.weight)
                      for t in job.targets]
         prior2 = prior + [dict(r, run_id=f"search:{r['run_id']}") for r in _search_rows(job)]
@@ -342,8 +352,18 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
             ref2 = _reference_round(job, log, point2, 1, reference_seeds)
             quick2 = _quick_at(search2)
             rounds.append({"round": 1, "point": point2, "quick": quick2, "reference": ref2,
-                           "offset": _offsets(job.targets, quick2, ref2)})
-    final = next((r for r in rounds if r["reference"]["within_tolerance"]), rounds[-1])
+                           "offset": _offsets(job.targets, quick2, ref2), "how": "the corrected search's optimum"})
+    while not rounds[-1]["reference"]["within_tolerance"] and len(rounds) < max_rounds:
+        step = secant_step(job, rounds, box)
+        if step is None:
+            break
+        point3, how = step
+        ref3 = _reference_round(job, log, point3, len(rounds), reference_seeds)
+        quick3 = _quick_predicted(job, point3, box)
+        rounds.append({"round": len(rounds), "point": point3, "quick": quick3, "reference": ref3,
+                       "offset": _offsets(job.targets, quick3, ref3), "how": how})
+    final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
+    final = final or min(rounds, key=lambda r: _miss(job, r))
     report["verification"] = final
     report["calibrated"] = bool(final["reference"]["within_tolerance"])
     report["optimum"] = final["point"]
@@ -355,7 +375,8 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                              f"within tolerance: {parts}")
     else:
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
-                             f"fidelity, outside the tolerance after {len(rounds)} verification round(s)")
+                             f"fidelity, outside the tolerance after {len(rounds)} verification round(s)"
+                             + ("" if len(rounds) < 2 else " (the best point is the round closest to the target)"))
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -366,10 +387,87 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["message"] += ". Note: " + report["resolution_note"]
 
 
-def _search_rows(job: _Job) -> list:
+def _search_rows(job: _Job, folder: str = "search") -> list:
     from .campaign import RunLog
-    path = job.out / "search"
+    path = job.out / folder
     return RunLog.open(path, [s.key for s in job.specs], []).rows if (path / "runs.jsonl").exists() else []
+
+
+def _miss(job: _Job, rnd: dict) -> float:
+    """How far a reference round's means lie from the targets: sum of squared misses in tolerances
+    (infinite where a response is missing)."""
+    total = 0.0
+    for t in job.targets:
+        mean = rnd["reference"]["responses"][t.name]["mean"]
+        total += math.inf if mean is None else ((mean - t.target) / t.tolerance) ** 2
+    return total
+
+
+def secant_step(job: _Job, rounds: list, box: dict) -> tuple[dict, str] | None:
+    """The next reference point from the reference rounds alone (the quick fidelity's offset
+    changes over the box, so it no longer steers): on the segment through two earlier rounds'
+    points (the unit cube of the factor box, log axes for log factors), where a straight line
+    through their reference means meets the targets (least squares in tolerances over the
+    responses).  The two rounds are the closest on each side of the first target where the
+    rounds bracket it (regula falsi: the step stays between them), else the two closest to it
+    (secant: at most :data:`SECANT_EXTRAPOLATION` segment lengths beyond); the point is kept
+    inside the search box.  None when no two rounds give a line (a missing or equal mean)."""
+    done = [r for r in rounds if math.isfinite(_miss(job, r))]
+    if len(done) < 2:
+        return None
+    first = job.targets[0]
+
+    def signed(r, t):
+        return (r["reference"]["responses"][t.name]["mean"] - t.target) / t.tolerance
+    below = [r for r in done if signed(r, first) < 0]
+    above = [r for r in done if signed(r, first) > 0]
+    if below and above:
+        a, b = max(below, key=lambda r: signed(r, first)), min(above, key=lambda r: signed(r, first))
+        low, high, verb = 0.0, 1.0, "interpolated"
+    else:
+        a, b = sorted(done, key=lambda r: abs(signed(r, first)))[:2]
+        low, high, verb = -SECANT_EXTRAPOLATION, 1.0 + SECANT_EXTRAPOLATION, "extrapolated"
+    da = np.array([signed(a, t) for t in job.targets])
+    slope = np.array([signed(b, t) for t in job.targets]) - da
+    if not np.any(slope):
+        return None
+    w = float(np.clip(-(da @ slope) / (slope @ slope), low, high))
+    keys = [s.key for s in job.specs]
+    ua, ub = (job.box.to_unit(np.array([[r["point"][k] for k in keys]]))[0] for r in (a, b))
+    lo, hi = job.box.to_unit(np.array([[box[k][0] for k in keys], [box[k][1] for k in keys]]))
+    point = _point(job, np.clip(ua + w * (ub - ua), lo, hi))
+    return point, f"{verb} between rounds {a['round'] + 1} and {b['round'] + 1} (w = {w:.3f})"
+
+
+def _quick_rows(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list]:
+    """The quick runs inside the search box (screen, search, corrected search): the box, the
+    runs' unit coordinates in it and the runs."""
+    from soil_dem.stats import Box
+    rows = _search_rows(job) + _search_rows(job, "search2") + job_rows_screen(job)
+    box = Box.from_bounds([box_spec[s.key] for s in job.specs], [s.name for s in job.specs],
+                          [s.log_scale for s in job.specs])
+    if not rows:
+        return box, np.zeros((0, len(job.specs))), []
+    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
+    inside = np.all((x >= box.low * (1 - 1e-9)) & (x <= box.high * (1 + 1e-9)), axis=1)
+    return box, box.to_unit(x[inside]), [r for r, keep in zip(rows, inside) if keep]
+
+
+def _quick_predicted(job: _Job, point: dict, box_spec: dict) -> dict:
+    """The quick surrogate's mean and sd at ``point`` (no quick runs there)."""
+    from soil_dem.stats.gp import Surrogate
+    box, unit, rows = _quick_rows(job, box_spec)
+    at = box.to_unit(np.array([[point[s.key] for s in job.specs]]))
+    out = {}
+    for t in job.targets:
+        y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
+        good = np.isfinite(y)
+        if good.sum() < 4:
+            out[t.name] = {"mean": None, "sd": None, "n": None, "source": "surrogate"}
+            continue
+        mean, sd = Surrogate.fit(unit[good], y[good], seed=job.seed).predict(at)
+        out[t.name] = {"mean": float(mean[0]), "sd": float(sd[0]), "n": None, "source": "surrogate"}
+    return out
 
 
 def _search_summary(search: dict) -> dict:
@@ -523,21 +621,14 @@ def _write_outputs(job: _Job, log, report: dict, preset: str) -> None:
 def _consistent_set(job: _Job, report: dict) -> dict | None:
     """Parameter sets whose *reference* response is within tolerance of the target: the quick
     surrogate's consistent set for the target minus the measured offset."""
-    from soil_dem.stats import Box
     from soil_dem.stats.gp import Feasibility, Surrogate, consistent_set
-    rows = _search_rows(job) + job_rows_screen(job)
-    if not rows:
-        return None
     offset = {}
     if report.get("verification"):
         offset = {n: (v["mean"] or 0.0) for n, v in report["verification"]["offset"].items()}
     box_spec = report["screen"].get("search_box") or {s.key: (s.low, s.high) for s in job.specs}
-    box = Box.from_bounds([box_spec[s.key] for s in job.specs], [s.name for s in job.specs],
-                          [s.log_scale for s in job.specs])
-    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
-    inside = np.all((x >= box.low * (1 - 1e-9)) & (x <= box.high * (1 + 1e-9)), axis=1)
-    unit = box.to_unit(x[inside])
-    rows = [r for r, keep in zip(rows, inside) if keep]
+    box, unit, rows = _quick_rows(job, box_spec)
+    if not rows:
+        return None
     ok = np.array([r["status"] == "ok" for r in rows], bool)
     surrogates, targets, tolerances = {}, {}, {}
     for t in job.targets:
@@ -673,7 +764,9 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
         for rnd in report.get("rounds", []):
             vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"])
                              for n, r in rnd["reference"]["responses"].items())
-            lines.append(f"\nReference round {rnd['round'] + 1} at " + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
+            how = f" ({rnd['how']})" if rnd.get("how") else ""
+            lines.append(f"\nReference round {rnd['round'] + 1}{how} at "
+                         + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
                          + f": {vals} (seeds {', '.join(map(str, dict.fromkeys(rnd['reference']['seeds'])))}; "
                          + ", ".join(rnd["reference"].get("engines", [])) + ").")
         name = material_file(report)

@@ -128,3 +128,81 @@ def test_default_budgets_count_simulations_of_every_test_a_point_runs(tmp_path):
 def test_an_unverified_best_point_is_not_written_as_the_calibrated_soil():
     assert material_file({"calibrated": True}) == "calibrated.toml"
     assert material_file({"calibrated": False}) == "best-unverified.toml"
+
+
+def _secant_job():
+    from soil_dem.experiments.bayes import ResponseTarget
+    from soil_dem.experiments.calibrate import parse_factors
+    from soil_dem.experiments.pipeline import DEFAULT_FACTORS, _Job
+    from soil_dem.stats import Box
+    specs = parse_factors(DEFAULT_FACTORS)
+    box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
+    return _Job(specs, [ResponseTarget("angle_of_repose_deg", 36.6, 0.45)], {}, {}, box, 1, 1, None, False,
+                Path("."), []), {s.key: (s.low, s.high) for s in specs}
+
+
+def _round(index, point, mean):
+    return {"round": index, "point": point, "reference": {"responses": {"angle_of_repose_deg": {"mean": mean}}}}
+
+
+# the main job's two reference rounds at 2c53435 (studies/main-job): 32.09 and 38.47 deg
+P1 = {"soil-soil.restitution": 0.3415, "soil-soil.static_friction": 0.07241, "soil-soil.rolling_friction": 0.2483,
+      "soil-soil.surface_energy_j_m2": 0.06701}
+P2 = {"soil-soil.restitution": 0.3224, "soil-soil.static_friction": 0.07659, "soil-soil.rolling_friction": 0.2480,
+      "soil-soil.surface_energy_j_m2": 0.08875}
+
+
+def test_secant_step_interpolates_between_rounds_that_bracket_the_target():
+    from soil_dem.experiments.pipeline import secant_step
+    job, box = _secant_job()
+    point, how = secant_step(job, [_round(0, P1, 32.09), _round(1, P2, 38.47)], box)
+    w = (36.6 - 32.09) / (38.47 - 32.09)
+    assert how == f"interpolated between rounds 1 and 2 (w = {w:.3f})"
+    for key in ("soil-soil.restitution", "soil-soil.static_friction", "soil-soil.rolling_friction"):
+        assert point[key] == pytest.approx(P1[key] + w * (P2[key] - P1[key]), rel=1e-9)
+    # the surface energy is a log factor: the step is taken on its log axis
+    g1, g2 = P1["soil-soil.surface_energy_j_m2"], P2["soil-soil.surface_energy_j_m2"]
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g1 * (g2 / g1) ** w, rel=1e-9)
+    # regula falsi: of three rounds, the closest on each side of the target
+    far = dict(P1, **{"soil-soil.surface_energy_j_m2": 0.01})
+    _, how3 = secant_step(job, [_round(0, far, 20.0), _round(1, P2, 38.47), _round(2, P1, 32.09)], box)
+    assert how3.startswith("interpolated between rounds 3 and 2")
+
+
+def test_secant_step_extrapolates_a_bounded_step_inside_the_search_box_and_needs_a_slope():
+    from soil_dem.experiments.pipeline import SECANT_EXTRAPOLATION, secant_step
+    job, box = _secant_job()
+    # both below the target: the secant step goes beyond the closer round, at most SECANT_EXTRAPOLATION further
+    point, how = secant_step(job, [_round(0, P1, 30.0), _round(1, P2, 30.5)], box)
+    assert how == f"extrapolated between rounds 2 and 1 (w = {-SECANT_EXTRAPOLATION:.3f})"
+    assert point["soil-soil.restitution"] == pytest.approx(P2["soil-soil.restitution"] + SECANT_EXTRAPOLATION
+                                                           * (P2["soil-soil.restitution"] - P1["soil-soil.restitution"]))
+    # kept inside the search box: here the surface energy is capped at 0.1 J/m^2
+    capped = dict(box, **{"soil-soil.surface_energy_j_m2": (1e-4, 0.1)})
+    point, _ = secant_step(job, [_round(0, P1, 30.0), _round(1, P2, 30.5)], capped)
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(0.1)
+    # equal means (no slope) or a round without a mean: no step
+    assert secant_step(job, [_round(0, P1, 33.0), _round(1, P2, 33.0)], box) is None
+    assert secant_step(job, [_round(0, P1, 33.0), _round(1, P2, None)], box) is None
+
+
+@pytest.mark.slow
+def test_rounds_after_the_corrected_search_are_steered_by_the_reference_means(tmp_path):
+    # a tolerance finer than the synthetic reference's 3-seed resolution: the first two rounds miss
+    report = calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
+                                tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False,
+                                overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
+    rounds = report["rounds"]
+    assert [r["reference"]["within_tolerance"] for r in rounds[:2]] == [False, False]
+    assert len(rounds) == 3 and rounds[2]["how"].startswith(("interpolated", "extrapolated"))
+    assert rounds[2]["reference"]["seeds"] == [2201, 2202, 2203]  # fresh seeds
+    means = [r["reference"]["responses"]["synthetic_angle_deg"]["mean"] for r in rounds]
+    # the secant point's true response lies nearer the target than the worse of the two rounds it came from
+    assert abs(_truth(rounds[2]["point"]) - 36.6) < max(abs(m - 36.6) for m in means[:2])
+    # not calibrated: the report names the round closest to the target as the best point
+    closest = min(rounds, key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
+    assert report["calibrated"] is any(r["reference"]["within_tolerance"] for r in rounds)
+    if not report["calibrated"]:
+        assert report["verification"]["point"] == closest["point"]
+    assert "Reference round 3 (" in (tmp_path / "report.md").read_text()
+    assert report["simulations"]["reference"] == 9

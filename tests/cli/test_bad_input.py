@@ -106,6 +106,7 @@ CASES = [
     (("calibrate", "--responses", "angle_of_repose_deg=nan:1"), r"--responses angle_of_repose_deg target nan"),
     (("calibrate", "--strategy", "ccd", "--budget", "10"), r"--budget is an option of --strategy pipeline or bayes"),
     (("calibrate", "--reference-seeds", "1"), r"--reference-seeds 1"),
+    (("calibrate", "--reference-rounds", "0"), r"--reference-rounds 0: must be an integer >= 1"),
     (("calibrate", "--reference-fidelity", "quick"), r"--reference-fidelity quick is the search fidelity"),
     (("calibrate", "--screen-margin", "-1"), r"--screen-margin -1"),
     (("calibrate", "--out", "@a_file"), r"a_file is a file"),
