@@ -46,7 +46,8 @@ def add_command(subparsers) -> None:
     p.add_argument("--out", default=None, help="deck folder (required unless --print-config)")
     p.add_argument("--reference-speed-m-s", type=float, default=defaults.reference_speed_m_s,
                    help="impact speed at which the viscoelastic dashpot of JKR pairs gives the restitution, "
-                        f"and the rolling stiffness is matched (default {defaults.reference_speed_m_s:g})")
+                        "and the rolling stiffness is matched (default: simulation.viscoelastic_reference_speed_m_s, "
+                        f"{defaults.viscoelastic_reference_speed_m_s:g}, the speed soil_dem's 'lammps' law uses)")
     p.add_argument("--damping", choices=DAMPING_CHOICES, default=defaults.damping,
                    help="auto: coeff_restitution wherever LAMMPS allows it (not with JKR); viscoelastic: "
                         "one dashpot model for every pair")

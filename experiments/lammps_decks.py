@@ -144,7 +144,7 @@ def run_collapse(config: dict, *, progress: bool = False) -> dict:
     wall, cpu = time.perf_counter(), time.process_time()
     sim.step(setup.collapse.steps - 1)
     return {**measure_collapse(sim, setup), "wall_s": time.perf_counter() - wall,
-            "cpu_s": time.process_time() - cpu, "timed_steps": setup.collapse.steps - 1}
+            "cpu_s": time.process_time() - cpu, "timed_steps": setup.collapse.steps - 1, "driver": sim.driver}
 
 
 def _r95(positions_m: np.ndarray) -> float:

@@ -44,6 +44,7 @@ from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WT_KIND, WT_MODE
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
 INBOX_MIN = 8  # places per particle inbox, grown in steps of this as the reverse lists need
 INBOX_WIDTH = 7  # force (3), torque (3), rolling resistance (1) left by one partner
+LAW_KERNELS = ("run_serial", "scatter_forces", "gather_step")  # their last parameter: lammps_law
 
 
 def _arguments(kernel, arrays: dict) -> list:
@@ -69,6 +70,15 @@ class _Driver:
         self._bound: dict = {}
         self._version = None
 
+    def _templates(self, name: str) -> tuple:
+        """The compile-time switches of kernel ``name``: for the force kernels whether some pair
+        has LAMMPS's law (``jkr_convention = "lammps"``; :mod:`soil_dem.contact.law`)."""
+        if name not in LAW_KERNELS:
+            return ()
+        from .contact.convention import LAMMPS
+        from .contact.law import P_CONVENTION
+        return (bool(np.any(self.state.read("pair_params")[..., P_CONVENTION] == LAMMPS)),)
+
 
 class SerialDriver(_Driver):
     name = "serial"
@@ -84,7 +94,7 @@ class SerialDriver(_Driver):
             self._bound, self._version = {}, self.state.version
         if name not in self._bound:
             kernel = getattr(self.k, name)
-            self._bound[name] = BoundKernel(kernel, self.state.args(kernel))
+            self._bound[name] = BoundKernel(kernel, self.state.args(kernel), self._templates(name))
         return self._bound[name]
 
     def nbytes(self) -> int:
@@ -148,7 +158,8 @@ class ParallelDriver(_Driver):
 
     def _bind(self) -> None:
         arrays = {**{name: self.state[name] for name in SPECS}, **self.scratch}
-        self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays))
+        self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays),
+                                         self._templates(name))
                        for name in ("walls_step", "drift", "relist", "reverse", "gather_step", "health")}
 
     def _fit_inbox(self) -> None:

@@ -25,7 +25,8 @@ independent of the neighbour list, so it survives neighbour rebuilds untouched.
 import taichi as ti
 
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT, bond_stresses, bond_update
-from .contact.law import break_overlap, contact_law, contact_law_fast, released
+from .contact.convention import LAMMPS, lammps_contact_kinematics
+from .contact.law import P_CONVENTION, break_overlap, contact_law, contact_law_fast, released
 from .contact.rolling import spin_after_drop, spin_after_rolling_resistance
 from .state import (
     ACTIVE,
@@ -376,7 +377,7 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
                   roll_resistance: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
                   contact_partners: ti.template(), contact_touched: ti.template(), contact_history: ti.template(),
                   pair_params: ti.template(), wall_params: ti.template(), wall_loads: ti.template(),
-                  globals_f: ti.template(), globals_i: ti.template()):
+                  globals_f: ti.template(), globals_i: ti.template(), lammps_law: ti.template()):
     """Resolve one contact of particle i with particle j (j >= 0) or wall ``wall`` and add
     its force, torque and rolling resistance to i, j and the wall (the serial driver).
 
@@ -417,10 +418,13 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
         if j >= 0:
             arm_j = (r_j - 0.5 * d) * n
             v_rel -= omega_j.cross(arm_j)
+        if ti.static(lammps_law):
+            if pair_params[mat_i, mat_j, P_CONVENTION] == LAMMPS:
+                arm_i, v_rel = lammps_contact_kinematics(v[i], w[i], v_partner, omega_j, r_i, r_j, d, n, j < 0)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law(
             pair_params, mat_i, mat_j, d, n, v_rel, r_eff, m_eff, contact_history[i, slot, 0],
             contact_history[i, slot, 1], w[i], omega_j, inertia_roll, 1.0 / inv_m_t, globals_i[GI_ROLL_MODEL],
-            globals_f[GF_ROLL_DAMPING], globals_f[GF_DT])
+            globals_f[GF_ROLL_DAMPING], globals_f[GF_DT], lammps_law)
         contact_history[i, slot, 0] = spring_t
         contact_history[i, slot, 1] = spring_r
         contact_history[i, slot, 2] = force  # kept for reporting contact forces
@@ -472,7 +476,7 @@ def own_values(gather: ti.template(), i, x: ti.template(), v: ti.template(), w: 
 def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, inv_r_j, inv_m_j,
                    inv_mt_j, inv_j_j, mat_j, contact_partners: ti.template(), contact_touched: ti.template(),
                    contact_history: ti.template(), pair_params: ti.template(), wall_params: ti.template(),
-                   wall_loads: ti.template(), wrow, guess, globals_i: ti.template()):
+                   wall_loads: ti.template(), wrow, guess, globals_i: ti.template(), lammps_law: ti.template()):
     """:func:`apply_contact` for the parallel driver: the same contact, with the partner's
     reciprocal constants (all 0 for a wall: infinite mass and radius of curvature), returning
     i's share (force, torque, rolling resistance), j's torque and rolling resistance (its force
@@ -511,10 +515,13 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
         arm_j = (r_j - 0.5 * d) * n
         if j >= 0:
             v_rel -= omega_j.cross(arm_j)
+        if ti.static(lammps_law):
+            if pair_params[mat_i, mat_j, P_CONVENTION] == LAMMPS:
+                arm_i, v_rel = lammps_contact_kinematics(own.v, own.w, v_partner, omega_j, r_i, r_j, d, n, j < 0)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
             pair_params, mat_i, mat_j, d, n, v_rel, 1.0 / inv_r_eff, inv_r_eff, 1.0 / (own.inv_m + inv_m_j),
             spring_t, spring_r, own.w, omega_j, own.inv_j + inv_j_j, own.inv_mt + inv_mt_j,
-            own.roll_model, own.roll_damp, own.dt)
+            own.roll_model, own.roll_damp, own.dt, lammps_law)
         contact_touched[i, slot] = 1
         contact_history[i, slot, 0] = spring_t
         contact_history[i, slot, 1] = spring_r
@@ -590,7 +597,8 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     contact_history: ti.template(), inbox: ti.template(), reverse_place: ti.template(),
                     inverse_props: ti.template(), pair_params: ti.template(), wall_params: ti.template(),
                     wall_tags: ti.template(), wall_loads: ti.template(), wrow, triangle_corners: ti.template(),
-                    triangle_ids: ti.template(), globals_f: ti.template(), globals_i: ti.template()):
+                    triangle_ids: ti.template(), globals_f: ti.template(), globals_i: ti.template(),
+                    lammps_law: ti.template()):
     """Every contact and bond of particle i as seen from i: its neighbour list (particles
     j > i, mesh triangles), the analytic walls and its bonds.  Returns i's own share in
     gather mode (zeros in scatter mode, where everything is added in place)."""
@@ -624,7 +632,8 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                 i, own, j, -1, j, d, n, point, v[j], w[j], particle_props[j, RADIUS],
                                 inverse_props[j, INV_R], inverse_props[j, INV_M], inverse_props[j, INV_MT],
                                 inverse_props[j, INV_J], particle_tags[j, MAT], contact_partners, contact_touched,
-                                contact_history, pair_params, wall_params, wall_loads, wrow, guess, globals_i)
+                                contact_history, pair_params, wall_params, wall_loads, wrow, guess, globals_i,
+                                lammps_law)
                             if slot >= 0:
                                 guess = slot + 1
                             f_i += df
@@ -637,7 +646,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                           particle_tags[j, MAT], x, v, w, f, torque, roll_resistance,
                                           particle_props, particle_tags, contact_partners, contact_touched,
                                           contact_history, pair_params, wall_params, wall_loads, globals_f,
-                                          globals_i)
+                                          globals_i, lammps_law)
                 if ti.static(gather):
                     m = reverse_place[i, k]  # i's place in j's reverse list: a slot no one else writes
                     if m >= 0:
@@ -713,7 +722,8 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                 df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                                     i, own, -1, wall, tri_code(globals_i, t), d, n, q, v_wall, omega_wall, 0.0,
                                     0.0, 0.0, 0.0, 0.0, wall_tags[wall, WT_MAT], contact_partners, contact_touched,
-                                    contact_history, pair_params, wall_params, wall_loads, wrow, 0, globals_i)
+                                    contact_history, pair_params, wall_params, wall_loads, wrow, 0, globals_i,
+                                    lammps_law)
                                 f_i += df
                                 tq_i += dtq
                                 roll_i += dr
@@ -722,7 +732,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                               0.0, 0.0, 0.0, wall_tags[wall, WT_MAT], x, v, w, f, torque,
                                               roll_resistance, particle_props, particle_tags, contact_partners,
                                               contact_touched, contact_history, pair_params, wall_params,
-                                              wall_loads, globals_f, globals_i)
+                                              wall_loads, globals_f, globals_i, lammps_law)
         for wall in range(globals_i[GI_WALLS]):
             kind = wall_tags[wall, WT_KIND]
             if kind != MESH and wall_tags[wall, WT_MODE] != MODE_DISABLED:
@@ -736,7 +746,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         df, dtq, dr, tq_w, roll_w, slot = gather_contact(
                             i, own, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0, 0.0, 0.0,
                             wall_tags[wall, WT_MAT], contact_partners, contact_touched, contact_history,
-                            pair_params, wall_params, wall_loads, wrow, 0, globals_i)
+                            pair_params, wall_params, wall_loads, wrow, 0, globals_i, lammps_law)
                         f_i += df
                         tq_i += dtq
                         roll_i += dr
@@ -744,7 +754,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                         apply_contact(i, -1, wall, -1 - wall, d, n, q, v_wall, omega_wall, 0.0, 0.0, 0.0,
                                       wall_tags[wall, WT_MAT], x, v, w, f, torque, roll_resistance, particle_props,
                                       particle_tags, contact_partners, contact_touched, contact_history,
-                                      pair_params, wall_params, wall_loads, globals_f, globals_i)
+                                      pair_params, wall_params, wall_loads, globals_f, globals_i, lammps_law)
         # drop the contacts that were not touched this step (separated or released)
         kept = 0
         for k in range(contact_partners[i, 0]):
@@ -772,7 +782,7 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
            contact_touched: ti.template(), contact_history: ti.template(), pair_params: ti.template(),
            wall_params: ti.template(), wall_tags: ti.template(), wall_loads: ti.template(),
            triangle_corners: ti.template(), triangle_ids: ti.template(), globals_f: ti.template(),
-           globals_i: ti.template()):
+           globals_i: ti.template(), lammps_law: ti.template()):
     """All forces, scattered (the serial driver: every sum in particle order)."""
     gravity = ti.Vector([globals_f[GF_GRAVITY], globals_f[GF_GRAVITY + 1], globals_f[GF_GRAVITY + 2]])
     zero = ti.Vector([0.0, 0.0, 0.0])
@@ -787,7 +797,7 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
         particle_forces(False, i, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads,
                         bond_radius, particle_props, particle_tags, neighbours, contact_partners, contact_touched,
                         contact_history, contact_history, neighbours, particle_props, pair_params, wall_params,
-                        wall_tags, wall_loads, 0, triangle_corners, triangle_ids, globals_f, globals_i)
+                        wall_tags, wall_loads, 0, triangle_corners, triangle_ids, globals_f, globals_i, lammps_law)
 
 
 @ti.func
@@ -839,8 +849,10 @@ def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torqu
                cell_end: ND(ndim=1), cell_start: ND(ndim=1), cell_particles: ND(ndim=1), pair_params: ND(ndim=3),
                wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(ndim=2),
                triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
-               globals_i: ND(ndim=1), nsteps: ti.i32):
-    """Advance up to ``nsteps`` steps on one thread; stops early when the health check halts."""
+               globals_i: ND(ndim=1), nsteps: ti.i32, lammps_law: ti.template()):
+    """Advance up to ``nsteps`` steps on one thread; stops early when the health check halts.
+    ``lammps_law`` (compile time): some pair has ``jkr_convention = "lammps"``
+    (:mod:`soil_dem.contact.law`)."""
     ti.loop_config(serialize=True)
     for _ in range(nsteps):
         if globals_i[GI_HALT] == HALT_NONE:
@@ -856,7 +868,7 @@ def run_serial(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torqu
             forces(x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
                    particle_props, particle_tags, neighbours, contact_partners, contact_touched, contact_history,
                    pair_params, wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f,
-                   globals_i)
+                   globals_i, lammps_law)
             kick(v, w, f, torque, roll_resistance, particle_props, particle_tags, globals_f, globals_i)
             globals_f[GF_TIME] += globals_f[GF_DT]
             globals_i[GI_STEP] += 1
@@ -881,14 +893,14 @@ def scatter_forces(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), t
                    contact_touched: ND(ndim=2), contact_history: ND(ndim=3), pair_params: ND(ndim=3),
                    wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(ndim=2),
                    triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
-                   globals_i: ND(ndim=1)):
+                   globals_i: ND(ndim=1), lammps_law: ti.template()):
     """Forces of the current state as the serial driver computes them (its start)."""
     ti.loop_config(serialize=True)
     for _ in range(1):
         forces(x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
                particle_props, particle_tags, neighbours, contact_partners, contact_touched, contact_history,
                pair_params, wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f,
-               globals_i)
+               globals_i, lammps_law)
 
 
 # ------------------------------------------------------------------ the parallel driver
@@ -1066,7 +1078,8 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
                 contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3),
                 inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
                 wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
-                triangle_ids: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1), mode: ti.i32):
+                triangle_ids: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1), mode: ti.i32,
+                lammps_law: ti.template()):
     """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
     state), 1 the second half kick and the clock, 2 also the next step's half kick and drift
     (the same operations in the same order as mode 1 followed by :func:`drift`)."""
@@ -1084,7 +1097,7 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
                                                 neighbours, contact_partners, contact_touched, contact_history,
                                                 inbox, reverse_place, inverse_props, pair_params, wall_params,
                                                 wall_tags, block_wall_loads, b * rows, triangle_corners,
-                                                triangle_ids, globals_f, globals_i)
+                                                triangle_ids, globals_f, globals_i, lammps_law)
             f[i] = particle_props[i, MASS] * gravity + f_i
             torque[i] = tq_i
             roll_resistance[i] = roll_i

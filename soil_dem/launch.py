@@ -16,11 +16,14 @@ import os
 
 
 class BoundKernel:
-    """``kernel`` with its leading ``arrays`` fixed; call it with the trailing int scalars."""
+    """``kernel`` with its leading ``arrays`` fixed; call it with the trailing int scalars.
+    ``templates``: the values of the kernel's last parameters, compile-time (``ti.template()``)
+    switches after the scalars, fixed too."""
 
-    def __init__(self, kernel, arrays: list):
+    def __init__(self, kernel, arrays: list, templates: tuple = ()):
         self.kernel = kernel
         self.arrays = list(arrays)
+        self.templates = tuple(templates)
         self._fast = None
         self._scalar_count = None
         self.fast_path_error: str | None = None
@@ -31,7 +34,7 @@ class BoundKernel:
         if self._fast is not None and len(scalars) == self._scalar_count:
             self._fast(scalars)
             return
-        self.kernel(*self.arrays, *scalars)  # compiles on the first call
+        self.kernel(*self.arrays, *scalars, *self.templates)  # compiles on the first call
         if self._fast is None and self.fast_path_error is None:
             try:
                 self._fast = self._bind(scalars)
@@ -44,7 +47,7 @@ class BoundKernel:
         from taichi.lang import impl
 
         primal = self.kernel._primal
-        key = primal.ensure_compiled(*self.arrays, *scalars)
+        key = primal.ensure_compiled(*self.arrays, *scalars, *self.templates)
         t_kernel = primal.compiled_kernels[key]
         prog = impl.get_runtime().prog
         compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)

@@ -24,6 +24,10 @@ class SimulationSpec:
     # which normal force caps friction and rolling, and where a JKR contact lets go
     # (soil_dem.contact.convention): "edem" (default) or "lammps" (pair granular jkr)
     jkr_convention: str = "edem"
+    # the impact speed at which LAMMPS's "damping viscoelastic" (the normal dashpot of a JKR
+    # pair under jkr_convention = "lammps", in soil_dem and in the exported deck) is matched to
+    # the pair's restitution (soil_dem.lammps.restitution)
+    viscoelastic_reference_speed_m_s: float = 0.5
     max_rayleigh_fraction: float = 0.5  # refuse a time step above this x Rayleigh ...
     force_time_step: bool = False  # ... unless forced
     skin_fraction: float = 0.25  # Verlet skin as a fraction of the smallest radius
@@ -45,6 +49,7 @@ class SimulationSpec:
         check_choice(self.rolling_model, k + "rolling_model", ROLLING_MODELS)
         check_number(self.rolling_damping_ratio, k + "rolling_damping_ratio", low_open=False, high=10)
         check_choice(self.jkr_convention, k + "jkr_convention", JKR_CONVENTIONS)
+        check_number(self.viscoelastic_reference_speed_m_s, k + "viscoelastic_reference_speed_m_s", high=100)
         check_number(self.rolling_stiffness_n_m, k + "rolling_stiffness_n_m")
         check_number(self.rolling_damping_n_s_m, k + "rolling_damping_n_s_m", low_open=False)
         check_number(self.max_rayleigh_fraction, k + "max_rayleigh_fraction", high=1)

@@ -76,10 +76,10 @@ def compare_laws(table, inp, model, mat):
                 wi = ti.Vector([inp[k, 15], inp[k, 16], inp[k, 17]])
                 wj = ti.Vector([inp[k, 18], inp[k, 19], inp[k, 20]])
                 f1, t1, rf1, s1, q1 = contact_law(pair_params, mat, mat, d, n, v, r, m, st, sr, wi, wj,
-                                                  inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5)
+                                                  inp[k, 21], inp[k, 22], model, 0.3, 1.2e-5, True)
                 f2, t2, rf2, s2, q2 = contact_law_fast(pair_params, mat, mat, d, n, v, r, 1.0 / r, m, st, sr,
                                                        wi, wj, 1.0 / inp[k, 21], 1.0 / inp[k, 22],
-                                                       model, 0.3, 1.2e-5)
+                                                       model, 0.3, 1.2e-5, True)
                 for c in ti.static(range(3)):
                     out[k, c], out[k, 3 + c] = f1[c], f2[c]
                     out[k, 6 + c], out[k, 9 + c] = s1[c], s2[c]

@@ -2,13 +2,14 @@
 """The column collapse in soil_dem and in LAMMPS (through the exported deck), same heap measurement.
 
     python tools/lammps_crosscheck.py [--surface-energies 0,0.01,0.1] [--ranks 1,2]
-        [--models lammps:sds,edem:constant_torque] [--out DIR]
+        [--models lammps:sds,edem:constant_torque] [--threads 1] [--out DIR]
 
 For each surface energy (soil-soil ``surface_energy_j_m2``): export the collapse
 (:mod:`soil_dem.experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor)
 with soil_dem's LAMMPS conventions (``simulation.jkr_convention = "lammps"``,
 ``rolling_model = "sds"``: the deck is then the same model), run it with LAMMPS on each rank
-count, run the same packing in soil_dem (serial driver, one thread) for each
+count, run the same packing in soil_dem (``--threads``, default 1: the serial driver; more
+threads: the parallel driver, ``simulation.parallel = "auto"`` at 5,000 grains) for each
 ``--models`` entry ``CONVENTION:ROLLING_MODEL`` (default: the LAMMPS conventions, then EDEM's
 defaults, edem + type A), and measure every final state with
 :func:`soil_dem.experiments.lammps_decks.measure_collapse`.  Prints one line per run as it finishes
@@ -48,6 +49,8 @@ def main(argv=None) -> int:
     parser.add_argument("--models", default="lammps:sds,edem:constant_torque",
                         help="soil_dem runs, comma-separated CONVENTION:ROLLING_MODEL (simulation.jkr_convention, "
                              "simulation.rolling_model)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="soil_dem's CPU threads (simulation.threads; one count per process, default 1)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--nice", type=int, default=10, help="niceness of this process and LAMMPS (default 10)")
     parser.add_argument("--out", type=Path, default=None, help="keep decks, dumps and tables here")
@@ -71,7 +74,7 @@ def main(argv=None) -> int:
     for gamma in energies:
         rows += crosscheck(gamma, out / f"gamma_{gamma:g}", particles=args.particles, steps=args.steps,
                            seed=args.seed, ranks=ranks if "lammps" in engines else [],
-                           models=models if "soil_dem" in engines else [],
+                           models=models if "soil_dem" in engines else [], threads=args.threads,
                            report=lambda row: print(_line(row), flush=True))
     table = _csv(rows)
     (out / "crosscheck.csv").write_text(table)
@@ -82,17 +85,19 @@ def main(argv=None) -> int:
 
 
 def collapse_config(gamma: float, particles: int, steps: int, seed: int, convention: str = "lammps",
-                    rolling_model: str = "sds") -> dict:
+                    rolling_model: str = "sds", threads: int = 1) -> dict:
     from soil_dem.experiments import lammps_decks
     return lammps_decks.collapse_config(overrides=[
         f"soil-soil.surface_energy_j_m2={gamma}", f"particles.count={particles}", f"collapse.steps={steps}",
-        f"simulation.jkr_convention={convention}", f"simulation.rolling_model={rolling_model}"], seed=seed)
+        f"simulation.jkr_convention={convention}", f"simulation.rolling_model={rolling_model}",
+        f"simulation.threads={threads}"], seed=seed)
 
 
 def crosscheck(gamma: float, folder: Path, *, particles: int, steps: int, seed: int, ranks, models,
-               report=None) -> list[dict]:
+               threads: int = 1, report=None) -> list[dict]:
     """The rows of one surface energy: LAMMPS on each of ``ranks`` (the deck exported with the
-    LAMMPS conventions), then soil_dem for each (convention, rolling model) of ``models``."""
+    LAMMPS conventions), then soil_dem for each (convention, rolling model) of ``models`` on
+    ``threads`` CPU threads (the first simulation of a process fixes them)."""
     from soil_dem.experiments import lammps_decks
     from soil_dem.lammps import runner
     rows = []
@@ -108,9 +113,10 @@ def crosscheck(gamma: float, folder: Path, *, particles: int, steps: int, seed: 
                 report(rows[-1])
     for convention, rolling in models:
         load = os.getloadavg()[0]
-        result = lammps_decks.run_collapse(collapse_config(gamma, particles, steps, seed, convention, rolling))
-        rows.append(_row(f"soil_dem ({convention}, {rolling})", "1 thread", gamma, result, result["wall_s"],
-                         result["timed_steps"], load, cpu_s=round(result["cpu_s"], 1)))
+        result = lammps_decks.run_collapse(collapse_config(gamma, particles, steps, seed, convention, rolling,
+                                                           threads))
+        rows.append(_row(f"soil_dem ({convention}, {rolling})", f"{threads} thread(s), {result['driver']}", gamma,
+                         result, result["wall_s"], result["timed_steps"], load, cpu_s=round(result["cpu_s"], 1)))
         if report:
             report(rows[-1])
     return rows

@@ -18,6 +18,22 @@
 Both conventions form a contact at d >= 0 and evaluate the same JKR force on the stable
 branch; the pull-off (the force minimum) is 3 pi gamma R* in both.  At the JKR equilibrium
 (F = 0) EDEM's limit is 4 x 3 pi gamma R*, LAMMPS's 2 x.
+
+``"lammps"`` is LAMMPS's whole pair law (``granular_model.cpp`` and the ``gran_sub_mod_*``
+sub-models of 22 Jul 2025), not only its limits, where it differs from soil_dem's EDEM law:
+
+* lever arms (:func:`lammps_contact_kinematics`): the relative velocity at the contact uses the full radii,
+  v_i - v_j - (r_i w_i + r_j w_j) x n; the torque of the contact force about a grain's centre
+  uses r - d/2 between grains (as EDEM's) and the full radius r against a wall;
+* normal dashpot (:func:`lammps_normal_damping`): a JKR pair has ``damping viscoelastic``,
+  F_d = -eta_n0 m* a v_n with the JKR contact radius a (nonzero in a neck, d < 0), eta_n0
+  matched to the pair's restitution at ``simulation.viscoelastic_reference_speed_m_s``
+  (:mod:`soil_dem.lammps.restitution`, the value the exported deck writes); a Hertz pair
+  ``coeff_restitution``, which is EDEM's dashpot;
+* Mindlin: k_t = 8 G* a with the normal model's contact radius a (JKR: the JKR a, also in a
+  neck; EDEM: sqrt(R* d)), and the tangential dashpot x_gamma eta_n explicit, F_t = -k_t xi -
+  x_gamma eta_n v_t (soil_dem's EDEM law integrates it implicitly over the contact point's
+  inertia).
 """
 
 import taichi as ti
@@ -47,3 +63,28 @@ def lammps_critical_normal_force(f_elastic, f_total, gamma, r_eff):
     if gamma > 0.0:
         out = ti.abs(f_elastic + 6.0 * PI * gamma * r_eff)
     return out
+
+
+@ti.func
+def lammps_normal_damping(scale, eta_restitution, m_eff, r_eff, a):
+    """LAMMPS's normal dashpot eta_n (N s/m, the damping force is -eta_n v_n): ``damping
+    viscoelastic`` eta_n0 m* a = scale (m*^2 / R*)^(1/5) a for a JKR pair (``scale`` > 0, the
+    pair's ``viscoelastic_damping_scale``), else ``coeff_restitution``'s, which is EDEM's
+    ``eta_restitution``."""
+    out = eta_restitution
+    if scale > 0.0:
+        out = scale * ti.pow(m_eff * m_eff / r_eff, 0.2) * a
+    return out
+
+
+@ti.func
+def lammps_contact_kinematics(v_i, w_i, v_partner, omega_j, r_i, r_j, d, n, wall):
+    """(arm of i's torque about its centre, velocity of i's contact point relative to the
+    partner's) in LAMMPS's granular_model: v_i - v_j - (r_i w_i + r_j w_j) x n with the full
+    radii (``n`` from the partner to i; a wall: r_j = 0, ``v_partner`` its velocity at the
+    contact), the torque arm r - d/2 between grains (EDEM's too) and r against a wall."""
+    v_rel = v_i - v_partner - (r_i * w_i + r_j * omega_j).cross(n)
+    arm = -(r_i - 0.5 * d) * n
+    if wall:
+        arm = -r_i * n
+    return arm, v_rel

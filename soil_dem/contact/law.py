@@ -15,11 +15,17 @@ so m* = m and R* = r there).  Choices where EDEM is silent:
   period-2 chatter of ~1 m/s surface speed); for eta dt << m_t it is EDEM's dashpot.
 - The total normal force (elastic + damping) may be tensile at the end of a Hertz contact:
   EDEM's restitution formula is exact only then.
+``jkr_convention = "lammps"`` is LAMMPS's whole law instead (its normal dashpot, explicit
+tangential dashpot and Mindlin stiffness here, :func:`lammps_dashpots`; its lever arms in the
+kernels; :mod:`.convention`).  Both laws take ``lammps_law``, a compile-time switch (True where
+some pair has the LAMMPS convention): False compiles the EDEM law alone, exactly as it was
+(a runtime branch beside it changes how the compiler rounds the EDEM expressions); True adds
+the overwrite by LAMMPS's values for the pairs whose convention column says LAMMPS.
 """
 
 import taichi as ti
 
-from .convention import LAMMPS, lammps_critical_normal_force
+from .convention import LAMMPS, lammps_critical_normal_force, lammps_normal_damping
 from .damping import damping_coefficient
 from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
@@ -41,6 +47,20 @@ P_T_DAMP = column_index("tangential_damping_ratio")
 P_CONVENTION = column_index("jkr_convention")
 P_K_ROLL = column_index("rolling_stiffness_n_m")
 P_GAMMA_ROLL = column_index("rolling_damping_n_s_m")
+P_VISCO = column_index("viscoelastic_damping_scale")
+
+
+@ti.func
+def lammps_dashpots(pair_params: ti.template(), ma, mb, f_elastic, eta_restitution, v_n, r_eff, m_eff, a):
+    """(total normal force, F_ncrit, k_t, explicit eta_t) of LAMMPS's law (:mod:`.convention`):
+    its normal dashpot, Thornton's F_ncrit, k_t = 8 G* a with the normal model's contact radius
+    a (the JKR a for a JKR pair, also in a neck), the tangential dashpot x_gamma eta_n (no
+    implicit correction); ``eta_restitution`` is EDEM's dashpot, LAMMPS's coeff_restitution
+    for a Hertz pair.  One function for both laws, which overwrite their EDEM values with these."""
+    eta_n = lammps_normal_damping(pair_params[ma, mb, P_VISCO], eta_restitution, m_eff, r_eff, a)
+    f_n = f_elastic - eta_n * v_n
+    f_ncrit = lammps_critical_normal_force(f_elastic, f_n, pair_params[ma, mb, P_GAMMA], r_eff)
+    return f_n, f_ncrit, 8.0 * pair_params[ma, mb, P_G] * a, eta_n * pair_params[ma, mb, P_T_DAMP]
 
 
 @ti.func
@@ -71,7 +91,7 @@ def rolling_resistance(pair_params: ti.template(), ma, mb, rolling_model, mu_r, 
 @ti.func
 def contact_law(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
                 spring_t, spring_r, omega_i, omega_j, inertia_roll, m_tangential, rolling_model,
-                rolling_damping, dt):
+                rolling_damping, dt, lammps_law: ti.template()):
     """Force on i, EPSD or SDS rolling torque on i (-it on j), the type A rolling-resistance
     force mu_r F (times each particle's radius = its torque magnitude), updated springs.
     F is the convention's normal force (the pair's ``jkr_convention`` column).
@@ -94,6 +114,10 @@ def contact_law(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
     v_t = v_rel - v_n * n
     eta_t = damping_coefficient(beta, k_t, m_eff)
     eta_t = eta_t / (1.0 + eta_t * dt / m_tangential)
+    if ti.static(lammps_law):
+        if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
+            f_n, coulomb_normal, k_t, eta_t = lammps_dashpots(pair_params, ma, mb, f_el, damping_coefficient(
+                beta, k_n, m_eff), v_n, r_eff, m_eff, a)
     f_t, spring_t = mindlin_tangential(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
     torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,
@@ -112,7 +136,7 @@ def released(pair_params: ti.template(), ma, mb, d, inv_r_eff):
 @ti.func
 def contact_law_fast(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff, m_eff, spring_t,
                      spring_r, omega_i, omega_j, inv_inertia_roll, inv_m_tangential, rolling_model,
-                     rolling_damping, dt):
+                     rolling_damping, dt, lammps_law: ti.template()):
     """:func:`contact_law` as the parallel driver evaluates it: the pair's constants
     precomputed, reciprocals of the effective radius, rolling inertia and tangential mass
     passed in, no pow, a third of the square roots and divisions.  The same law, equal to
@@ -139,6 +163,11 @@ def contact_law_fast(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, inv
     eta_t = eta_n * pair_params[ma, mb, P_T_DAMP]  # sqrt(St m*) = sqrt(4 G* / E*) sqrt(Sn m*)
     eta_t = eta_t / (1.0 + eta_t * dt * inv_m_tangential)
     k_t = 8.0 * pair_params[ma, mb, P_G] * a_hertz
+    if ti.static(lammps_law):
+        if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
+            f_n, coulomb_normal, k_t, eta_t = lammps_dashpots(
+                pair_params, ma, mb, (4.0 / 3.0) * e_eff * a * a * a * inv_r_eff - attraction, eta_n, v_n, r_eff,
+                m_eff, a)
     f_t, spring_t = mindlin_tangential_fast(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
     torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,

@@ -78,8 +78,22 @@ COLUMNS = (
                "sqrt(4 G* / E*) = sqrt(St / Sn): the tangential dashpot over the normal one",
                lambda a, b, inter, row: math.sqrt(4.0 * row["shear_modulus_pa"]
                                                   / row["youngs_modulus_pa"])),
+    PairColumn("viscoelastic_damping_scale", "kg^0.6 m^-0.8 s^-1",
+               "jkr_convention = \"lammps\", JKR pairs: LAMMPS's damping viscoelastic as s with eta_n0 = "
+               "s m*^-0.6 R*^-0.2, matched to the restitution at simulation.viscoelastic_reference_speed_m_s "
+               "(soil_dem.lammps.restitution; 0: the EDEM / coeff_restitution dashpot)",
+               lambda a, b, inter, row: _viscoelastic_scale(inter, row)),
 )
 WIDTH = len(COLUMNS)
+
+
+def _viscoelastic_scale(inter: Interaction, row: dict) -> float:
+    settings = row["settings"]
+    if settings.jkr_convention != "lammps" or row["surface_energy_j_m2"] <= 0.0:
+        return 0.0
+    from ..lammps.restitution import viscoelastic_damping_scale  # scipy, only where it is used
+    return viscoelastic_damping_scale(inter.restitution, row["youngs_modulus_pa"],
+                                      settings.viscoelastic_reference_speed_m_s)
 _INDEX = {column.name: k for k, column in enumerate(COLUMNS)}
 
 

@@ -18,10 +18,11 @@ wall) (``fix wall/gran``).  The conversions, each also written into the deck:
   sqrt(3/2) 2 sqrt(5/6) |ln e| / sqrt(ln^2 e + pi^2) sqrt(m* F_n/d) is EDEM's
   2 sqrt(5/6) |beta| sqrt(S_n m*) (S_n = 2 E* sqrt(R* d) = 3/2 F_n/d), exactly.  JKR pairs
   (LAMMPS refuses coeff_restitution with cohesion): ``damping viscoelastic`` with eta_n0 from
-  :mod:`.restitution` (a Hertz impact at the reference speed rebounds with e).
+  :mod:`.restitution` (a Hertz impact at the reference speed rebounds with e), the dashpot
+  soil_dem's ``jkr_convention = "lammps"`` uses at ``simulation.viscoelastic_reference_speed_m_s``.
 * **Tangential damping.**  x_gamma = sqrt(4 G*/E*): EDEM's tangential dashpot is the normal
-  one with S_t = 8 G* sqrt(R* d) for S_n (soil_dem integrates it implicitly, the same for
-  eta dt << m).  Coulomb limit mu_s |F_n,total| for Hertz (soil_dem: the elastic force),
+  one with S_t = 8 G* sqrt(R* d) for S_n (soil_dem's EDEM law integrates it implicitly, the
+  same for eta dt << m; its ``"lammps"`` law explicitly, with k_t = 8 G* a, as LAMMPS).  Coulomb limit mu_s |F_n,total| for Hertz (soil_dem: the elastic force),
   mu_s |F_ne + 2 F_pulloff| for JKR (soil_dem/EDEM: the repulsive part 4 E* a^3/(3 R*)).
 * **Rolling.**  ``rolling sds k_roll gamma_roll mu_r``: torque R* x (spring on the rolling
   displacement R* int(w_rel) dt + dashpot), capped at mu_r F_ncrit R* (F_ncrit as for the
@@ -61,12 +62,13 @@ class ExportOptions:
 
     ``reference_speed_m_s``: the impact speed whose Hertz contact sets the viscoelastic
     dashpot of JKR pairs (and of every pair with ``damping = "viscoelastic"``) and the rolling
-    stiffness; ``damping``: ``"auto"`` (coeff_restitution wherever LAMMPS allows it) or
+    stiffness (None: ``simulation.viscoelastic_reference_speed_m_s``, the speed at which
+    soil_dem's ``jkr_convention = "lammps"`` matches the same dashpot); ``damping``: ``"auto"`` (coeff_restitution wherever LAMMPS allows it) or
     ``"viscoelastic"`` (one dashpot model for every pair); ``rolling_damping_ratio``: eta_r of
     soil_dem's EPSD (``simulation.rolling_damping_ratio``); the rest are soil_dem's
     ``simulation`` settings of the same names."""
 
-    reference_speed_m_s: float = 0.5
+    reference_speed_m_s: float | None = None
     damping: str = "auto"
     rolling_damping_ratio: float = 0.3
     # soil_dem's settings the deck stands for (export.write_model copies them from the
@@ -75,10 +77,12 @@ class ExportOptions:
     rolling_stiffness_n_m: float = 360.0
     rolling_damping_n_s_m: float = 0.09
     jkr_convention: str = "edem"
+    viscoelastic_reference_speed_m_s: float = 0.5
 
     def __post_init__(self):
         v = self.reference_speed_m_s
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= MAX_REFERENCE_SPEED_M_S):
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)
+                                  and 0 < v <= MAX_REFERENCE_SPEED_M_S):
             raise ValueError(f"reference_speed_m_s = {v!r} must be > 0 and <= {MAX_REFERENCE_SPEED_M_S:g} m/s")
         if self.damping not in DAMPING_CHOICES:
             raise ValueError(f"damping = {self.damping!r}: allowed {', '.join(DAMPING_CHOICES)}")
@@ -87,7 +91,14 @@ class ExportOptions:
             raise ValueError(f"rolling_damping_ratio = {eta!r} must be in [0, 10]")
         from ..settings import SimulationSpec
         SimulationSpec(rolling_model=self.rolling_model, rolling_stiffness_n_m=self.rolling_stiffness_n_m,
-                       rolling_damping_n_s_m=self.rolling_damping_n_s_m, jkr_convention=self.jkr_convention)
+                       rolling_damping_n_s_m=self.rolling_damping_n_s_m, jkr_convention=self.jkr_convention,
+                       viscoelastic_reference_speed_m_s=self.viscoelastic_reference_speed_m_s)
+
+    @property
+    def speed_m_s(self) -> float:
+        """The reference impact speed the deck uses (m/s)."""
+        return (self.viscoelastic_reference_speed_m_s if self.reference_speed_m_s is None
+                else float(self.reference_speed_m_s))
 
     @classmethod
     def of_settings(cls, settings, **choices) -> "ExportOptions":
@@ -96,7 +107,7 @@ class ExportOptions:
         return cls(rolling_damping_ratio=settings.rolling_damping_ratio, rolling_model=settings.rolling_model,
                    rolling_stiffness_n_m=settings.rolling_stiffness_n_m,
                    rolling_damping_n_s_m=settings.rolling_damping_n_s_m, jkr_convention=settings.jkr_convention,
-                   **choices)
+                   viscoelastic_reference_speed_m_s=settings.viscoelastic_reference_speed_m_s, **choices)
 
     def warnings(self, cohesive: bool) -> tuple[str, ...]:
         """Where the deck's LAMMPS model is not soil_dem's (``cohesive``: some pair is JKR)."""
@@ -112,7 +123,12 @@ class ExportOptions:
         if self.jkr_convention != "lammps" and cohesive:
             out.append(f"simulation.jkr_convention = {self.jkr_convention!r}: soil_dem caps friction and rolling "
                        "with the repulsive JKR part and releases at d_c, LAMMPS's jkr with |F_ne + 2 F_pulloff| "
-                       "and at the force minimum; for the same model set simulation.jkr_convention = 'lammps'")
+                       "and at the force minimum (and EDEM's dashpots, Mindlin stiffness and lever arms differ from "
+                       "LAMMPS's); for the same model set simulation.jkr_convention = 'lammps'")
+        if self.jkr_convention == "lammps" and cohesive and self.speed_m_s != self.viscoelastic_reference_speed_m_s:
+            out.append(f"reference_speed_m_s = {self.speed_m_s:g} m/s: the deck's viscoelastic dashpot is matched "
+                       f"at another speed than soil_dem's (simulation.viscoelastic_reference_speed_m_s = "
+                       f"{self.viscoelastic_reference_speed_m_s:g}); for the same model set that instead")
         return tuple(out)
 
 
@@ -184,7 +200,7 @@ def contact_coefficients(label: str, material_i: Material, radius_i_m: float, pa
     nu = 0.5 * (material_i.poisson_ratio + partner.poisson_ratio)
     gamma = float(interaction.surface_energy_j_m2)
     e = float(interaction.restitution)
-    speed = float(options.reference_speed_m_s)
+    speed = options.speed_m_s
     a_ref = reference_contact_radius_m(r_eff, m_eff, e_eff, speed)
     if gamma > 0 or options.damping == "viscoelastic":
         damping_model = "viscoelastic"

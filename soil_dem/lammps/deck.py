@@ -37,8 +37,11 @@ d = -1.2277 (R* gamma^2/E*^2)^(1/3) (soil_dem: simulation.jkr_convention = "lamm
 convention holds it to d_c = -2.5449 in the same unit.
 - Normal damping: coeff_restitution (= EDEM's 2 sqrt(5/6) beta sqrt(S_n m*), S_n = 2 E* sqrt(R* d), exactly) where \
 LAMMPS allows it; JKR pairs (LAMMPS refuses coeff_restitution with cohesion): viscoelastic, F = -eta_n0 m* a v_n, with \
-eta_n0 such that a Hertz impact at the reference speed rebounds with the interaction's restitution.
-- Tangential: mindlin, k_t = 8 G*, x_gamma = sqrt(4 G*/E*) (EDEM's dashpot with S_t = 8 G* sqrt(R* d)). Coulomb \
+eta_n0 such that a Hertz impact at the reference speed rebounds with the interaction's restitution (soil_dem's \
+"lammps" convention: the same dashpot, matched at simulation.viscoelastic_reference_speed_m_s).
+- Tangential: mindlin, F_t = -k_t a xi - x_gamma eta_n v_t, k_t = 8 G*, x_gamma = sqrt(4 G*/E*) (EDEM's dashpot with \
+S_t = 8 G* sqrt(R* d)); a is the normal model's contact radius (JKR: the JKR a) and the dashpot explicit, as in \
+soil_dem's "lammps" convention ("edem": sqrt(R* d), the dashpot implicit over the contact point's inertia). Coulomb \
 limit: LAMMPS mu |F_n,total| (Hertz) and mu |F_ne + 2 F_pulloff| (JKR, Thornton) = soil_dem's "lammps" convention; \
 soil_dem's "edem" convention uses the repulsive part 4 E* a^3 / (3 R*) (twice LAMMPS's at the JKR equilibrium).
 - Rolling: sds, torque limit mu_r F_ncrit R* (F_ncrit as for the Coulomb limit). soil_dem's rolling_model = "sds" \
@@ -46,6 +49,8 @@ is the same model with the same k_roll, gamma_roll (simulation.rolling_stiffness
 For "epsd" the deck stands in with k_roll = 2.25 mu_r^2 S_n(a_ref), gamma_roll = 2 eta_r sqrt(I_r k_roll) / R*; \
 soil_dem's default type A rolling (constant torque mu_r F R_i against the absolute spin) has no LAMMPS counterpart. \
 No twisting model (soil_dem has none).
+- Lever arms: LAMMPS's contact-point velocity uses the full radii, its torque r - d/2 between grains and r on a \
+wall (soil_dem "lammps"; "edem": r - d/2 throughout).
 - Walls: the same laws with the wall material's interaction, R* = r, m* = m (LAMMPS and soil_dem alike); one \
 fix per wall and atom type. soil_dem's walls are two-sided thin shells; a LAMMPS region wall acts on its inside \
 (cylinder) or outside (disk: a puck one largest grain thick) only."""
@@ -83,7 +88,7 @@ def model_lines(model: DeckModel, title: str) -> list[str]:
     lines += comment(f"soil_dem settings: jkr_convention {o.jkr_convention!r}, rolling_model {o.rolling_model!r}"
                      + (f" (k_roll {o.rolling_stiffness_n_m:g} N/m, gamma_roll {o.rolling_damping_n_s_m:g} N s/m)"
                         if o.rolling_model == "sds" else f", rolling damping ratio eta_r {o.rolling_damping_ratio:g}")
-                     + f"; reference impact speed {o.reference_speed_m_s:g} m/s.") + [""]
+                     + f"; reference impact speed {o.speed_m_s:g} m/s.") + [""]
     for warning in model_warnings(model):
         lines += comment(f"WARNING: {warning}")
     lines += [""]

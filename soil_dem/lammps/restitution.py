@@ -13,7 +13,11 @@ in units of L = (v^2/k)^(2/5), tau = L / v with k = (4/3) E* sqrt(R*) / m*:
     X'' = -X^1.5 - C sqrt(X) X',   X(0) = 0, X'(0) = 1,   e = -X'(end of contact),
     C = eta_n0 sqrt(R*) v^(1/5) k^(-3/5)
 
-so e depends on C alone: :func:`damping_number` solves e(C) = e once per restitution.
+so e depends on C alone: :func:`damping_number` solves e(C) = e once per restitution.  With
+k = (4/3) E* sqrt(R*) / m*, eta_n0 = C k^(3/5) v^(-1/5) / sqrt(R*) = s m*^(-3/5) R*^(-1/5), where
+s = C ((4/3) E*)^(3/5) v^(-1/5) (:func:`viscoelastic_damping_scale`) holds what the material
+pair and the speed fix: soil_dem's ``jkr_convention = "lammps"`` keeps s per material pair
+and evaluates F_d = -s (m*^2 / R*)^(1/5) a v_n per contact, the deck eta_n0 per type pair.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import math
 from functools import lru_cache
 
 __all__ = ["impact_overlap_m", "reference_contact_radius_m", "viscoelastic_restitution",
-           "damping_number", "viscoelastic_damping_per_m_s"]
+           "damping_number", "viscoelastic_damping_scale", "viscoelastic_damping_per_m_s"]
 
 MAX_DAMPING_NUMBER = 1e3
 
@@ -79,9 +83,14 @@ def damping_number(restitution: float) -> float:
                         xtol=1e-12, rtol=1e-10))
 
 
+def viscoelastic_damping_scale(restitution: float, e_eff_pa: float, speed_m_s: float) -> float:
+    """s = C ((4/3) E*)^(3/5) v^(-1/5) (kg^(3/5) m^(-4/5) s^-1): eta_n0 = s m*^(-3/5) R*^(-1/5)."""
+    return damping_number(float(restitution)) * (4.0 / 3.0 * e_eff_pa) ** 0.6 * speed_m_s**-0.2
+
+
 def viscoelastic_damping_per_m_s(restitution: float, r_eff_m: float, m_eff_kg: float,
                                  e_eff_pa: float, speed_m_s: float) -> float:
     """eta_n0 (1/(m s)) of ``damping viscoelastic`` whose Hertz impact at ``speed_m_s``
-    rebounds with ``restitution``: C k^(3/5) v^(-1/5) / sqrt(R*)."""
-    k = 4.0 / 3.0 * e_eff_pa * math.sqrt(r_eff_m) / m_eff_kg
-    return damping_number(float(restitution)) * k**0.6 * speed_m_s**-0.2 / math.sqrt(r_eff_m)
+    rebounds with ``restitution``: C k^(3/5) v^(-1/5) / sqrt(R*) = s m*^(-3/5) R*^(-1/5)."""
+    return (viscoelastic_damping_scale(restitution, e_eff_pa, speed_m_s)
+            * m_eff_kg**-0.6 * r_eff_m**-0.2)

@@ -70,7 +70,10 @@ def test_quasi_static_pull_off_and_release_point(convention, driver):
     the convention's release point (EDEM d_c, LAMMPS the force minimum)."""
     gamma, radius = 10.0, 1.5e-3
     r_eff = radius / 2
-    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.5, surface_energy=gamma)
+    # LAMMPS's viscoelastic dashpot acts in the neck too (eta_n0 m* a, a > 0 there): e = 1 turns it
+    # off, so the separation reads the elastic law (the dashpot: tests/engine/test_lammps_pair_law.py)
+    restitution = 1.0 if convention == "lammps" else 0.5
+    mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=restitution, surface_energy=gamma)
     sim = sd.Simulation(mats, positions_m=[[-radius, 0, 0], [radius, 0, 0]], radii_m=[radius, radius],
                         material="p", settings=sd.SimulationSpec(
                             time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention, parallel=driver),

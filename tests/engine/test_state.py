@@ -21,7 +21,8 @@ def _kernels():
 def test_every_array_is_a_kernel_argument_and_every_kernel_argument_is_in_the_table():
     k = _kernels()
     assert set(kernel_arrays(k.run_serial)) == set(SPECS)
-    for kernel, scalars in ((k.run_serial, ["nsteps"]), (k.rebuild, []), (k.scatter_forces, [])):
+    for kernel, scalars in ((k.run_serial, ["nsteps", "lammps_law"]), (k.rebuild, []),
+                            (k.scatter_forces, ["lammps_law"])):
         import inspect
         params = list(inspect.signature(kernel.__wrapped__).parameters)
         assert params == [*kernel_arrays(kernel), *scalars]

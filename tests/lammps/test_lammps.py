@@ -302,6 +302,47 @@ def test_a_hertz_impact_is_the_same_in_both_engines_at_the_papers_time_step(tmp_
     np.testing.assert_allclose(v_lammps[:, 0], v_ours[:, 0], rtol=1e-9)
 
 
+@needs_lammps
+@pytest.mark.parametrize("partner", ["grain", "wall"])
+def test_an_oblique_spinning_jkr_contact_is_the_same_in_both_engines_under_the_lammps_convention(tmp_path, partner):
+    """A JKR grain (0.1 J/m^2) hits a grain at rest or a floor obliquely while spinning: the
+    normal viscoelastic dashpot, Mindlin with the JKR contact radius and an explicit dashpot,
+    sliding, rolling sds and the lever arms all act (the grain pair separates again, the
+    grain on the floor stays stuck), and after 3 ms the positions, velocities and spins of
+    soil_dem's ``jkr_convention = "lammps"`` are LAMMPS's to 1e-6 (EDEM's law misses by more
+    than 1e-3 m/s)."""
+    data = sd.preset("saline-soil")
+    for pair in ("soil-soil", "soil-steel"):
+        data["interactions"][pair]["surface_energy_j_m2"] = 0.1
+    mats = sd.material_set(data)
+    settings = sd.SimulationSpec(gravity_m_s2=(0.0, 0.0, 0.0), time_step_s=1e-6, jkr_convention="lammps",
+                                 rolling_model="sds")
+    if partner == "grain":
+        kw = dict(positions_m=[[0, 0, 0], [2 * R_GRAIN + 5e-6, 0, 0]], radii_m=[R_GRAIN] * 2,
+                  velocities_m_s=[[0, 0, 0], [-0.1, 0.05, 0]], angular_velocities_rad_s=[[0, 0, 0], [0, 0, 40.0]],
+                  box_min_m=[-0.02] * 3, box_max_m=[0.02] * 3)
+    else:
+        kw = dict(positions_m=[[0, 0, R_GRAIN + 5e-6]], radii_m=[R_GRAIN], velocities_m_s=[[0.05, 0, -0.1]],
+                  angular_velocities_rad_s=[[0, 30.0, 10.0]], walls=[sd.Plane("steel", name="floor")],
+                  box_min_m=[-0.02, -0.02, -0.002], box_max_m=[0.02] * 3)
+    steps = 3000
+    export_packing(tmp_path, mats, material="soil", settings=settings, steps=steps, **kw)
+    _run(tmp_path, "in.packing")
+    frame = read_dump(tmp_path / deck.FINAL_DUMP)
+    box = {k: kw.pop(k) for k in ("box_min_m", "box_max_m")}
+    v0, w0 = kw.pop("velocities_m_s"), kw.pop("angular_velocities_rad_s")
+    sim = sd.Simulation(mats, material="soil", settings=settings, domain_min_m=box["box_min_m"],
+                        domain_max_m=box["box_max_m"], **kw)
+    sim.set_state(velocities_m_s=v0, angular_velocities_rad_s=w0)
+    sim.step(steps)
+    assert np.abs(sim.angular_velocities() - np.asarray(w0)).max() > 5.0  # friction and rolling acted
+    speed = 0.1
+    np.testing.assert_allclose(sim.velocities(), frame.vectors("vx", "vy", "vz"), rtol=0, atol=1e-6 * speed)
+    np.testing.assert_allclose(sim.angular_velocities(), frame.vectors("omegax", "omegay", "omegaz"), rtol=0,
+                               atol=1e-6 * speed / R_GRAIN)
+    np.testing.assert_allclose(sim.positions(), frame.vectors("x", "y", "z"), rtol=0, atol=1e-9 * R_GRAIN)
+
+
 @pytest.fixture(scope="module")
 def small_decks(tmp_path_factory):
     """The two virtual tests, small and short, exported once."""
