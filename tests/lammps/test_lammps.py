@@ -343,6 +343,36 @@ def test_an_oblique_spinning_jkr_contact_is_the_same_in_both_engines_under_the_l
     np.testing.assert_allclose(sim.positions(), frame.vectors("x", "y", "z"), rtol=0, atol=1e-9 * R_GRAIN)
 
 
+@needs_lammps
+@pytest.mark.parametrize("driver", ["serial", "parallel"])
+@pytest.mark.parametrize("gamma", [0.0, 0.1])
+def test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention(tmp_path, gamma, driver):
+    """300 grains of the column collapse, 4,500 steps of 1.2e-5 s (the column has slumped onto
+    the floor: over 200 contacts, grain-grain and grain-floor, sliding and rolling): every
+    velocity and spin of soil_dem's ``jkr_convention = "lammps"`` is LAMMPS's through the
+    exported deck to ~1e-13 (measured; asked: 1e-9 m/s, 1e-6 rad/s; EDEM's law misses by far
+    more).  Later the runs part as any two orders of summation do (LAMMPS on 1 and 2 ranks
+    likewise): at 0.1 J/m^2 four grains differ by ~1e-3 m/s after 5,500 steps (a contact let
+    go one step apart), at 0 J/m^2 all grains by ~3e-3 m/s after 12,000 steps."""
+    from soil_dem.experiments import lammps_decks
+    steps = 4500
+    config = lammps_decks.collapse_config(overrides=[
+        f"soil-soil.surface_energy_j_m2={gamma}", "particles.count=300", f"collapse.steps={steps}",
+        "simulation.jkr_convention=lammps", "simulation.rolling_model=sds", f"simulation.parallel={driver}"])
+    lammps_decks.export_collapse(config, tmp_path)
+    _run(tmp_path, "in.collapse")
+    frame = read_dump(tmp_path / deck.FINAL_DUMP)
+    setup, mats = lammps_decks.parse_collapse(config)
+    sim = lammps_decks.build_collapse(setup, mats, 1)
+    assert sim.driver == driver
+    sim.step(steps)
+    assert sim.contact_count() > 200
+    v_lammps, w_lammps = frame.vectors("vx", "vy", "vz"), frame.vectors("omegax", "omegay", "omegaz")
+    assert np.abs(w_lammps).max() > 1.0  # grains roll
+    np.testing.assert_allclose(sim.velocities(), v_lammps, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sim.angular_velocities(), w_lammps, rtol=0, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def small_decks(tmp_path_factory):
     """The two virtual tests, small and short, exported once."""
