@@ -237,19 +237,19 @@ needs_lammps = pytest.mark.skipif(_WHY is not None, reason=f"LAMMPS is not insta
 CROSSCHECK_PARTICLES, CROSSCHECK_STEPS = 1500, 40_000
 
 
-_NOT_YET = ("not yet within tolerance, measured on 2026-12-15 (1,500 grains, 40,000 steps; both engines leave "
-            "a flat layer): heap height {} apart (R95 and angle within tolerance at 0.01 J/m^2); at full size "
-            "(5,000 grains, 60,000 steps, gamma 0) angle 0.6 deg, height 5.6 %, R95 0.8 % apart.  Known model "
-            "differences left: the normal dashpot (LAMMPS viscoelastic matched to the restitution at one impact "
-            "speed, soil_dem EDEM's beta dashpot) and the Mindlin stiffness in a JKR neck (issue 16)")
+_SCATTER = ("the two engines run the same law to rounding (tests/lammps/test_lammps.py::"
+            "test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention), so what is "
+            "left is the scatter between two realisations of a chaotic collapse, as between LAMMPS on 1 and 2 ranks "
+            "(full size, 0.1 J/m^2: 2.8 deg and 4.5 % in height apart); at 0.1 J/m^2 the 1,500-grain column sits "
+            "between a cone and a plug, where that scatter exceeds the tolerance (issue 16)")
 
 
 @pytest.mark.slow
 @needs_lammps
 @pytest.mark.parametrize("gamma", [
-    pytest.param(0.0, marks=pytest.mark.xfail(reason=_NOT_YET.format("6.6 %"), strict=False)),
+    0.0,
     0.01,
-    pytest.param(0.1, marks=pytest.mark.xfail(reason=_NOT_YET.format("24.5 %"), strict=False)),
+    pytest.param(0.1, marks=pytest.mark.xfail(reason=_SCATTER, strict=False)),
 ])
 def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, tmp_path):
     """Same column, same measurement: heap angle within 2 deg, height and R95 within 5 %."""
@@ -259,6 +259,7 @@ def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, 
                          ranks=[1], models=[("lammps", "sds")])
     lammps_row, soil_dem_row = rows
     diff = xc.compare(lammps_row, soil_dem_row)
+    print(f"gamma {gamma}: LAMMPS {lammps_row}\nsoil_dem {soil_dem_row}\n{diff}")  # shown with -rA
     assert abs(diff["angle_diff_deg"]) <= 2.0, (lammps_row, soil_dem_row)
     assert abs(diff["height_rel"]) <= 0.05, (lammps_row, soil_dem_row)
     assert abs(diff["r95_rel"]) <= 0.05, (lammps_row, soil_dem_row)
