@@ -66,10 +66,12 @@ def main(argv=None) -> int:
     if args.nice:
         os.nice(args.nice)
     signal.signal(signal.SIGTERM, _interrupt)  # a LAMMPS run in flight is ended with this process
+    from soil_dem.io_utils import atomic_write_text
     from soil_dem.lammps import runner
     if "lammps" in engines and runner.available():
         parser.error(f"LAMMPS: {runner.available()}")
     out = args.out or Path(tempfile.mkdtemp(prefix="soil_dem_crosscheck_"))
+    out.mkdir(parents=True, exist_ok=True)  # a soil_dem-only run writes no deck folder into it
     rows = []
     for gamma in energies:
         rows += crosscheck(gamma, out / f"gamma_{gamma:g}", particles=args.particles, steps=args.steps,
@@ -77,8 +79,8 @@ def main(argv=None) -> int:
                            models=models if "soil_dem" in engines else [], threads=args.threads,
                            report=lambda row: print(_line(row), flush=True))
     table = _csv(rows)
-    (out / "crosscheck.csv").write_text(table)
-    (out / "crosscheck.json").write_text(json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(out / "crosscheck.csv", table)
+    atomic_write_text(out / "crosscheck.json", json.dumps(rows, indent=2) + "\n")
     print(f"\ncolumn collapse, {args.particles} grains, {args.steps} steps (-> {out})")
     print(_markdown(rows))
     return 0

@@ -242,12 +242,17 @@ _SCATTER = ("the two engines run the same law to rounding (tests/lammps/test_lam
             "left is the scatter between two realisations of a chaotic collapse, as between LAMMPS on 1 and 2 ranks "
             "(full size, 0.1 J/m^2: 2.8 deg and 4.5 % in height apart); at 0.1 J/m^2 the 1,500-grain column sits "
             "between a cone and a plug, where that scatter exceeds the tolerance (issue 16)")
+# measured on 2026-12-21 (LAMMPS 2025 1 rank against the serial driver): both columns run flat (angle 0),
+# R95 42.25 against 42.06 mm (-0.4 %), the heap 6.99 against 7.66 mm high (+9.6 %): at about two grain
+# layers a realisation's height moves by more than 5 % (the full-size heap, 17 mm: -6.1 % against 1 rank,
+# -3.9 % against 2 ranks)
+_FLAT = "the cohesionless 1,500-grain column spreads flat, about two grain layers high: " + _SCATTER
 
 
 @pytest.mark.slow
 @needs_lammps
 @pytest.mark.parametrize("gamma", [
-    0.0,
+    pytest.param(0.0, marks=pytest.mark.xfail(reason=_FLAT, strict=False)),
     0.01,
     pytest.param(0.1, marks=pytest.mark.xfail(reason=_SCATTER, strict=False)),
 ])
