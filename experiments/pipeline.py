@@ -393,14 +393,17 @@ def _search_rows(job: _Job, folder: str = "search") -> list:
     return RunLog.open(path, [s.key for s in job.specs], []).rows if (path / "runs.jsonl").exists() else []
 
 
+def _signed_miss(rnd: dict, t) -> float:
+    """A reference round's mean of response ``t`` minus its target, in tolerances (nan if missing)."""
+    mean = rnd["reference"]["responses"][t.name]["mean"]
+    return math.nan if mean is None else (mean - t.target) / t.tolerance
+
+
 def _miss(job: _Job, rnd: dict) -> float:
     """How far a reference round's means lie from the targets: sum of squared misses in tolerances
     (infinite where a response is missing)."""
-    total = 0.0
-    for t in job.targets:
-        mean = rnd["reference"]["responses"][t.name]["mean"]
-        total += math.inf if mean is None else ((mean - t.target) / t.tolerance) ** 2
-    return total
+    total = sum(_signed_miss(rnd, t) ** 2 for t in job.targets)
+    return math.inf if math.isnan(total) else total
 
 
 def secant_step(job: _Job, rounds: list, box: dict) -> tuple[dict, str] | None:
@@ -417,18 +420,18 @@ def secant_step(job: _Job, rounds: list, box: dict) -> tuple[dict, str] | None:
         return None
     first = job.targets[0]
 
-    def signed(r, t):
-        return (r["reference"]["responses"][t.name]["mean"] - t.target) / t.tolerance
-    below = [r for r in done if signed(r, first) < 0]
-    above = [r for r in done if signed(r, first) > 0]
+    def miss(r):
+        return _signed_miss(r, first)
+    below = [r for r in done if miss(r) < 0]
+    above = [r for r in done if miss(r) > 0]
     if below and above:
-        a, b = max(below, key=lambda r: signed(r, first)), min(above, key=lambda r: signed(r, first))
+        a, b = max(below, key=miss), min(above, key=miss)
         low, high, verb = 0.0, 1.0, "interpolated"
     else:
-        a, b = sorted(done, key=lambda r: abs(signed(r, first)))[:2]
+        a, b = sorted(done, key=lambda r: abs(miss(r)))[:2]
         low, high, verb = -SECANT_EXTRAPOLATION, 1.0 + SECANT_EXTRAPOLATION, "extrapolated"
-    da = np.array([signed(a, t) for t in job.targets])
-    slope = np.array([signed(b, t) for t in job.targets]) - da
+    da = np.array([_signed_miss(a, t) for t in job.targets])
+    slope = np.array([_signed_miss(b, t) for t in job.targets]) - da
     if not np.any(slope):
         return None
     w = float(np.clip(-(da @ slope) / (slope @ slope), low, high))
@@ -439,34 +442,39 @@ def secant_step(job: _Job, rounds: list, box: dict) -> tuple[dict, str] | None:
     return point, f"{verb} between rounds {a['round'] + 1} and {b['round'] + 1} (w = {w:.3f})"
 
 
-def _quick_rows(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list]:
-    """The quick runs inside the search box (screen, search, corrected search): the box, the
-    runs' unit coordinates in it and the runs."""
+def _quick_fit(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list, dict]:
+    """The quick runs inside the search box (screen, search, corrected search) and a surrogate
+    of each response fitted to them: the box, the runs' unit coordinates in it, the runs and
+    {response: surrogate, None where fewer than 4 runs gave it}."""
     from soil_dem.stats import Box
+    from soil_dem.stats.gp import Surrogate
     rows = _search_rows(job) + _search_rows(job, "search2") + job_rows_screen(job)
     box = Box.from_bounds([box_spec[s.key] for s in job.specs], [s.name for s in job.specs],
                           [s.log_scale for s in job.specs])
-    if not rows:
-        return box, np.zeros((0, len(job.specs))), []
-    x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
-    inside = np.all((x >= box.low * (1 - 1e-9)) & (x <= box.high * (1 + 1e-9)), axis=1)
-    return box, box.to_unit(x[inside]), [r for r, keep in zip(rows, inside) if keep]
+    unit, surrogates = np.zeros((0, len(job.specs))), {t.name: None for t in job.targets}
+    if rows:
+        x = np.array([[number(r[s.key]) for s in job.specs] for r in rows])
+        inside = np.all((x >= box.low * (1 - 1e-9)) & (x <= box.high * (1 + 1e-9)), axis=1)
+        unit, rows = box.to_unit(x[inside]), [r for r, keep in zip(rows, inside) if keep]
+    for t in job.targets:
+        y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
+        good = np.isfinite(y)
+        if good.sum() >= 4:
+            surrogates[t.name] = Surrogate.fit(unit[good], y[good], seed=job.seed)
+    return box, unit, rows, surrogates
 
 
 def _quick_predicted(job: _Job, point: dict, box_spec: dict) -> dict:
     """The quick surrogate's mean and sd at ``point`` (no quick runs there)."""
-    from soil_dem.stats.gp import Surrogate
-    box, unit, rows = _quick_rows(job, box_spec)
+    box, _, _, surrogates = _quick_fit(job, box_spec)
     at = box.to_unit(np.array([[point[s.key] for s in job.specs]]))
     out = {}
-    for t in job.targets:
-        y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
-        good = np.isfinite(y)
-        if good.sum() < 4:
-            out[t.name] = {"mean": None, "sd": None, "n": None, "source": "surrogate"}
-            continue
-        mean, sd = Surrogate.fit(unit[good], y[good], seed=job.seed).predict(at)
-        out[t.name] = {"mean": float(mean[0]), "sd": float(sd[0]), "n": None, "source": "surrogate"}
+    for name, surrogate in surrogates.items():
+        mean = sd = None
+        if surrogate is not None:
+            m, s = surrogate.predict(at)
+            mean, sd = float(m[0]), float(s[0])
+        out[name] = {"mean": mean, "sd": sd, "n": None, "source": "surrogate"}
     return out
 
 
@@ -621,24 +629,17 @@ def _write_outputs(job: _Job, log, report: dict, preset: str) -> None:
 def _consistent_set(job: _Job, report: dict) -> dict | None:
     """Parameter sets whose *reference* response is within tolerance of the target: the quick
     surrogate's consistent set for the target minus the measured offset."""
-    from soil_dem.stats.gp import Feasibility, Surrogate, consistent_set
+    from soil_dem.stats.gp import Feasibility, consistent_set
     offset = {}
     if report.get("verification"):
         offset = {n: (v["mean"] or 0.0) for n, v in report["verification"]["offset"].items()}
     box_spec = report["screen"].get("search_box") or {s.key: (s.low, s.high) for s in job.specs}
-    box, unit, rows = _quick_rows(job, box_spec)
-    if not rows:
+    box, unit, rows, surrogates = _quick_fit(job, box_spec)
+    if not rows or any(s is None for s in surrogates.values()):
         return None
     ok = np.array([r["status"] == "ok" for r in rows], bool)
-    surrogates, targets, tolerances = {}, {}, {}
-    for t in job.targets:
-        y = np.array([number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows])
-        good = np.isfinite(y)
-        if good.sum() < 4:
-            return None
-        surrogates[t.name] = Surrogate.fit(unit[good], y[good], seed=job.seed)
-        targets[t.name] = t.target - offset.get(t.name, 0.0)
-        tolerances[t.name] = t.tolerance
+    targets = {t.name: t.target - offset.get(t.name, 0.0) for t in job.targets}
+    tolerances = {t.name: t.tolerance for t in job.targets}
     feasibility = [Feasibility(unit, ok, seed=job.seed)] if not ok.all() else []
     cs = consistent_set(box, surrogates, targets, tolerances, feasibility, seed=job.seed)
     result = cs.as_dict()

@@ -16,6 +16,16 @@ def materials(*, shear_modulus_pa=2e7, poisson=0.3, density=2500.0, restitution=
     return mats
 
 
+def grain_on_plate(mats, radius, overlap, settings, spin=(0.0, 0.0, 0.0), slide=(0.0, 0.0, 0.0)):
+    """A grain clamped at ``overlap`` on a plane, sliding at ``slide`` and spinning at ``spin``."""
+    sim = sd.Simulation(mats, positions_m=[[0, 0, radius - overlap]], radii_m=[radius], material="p",
+                        walls=[sd.Plane("w")], settings=settings,
+                        domain_min_m=(-0.05, -0.05, -0.01), domain_max_m=(0.05, 0.05, 0.02))
+    sim.set_fixed([0], velocity_m_s=slide)
+    sim.set_state(angular_velocities_rad_s=[spin])
+    return sim
+
+
 def hertz_impact(m_eff, r_eff, e_eff, v_rel):
     """Hertz theory: peak overlap, peak force and duration of an elastic impact."""
     d_max = (15.0 * m_eff * v_rel**2 / (16.0 * e_eff * np.sqrt(r_eff))) ** 0.4

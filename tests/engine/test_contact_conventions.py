@@ -19,7 +19,7 @@ import sys
 import numpy as np
 import pytest
 from locations import REPO_ROOT
-from physics_helpers import assert_laws_agree, compare_laws, materials, pull_apart, random_contacts
+from physics_helpers import assert_laws_agree, compare_laws, grain_on_plate, materials, pull_apart, random_contacts
 
 import soil_dem as sd
 
@@ -97,16 +97,6 @@ def test_quasi_static_pull_off_and_release_point(convention, driver):
     assert at_release == pytest.approx({"edem": 1.832, "lammps": 3.0}[convention], rel=0.01)
 
 
-def _on_plate(mats, radius, overlap, settings, spin=(0.0, 0.0, 0.0), slide=(0.0, 0.0, 0.0)):
-    """A grain clamped at ``overlap`` on a plane, sliding at ``slide`` and spinning at ``spin``."""
-    sim = sd.Simulation(mats, positions_m=[[0, 0, radius - overlap]], radii_m=[radius], material="p",
-                        walls=[sd.Plane("w")], settings=settings,
-                        domain_min_m=(-0.05, -0.05, -0.01), domain_max_m=(0.05, 0.05, 0.02))
-    sim.set_fixed([0], velocity_m_s=slide)
-    sim.set_state(angular_velocities_rad_s=[spin])
-    return sim
-
-
 def _jkr_zero_force(r_eff, e_eff, gamma):
     """(contact radius, overlap) where the JKR force is zero (stable branch)."""
     a0 = (9 * math.pi * gamma * r_eff**2 / e_eff) ** (1 / 3)
@@ -124,7 +114,7 @@ def test_sliding_limit_uses_the_conventions_normal_force(convention, driver):
     a0, d0 = _jkr_zero_force(radius, E_WALL, gamma)
     settings = sd.SimulationSpec(time_step_s=1e-6, gravity_m_s2=ZERO_G, jkr_convention=convention,
                                  parallel=driver)
-    sim = _on_plate(mats, radius, d0, settings, slide=(0.01, 0.0, 0.0))
+    sim = grain_on_plate(mats, radius, d0, settings, slide=(0.01, 0.0, 0.0))
     sim.step(2000)  # 20 um of sliding, ~5 x the tangential spring's reach
     f = sim.forces()[0]
     assert abs(f[2]) < 1e-3 * math.pi * gamma * radius  # held at the zero-force overlap
@@ -148,7 +138,7 @@ def test_sds_spring_regime_torque_is_k_roll_xi_r_star(gamma_roll, driver):
     friction, so no other torque), below the cap mu_r F_n r."""
     radius, overlap, omega, k_roll, mu_r = 1.5e-3, 2e-6, 0.2, 360.0, 0.3
     mats = materials(shear_modulus_pa=G_SOIL, density=RHO, restitution=0.3, friction=0.0, rolling=mu_r)
-    sim = _on_plate(mats, radius, overlap, _sds_settings("lammps", driver, k_roll, gamma_roll),
+    sim = grain_on_plate(mats, radius, overlap, _sds_settings("lammps", driver, k_roll, gamma_roll),
                     spin=(0.0, omega, 0.0))
     f_n = 4 / 3 * E_WALL * math.sqrt(radius) * overlap**1.5
     done = 0
@@ -184,7 +174,7 @@ def test_sds_torque_saturates_at_mu_r_f_ncrit_r_star(pair, convention, driver):
     else:
         r_eff, e_eff = radius, E_WALL
         a0, d0 = _jkr_zero_force(r_eff, e_eff, gamma)
-        sim = _on_plate(mats, radius, d0, settings, spin=(0.0, omega, 0.0))
+        sim = grain_on_plate(mats, radius, d0, settings, spin=(0.0, omega, 0.0))
     f_ncrit = {"edem": 4 * e_eff * a0**3 / (3 * r_eff), "lammps": 6 * math.pi * gamma * r_eff}[convention]
     cap = mu_r * f_ncrit * r_eff
     xi_cap = mu_r * f_ncrit / 360.0

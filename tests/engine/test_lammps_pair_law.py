@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 import pytest
-from physics_helpers import materials
+from physics_helpers import grain_on_plate, materials
 
 import soil_dem as sd
 
@@ -49,15 +49,6 @@ def _settings(driver, **extra):
                              **extra)
 
 
-def _on_plate(mats, radius, overlap, settings, spin=(0.0, 0.0, 0.0), slide=(0.0, 0.0, 0.0)):
-    sim = sd.Simulation(mats, positions_m=[[0, 0, radius - overlap]], radii_m=[radius], material="p",
-                        walls=[sd.Plane("w")], settings=settings,
-                        domain_min_m=(-0.05, -0.05, -0.01), domain_max_m=(0.05, 0.05, 0.02))
-    sim.set_fixed([0], velocity_m_s=slide)
-    sim.set_state(angular_velocities_rad_s=[spin])
-    return sim
-
-
 def test_the_reference_speed_is_a_checked_setting():
     assert sd.SimulationSpec().viscoelastic_reference_speed_m_s == 0.5
     with pytest.raises(ValueError, match=r"simulation\.viscoelastic_reference_speed_m_s = 0\.0 must be > 0"):
@@ -77,7 +68,7 @@ def test_mindlin_in_a_jkr_contact_uses_the_jkr_radius_and_an_explicit_dashpot(dr
                      surface_energy=gamma)
     a0 = (9 * math.pi * gamma * radius**2 / E_WALL) ** (1 / 3)
     d0 = a0**2 / (3 * radius)
-    sim = _on_plate(mats, radius, d0, _settings(driver), slide=(speed, 0.0, 0.0))
+    sim = grain_on_plate(mats, radius, d0, _settings(driver), slide=(speed, 0.0, 0.0))
     m = _mass(radius)
     eta_n = viscoelastic_damping_per_m_s(e, radius, m, E_WALL, 0.5) * m * a0
     k_t, eta_t = 8 * G_WALL * a0, math.sqrt(4 * G_WALL / E_WALL) * eta_n
@@ -134,7 +125,7 @@ def test_lever_arms_against_a_wall_are_the_full_radius(driver):
     dashpot explicit, and its torque is -r F_x (the wall's lever arm is r)."""
     radius, overlap, omega, e, dt, n = 1.5e-3, 2e-5, 0.5, 0.4, 1e-6, 50
     mats = materials(shear_modulus_pa=G_SOIL, poisson=NU, density=RHO, restitution=e, friction=0.8)
-    sim = _on_plate(mats, radius, overlap, _settings(driver), spin=(0.0, omega, 0.0))
+    sim = grain_on_plate(mats, radius, overlap, _settings(driver), spin=(0.0, omega, 0.0))
     sim.step(n)
     a = math.sqrt(radius * overlap)
     eta_t = math.sqrt(4 * G_WALL / E_WALL) * _edem_normal_eta(e, E_WALL, radius, overlap, _mass(radius))
