@@ -12,8 +12,9 @@ contact to both particles in particle order (scatter): the deterministic referen
 parallel driver's kernels (``walls_step``, ``drift``, ``relist``, ``gather_step``,
 ``health``, below) run every phase as parallel loops in which no iteration writes another
 particle's rows (gather, see the note there).  The per-particle contact code is shared:
-:func:`particle_forces` takes the mode as a compile-time switch, and only the contact law's
-arithmetic differs (:func:`soil_dem.contact.law.contact_law_fast`, the same law rearranged).
+:func:`particle_forces` takes the mode as a compile-time switch; both evaluate the contact law
+as :func:`soil_dem.contact.law.contact_law_fast` (the law of ``contact_law`` rearranged: fewer
+square roots and divisions, tests compare the two).
 
 State lives in ndarrays so that the kernels compile once per process (and are cached on
 disk), whatever the number of particles or walls; :mod:`soil_dem.state` lists them with
@@ -26,7 +27,7 @@ import taichi as ti
 
 from .contact.bond import BROKEN_NORMAL, BROKEN_SHEAR, INTACT, bond_stresses, bond_update
 from .contact.convention import LAMMPS, lammps_contact_kinematics
-from .contact.law import P_CONVENTION, break_overlap, contact_law, contact_law_fast, released
+from .contact.law import P_CONVENTION, contact_law_fast, released
 from .contact.rolling import spin_after_drop, spin_after_rolling_resistance
 from .state import (
     ACTIVE,
@@ -387,12 +388,13 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
     """
     mat_i = particle_tags[i, MAT]
     r_i, m_i = particle_props[i, RADIUS], particle_props[i, MASS]
-    r_eff = r_i
+    r_eff, inv_r_eff = r_i, 1.0 / r_i
     if j >= 0:
         r_eff = r_i * r_j / (r_i + r_j)
+        inv_r_eff = (r_i + r_j) / (r_i * r_j)
     slot = find_slot(contact_partners, i, code)
     if slot >= 0:
-        if d <= break_overlap(pair_params, mat_i, mat_j, r_eff):
+        if released(pair_params, mat_i, mat_j, d, inv_r_eff):
             slot = -1  # released; the untouched slot is dropped at the end of i's loop
     elif d >= 0.0:
         if contact_partners[i, 0] < globals_i[GI_CONTACT_CAP]:
@@ -406,12 +408,14 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             globals_i[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
         contact_touched[i, slot] = 1
+        # m*, and the reciprocals of the rolling inertia about the contact and of the contact
+        # point's tangential mass (contact.law.contact_law_fast)
         m_eff = m_i
-        inertia_roll = particle_props[i, INERTIA] + m_i * r_i * r_i
+        inv_inertia_roll = 1.0 / (particle_props[i, INERTIA] + m_i * r_i * r_i)
         inv_m_t = 1.0 / m_i + r_i * r_i / particle_props[i, INERTIA]
         if j >= 0:
             m_eff = m_i * m_j / (m_i + m_j)
-            inertia_roll = 1.0 / (1.0 / inertia_roll + 1.0 / (inertia_j + m_j * r_j * r_j))
+            inv_inertia_roll += 1.0 / (inertia_j + m_j * r_j * r_j)
             inv_m_t += 1.0 / m_j + r_j * r_j / inertia_j
         arm_i = -(r_i - 0.5 * d) * n
         v_rel = v[i] + w[i].cross(arm_i) - v_partner
@@ -421,9 +425,9 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
         if ti.static(lammps_law):
             if pair_params[mat_i, mat_j, P_CONVENTION] == LAMMPS:
                 arm_i, v_rel = lammps_contact_kinematics(v[i], w[i], v_partner, omega_j, r_i, r_j, d, n, j < 0)
-        force, torque_i, rolling_force, spring_t, spring_r = contact_law(
-            pair_params, mat_i, mat_j, d, n, v_rel, r_eff, m_eff, contact_history[i, slot, 0],
-            contact_history[i, slot, 1], w[i], omega_j, inertia_roll, 1.0 / inv_m_t, globals_i[GI_ROLL_MODEL],
+        force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
+            pair_params, mat_i, mat_j, d, n, v_rel, r_eff, inv_r_eff, m_eff, contact_history[i, slot, 0],
+            contact_history[i, slot, 1], w[i], omega_j, inv_inertia_roll, inv_m_t, globals_i[GI_ROLL_MODEL],
             globals_f[GF_ROLL_DAMPING], globals_f[GF_DT], lammps_law)
         contact_history[i, slot, 0] = spring_t
         contact_history[i, slot, 1] = spring_r

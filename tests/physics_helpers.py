@@ -39,7 +39,7 @@ def crossing(t0, y0, t1, y1):
     return t0 + (t1 - t0) * y0 / (y0 - y1)
 
 
-# ---- the parallel driver's law (contact_law_fast) against the reference law (contact_law)
+# ---- the kernels' law (contact_law_fast) against the reference law (contact_law)
 
 LAW_SLICES = ((slice(0, 3), slice(3, 6)), (slice(6, 9), slice(9, 12)), (slice(12, 15), slice(15, 18)),
               (slice(18, 21), slice(21, 24)), (slice(24, 25), slice(25, 26)))  # force, springs, torque, rolling

@@ -39,7 +39,6 @@ P_BETA = column_index("damping_beta")
 P_MU_S = column_index("static_friction")
 P_MU_R = column_index("rolling_friction")
 P_GAMMA = column_index("surface_energy_j_m2")
-P_DC = column_index("jkr_break_overlap_m_per_cbrt_m")
 P_DC3 = column_index("jkr_break_overlap_cubed_m2_per_m")
 P_JKR_C = column_index("jkr_overlap_coefficient_sqrt_m")
 P_JKR_A = column_index("jkr_attraction_n_per_m1_5")
@@ -61,12 +60,6 @@ def lammps_dashpots(pair_params: ti.template(), ma, mb, f_elastic, eta_restituti
     f_n = f_elastic - eta_n * v_n
     f_ncrit = lammps_critical_normal_force(f_elastic, f_n, pair_params[ma, mb, P_GAMMA], r_eff)
     return f_n, f_ncrit, 8.0 * pair_params[ma, mb, P_G] * a, eta_n * pair_params[ma, mb, P_T_DAMP]
-
-
-@ti.func
-def break_overlap(pair_params: ti.template(), ma, mb, r_eff):
-    """Overlap below which an existing contact is released (0, or JKR's d_c < 0)."""
-    return pair_params[ma, mb, P_DC] * ti.pow(r_eff, 1.0 / 3.0)
 
 
 @ti.func
@@ -127,9 +120,9 @@ def contact_law(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
 
 @ti.func
 def released(pair_params: ti.template(), ma, mb, d, inv_r_eff):
-    """:func:`break_overlap` without a cube root or a division: d <= d_c(R*) as
-    d^3 / R* <= (d_c / R*^(1/3))^3 (both sides <= 0 where it matters; the parallel driver's
-    form)."""
+    """An existing contact at overlap d is released: below 0 for Hertz, below JKR's d_c(R*) =
+    (d_c / R*^(1/3)) R*^(1/3) < 0, tested without a cube root as d^3 / R* <= (d_c / R*^(1/3))^3
+    (both sides <= 0 where it matters)."""
     return d < 0.0 and d * d * d * inv_r_eff <= pair_params[ma, mb, P_DC3]
 
 
@@ -137,10 +130,10 @@ def released(pair_params: ti.template(), ma, mb, d, inv_r_eff):
 def contact_law_fast(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, inv_r_eff, m_eff, spring_t,
                      spring_r, omega_i, omega_j, inv_inertia_roll, inv_m_tangential, rolling_model,
                      rolling_damping, dt, lammps_law: ti.template()):
-    """:func:`contact_law` as the parallel driver evaluates it: the pair's constants
-    precomputed, reciprocals of the effective radius, rolling inertia and tangential mass
-    passed in, no pow, a third of the square roots and divisions.  The same law, equal to
-    rounding (tests compare the two)."""
+    """:func:`contact_law` as both drivers evaluate it: the pair's constants precomputed,
+    reciprocals of the effective radius, rolling inertia and tangential mass passed in, no
+    pow, a third of the square roots and divisions.  The same law, equal to rounding (tests
+    compare the two); :func:`contact_law` is the law as written, the reference."""
     e_eff, beta = pair_params[ma, mb, P_E], pair_params[ma, mb, P_BETA]
     mu_s, mu_r = pair_params[ma, mb, P_MU_S], pair_params[ma, mb, P_MU_R]
     jkr_c = pair_params[ma, mb, P_JKR_C]

@@ -12,13 +12,28 @@ quartic solution), no iteration.
 import math
 
 import taichi as ti
+from taichi.lang import impl
 
 PI = math.pi
 
 
+CBRT_GUESS = 0x2A9F7893782DA1CE  # bits(x) / 3 + this: x^(1/3) within 3.2 % for every f64 x > 0
+
+
 @ti.func
-def _cbrt(x):
-    return ti.math.sign(x) * ti.pow(ti.abs(x), 1.0 / 3.0)
+def cbrt(x):
+    """x^(1/3) for x > 0 (0 for x <= 0), to 2 ulp in f64: the exponent divided by 3 in the
+    bit pattern, then three Halley steps y <- y (y^3 + 2x) / (2y^3 + x) (the error goes
+    3e-2 -> 2e-5 -> 6e-15 -> rounding).  Computed in f64 at either precision.  About a third
+    of what ``pow(x, 1/3)`` costs, which was a quarter of the serial driver's time on a JKR heap."""
+    xd = ti.cast(x, ti.f64)
+    y = ti.cast(0.0, ti.f64)
+    if xd > 0.0:
+        y = ti.bit_cast(ti.bit_cast(xd, ti.u64) // ti.u64(3) + ti.u64(CBRT_GUESS), ti.f64)
+        for _ in ti.static(range(3)):
+            y3 = y * y * y
+            y = y * (y3 + 2.0 * xd) / (2.0 * y3 + xd)
+    return ti.cast(y, impl.get_runtime().default_fp)
 
 
 @ti.func
@@ -37,7 +52,7 @@ def jkr_contact_radius_c(d, r_eff, c):
     disc = big_q * big_q / 4.0 + big_p * big_p * big_p / 27.0
     y = 0.0
     if disc >= 0.0:
-        u = _cbrt(-big_q / 2.0 + ti.sqrt(disc))
+        u = cbrt(-big_q / 2.0 + ti.sqrt(disc))  # > 0: -Q/2 = p^2/16
         v = big_p / (3.0 * u)
         if big_p >= 0.0:
             y = -big_q / (u * u + u * v + v * v)  # u - v without cancellation
@@ -58,7 +73,7 @@ def elastic_normal(d, r_eff, e_eff, gamma):
     force = 0.0
     if gamma > 0.0:
         a = jkr_contact_radius(d, r_eff, e_eff, gamma)
-        force = 4.0 * e_eff * a * a * a / (3.0 * r_eff) - 4.0 * ti.sqrt(PI * gamma * e_eff) * ti.pow(a, 1.5)
+        force = 4.0 * e_eff * a * a * a / (3.0 * r_eff) - 4.0 * ti.sqrt(PI * gamma * e_eff) * a * ti.sqrt(a)
     else:
         a = ti.sqrt(r_eff * ti.max(d, 0.0))
         force = 4.0 * e_eff * a * a * a / (3.0 * r_eff)
@@ -68,14 +83,14 @@ def elastic_normal(d, r_eff, e_eff, gamma):
 @ti.func
 def jkr_root(d, r_eff, c):
     """sqrt(a) on the stable branch, c = sqrt(4 pi gamma / E*): :func:`jkr_contact_radius_c`
-    with two divisions fewer (the parallel driver's form; equal to rounding)."""
+    with two divisions fewer (the kernels' form; equal to rounding)."""
     p = -c * r_eff
     big_p = d * r_eff
     big_q = -0.125 * p * p
     disc = 0.25 * big_q * big_q + big_p * big_p * big_p / 27.0
     y = 0.0
     if disc >= 0.0:
-        u = _cbrt(-0.5 * big_q + ti.sqrt(disc))
+        u = cbrt(-0.5 * big_q + ti.sqrt(disc))
         if big_p >= 0.0:
             # u - v with v = P / (3u), written without cancellation: -Q u^2 / (u^4 + P/3 u^2 + (P/3)^2)
             u2 = u * u

@@ -62,7 +62,7 @@ COLUMNS = (
                lambda a, b, inter, row: row["settings"].rolling_stiffness_n_m),
     PairColumn("rolling_damping_n_s_m", "N s/m", "gamma_roll of rolling sds (simulation.rolling_damping_n_s_m)",
                lambda a, b, inter, row: row["settings"].rolling_damping_n_s_m),
-    # derived constants the parallel driver's law reads instead of recomputing them per contact
+    # derived constants the kernels' law (contact_law_fast) reads instead of recomputing them per contact
     PairColumn("jkr_break_overlap_cubed_m2_per_m", "m^2",
                "(d_c / R*^(1/3))^3 (<= 0): released where d^3 <= this x R* (no cube root)",
                lambda a, b, inter, row: row["jkr_break_overlap_m_per_cbrt_m"] ** 3),

@@ -8,7 +8,7 @@
 * rolling sds: a small rolling displacement xi gives a torque k_roll xi R* (+ the dashpot
   gamma_roll v_roll R*), a larger one saturates at mu_r F_ncrit R* (R* = r on a plane,
   r/2 between two equal grains);
-* the parallel driver's law equals the reference law on the new paths, both drivers;
+* the kernels' law equals the reference law on the new paths, both drivers;
 * the column collapse in both engines (slow, needs LAMMPS).
 """
 

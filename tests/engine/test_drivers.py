@@ -1,5 +1,5 @@
 """The parallel driver against the serial one (soil_dem.drivers), its reproducibility, the
-parallel driver's law against the reference law, the kernel launcher, and run(every_s=...)."""
+kernels' law (contact_law_fast) against the reference law, the kernel launcher, and run(every_s=...)."""
 
 import hashlib
 import json
@@ -58,7 +58,8 @@ def test_driver_choice():
 @pytest.mark.parametrize("rolling_model", ["constant_torque", "epsd"])
 def test_parallel_driver_follows_the_serial_one_to_rounding(rolling_model):
     """Over a short JKR collapse in a cylinder the two drivers differ only by rounding (the
-    sums run in another order and the parallel law is the same law rearranged)."""
+    sums run in another order; both evaluate contact_law_fast, the parallel driver with
+    precomputed reciprocals, the serial one with reciprocals worked out per contact)."""
     serial, parallel = _heap("serial", rolling_model=rolling_model), _heap("parallel", rolling_model=rolling_model)
     for sim in (serial, parallel):
         sim.run(steps=5000)
@@ -155,7 +156,7 @@ def test_parallel_driver_with_bonds_mesh_and_servo():
 
 
 def test_parallel_law_equals_the_reference_law():
-    """contact.law.contact_law_fast (the parallel driver's) against contact_law over random
+    """contact.law.contact_law_fast (both drivers') against contact_law over random
     contacts: Hertz and JKR, sticking and sliding, both rolling models."""
     from soil_dem import runtime
     runtime.init()
@@ -187,6 +188,28 @@ def test_parallel_law_equals_the_reference_law():
     jkr = inp[:, 0] > -1e-6  # away from the end of the branch
     np.testing.assert_allclose(out[jkr, 1], out[jkr, 0], rtol=1e-13)
 
+
+
+def test_the_kernels_cube_root_is_exact_to_two_ulp():
+    """contact.normal.cbrt (the JKR root's cube root, bit-pattern guess and three Halley steps)
+    against numpy's cbrt over 300 decades; 0 for x <= 0."""
+    from soil_dem import runtime
+    runtime.init()
+    import taichi as ti
+
+    from soil_dem.contact.normal import cbrt
+
+    @ti.kernel
+    def cube_roots(inp: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=1)):
+        for k in range(inp.shape[0]):
+            out[k] = cbrt(inp[k])
+
+    x = np.concatenate([10.0 ** np.random.default_rng(3).uniform(-150, 150, 20000), [1.0, 8.0, 27e-9, 0.0, -8.0]])
+    out = np.zeros_like(x)
+    cube_roots(x, out)
+    positive = x > 0
+    np.testing.assert_allclose(out[positive], np.cbrt(x[positive]), rtol=5e-16, atol=0)
+    assert out[-5] == 1.0 and out[-4] == 2.0 and list(out[-2:]) == [0.0, 0.0]
 
 def test_bound_kernels_take_the_fast_path():
     sim = _heap("parallel", n=30)
