@@ -2,7 +2,8 @@
 """The column collapse in soil_dem and in LAMMPS (through the exported deck), same heap measurement.
 
     python tools/lammps_crosscheck.py [--surface-energies 0,0.01,0.1] [--ranks 1,2]
-        [--models lammps:sds,edem:constant_torque] [--threads 1] [--out DIR]
+        [--models lammps:sds,edem:constant_torque] [--threads 1] [--seed 1] [--out DIR]
+    python tools/lammps_crosscheck.py --merge OUT1/crosscheck.json OUT2/crosscheck.json[:SEED] ... --out DIR
 
 For each surface energy (soil-soil ``surface_energy_j_m2``): export the collapse
 (:mod:`soil_dem.experiments.lammps_decks`: 5,000 paper grains, 60,000 steps of 1.2e-5 s, soil floor)
@@ -15,7 +16,12 @@ defaults, edem + type A), and measure every final state with
 :func:`soil_dem.experiments.lammps_decks.measure_collapse`.  Prints one line per run as it finishes
 and the table at the end (angle, heap height, R95, wall time of the time stepping, load
 average at the start of the run); writes
-``crosscheck.csv`` and ``crosscheck.json`` (and each deck with its dumps) to ``--out``.
+``crosscheck.csv`` and ``crosscheck.json`` (and each deck with its dumps) to ``--out``; every
+row carries its ``--seed`` (the packing's).  A collapse is chaotic, so one realisation per engine
+decides little: ``--merge`` reads the tables of runs with other seeds (``:SEED`` names the seed
+of a table written before rows carried one) and writes ``seeds.md`` / ``seeds.json``, per
+surface energy and engine the mean and sd over the seeds, and soil_dem's difference from
+LAMMPS on one rank in the means with its standard error (:func:`summarize`).
 The whole process runs at ``--nice`` (default 10).  Needs ``pip install lammps mpich``.
 :func:`compare` is the agreement the test (tests/engine/test_contact_conventions.py) asks for.
 """
@@ -54,7 +60,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--nice", type=int, default=10, help="niceness of this process and LAMMPS (default 10)")
     parser.add_argument("--out", type=Path, default=None, help="keep decks, dumps and tables here")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="JSON[:SEED]",
+                        help="summarise the crosscheck.json tables of several seeds instead of running")
     args = parser.parse_args(argv)
+    if args.merge:
+        return _merge(args.merge, args.out, parser)
     energies = [float(v) for v in args.surface_energies.split(",")]
     ranks = [int(v) for v in args.ranks.split(",") if v]
     engines = set(args.engines.split(","))
@@ -74,10 +84,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)  # a soil_dem-only run writes no deck folder into it
     rows = []
     for gamma in energies:
-        rows += crosscheck(gamma, out / f"gamma_{gamma:g}", particles=args.particles, steps=args.steps,
-                           seed=args.seed, ranks=ranks if "lammps" in engines else [],
-                           models=models if "soil_dem" in engines else [], threads=args.threads,
-                           report=lambda row: print(_line(row), flush=True))
+        rows += [{**row, "seed": args.seed} for row in crosscheck(
+            gamma, out / f"gamma_{gamma:g}", particles=args.particles, steps=args.steps, seed=args.seed,
+            ranks=ranks if "lammps" in engines else [], models=models if "soil_dem" in engines else [],
+            threads=args.threads, report=lambda row: print(_line(row), flush=True))]
     table = _csv(rows)
     atomic_write_text(out / "crosscheck.csv", table)
     atomic_write_text(out / "crosscheck.json", json.dumps(rows, indent=2) + "\n")
@@ -134,6 +144,93 @@ def compare(lammps_row: dict, soil_dem_row: dict) -> dict:
     angle = (None if lammps_row[key] is None or soil_dem_row[key] is None
              else soil_dem_row[key] - lammps_row[key])
     return {"angle": key, "angle_diff_deg": angle, "height_rel": rel("heap_height_mm"), "r95_rel": rel("r95_mm")}
+
+
+TOLERANCE = {"angle_diff_deg": 2.0, "height_rel": 0.05, "r95_rel": 0.05}  # what issue 16 asks
+MEASURES = (("angle", "deg"), ("heap_height_mm", "mm"), ("r95_mm", "mm"))
+
+
+def summarize(rows, reference: str = "LAMMPS 2025 / 1 rank(s)") -> dict:
+    """Per (surface energy, engine / cores): the seeds and the mean and sd of the angle (the
+    flank mean where a heap is flat, as :func:`compare`), heap height and R95; and per surface
+    energy and other engine its difference from ``reference`` in the means (deg; relative for
+    the lengths) with the standard error of that difference (sd / sqrt(n) of both, sd 0 from
+    one seed), and whether the difference is within :data:`TOLERANCE`."""
+    import numpy as np
+    groups: dict = {}
+    for row in rows:
+        angle = row["angle_of_repose_deg"] if row["angle_of_repose_deg"] is not None else row["flank_angle_deg"]
+        key = (row["surface_energy_j_m2"], f"{row['engine']} / {row['cores']}")
+        group = groups.setdefault(key, {"seeds": [], "angle": [], "heap_height_mm": [], "r95_mm": []})
+        group["seeds"].append(row["seed"])
+        for name, value in (("angle", angle), ("heap_height_mm", row["heap_height_mm"]), ("r95_mm", row["r95_mm"])):
+            group[name].append(np.nan if value is None else float(value))
+    stats = []
+    for (gamma, engine), group in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1] != reference,
+                                                                           item[0][1])):
+        entry = {"surface_energy_j_m2": gamma, "engine": engine, "seeds": sorted(group["seeds"])}
+        for name, _unit in MEASURES:
+            values = np.array(group[name])
+            entry[name] = {"mean": float(values.mean()), "sd": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+                           "n": len(values), "values": [float(v) for v in values]}
+        stats.append(entry)
+    comparisons = []
+    for entry in stats:
+        ref = next((e for e in stats if e["surface_energy_j_m2"] == entry["surface_energy_j_m2"]
+                    and e["engine"] == reference), None)
+        if ref is None or entry is ref:
+            continue
+        out = {"surface_energy_j_m2": entry["surface_energy_j_m2"], "engine": entry["engine"], "reference": reference}
+        for name, key in (("angle", "angle_diff_deg"), ("heap_height_mm", "height_rel"), ("r95_mm", "r95_rel")):
+            a, b = entry[name], ref[name]
+            diff = a["mean"] - b["mean"]
+            se = float(np.hypot(a["sd"] / np.sqrt(a["n"]), b["sd"] / np.sqrt(b["n"])))
+            if name != "angle":
+                diff, se = diff / b["mean"], se / b["mean"]
+            out[key] = {"diff": diff, "se": se, "within": bool(abs(diff) <= TOLERANCE[key])}
+        comparisons.append(out)
+    return {"groups": stats, "comparisons": comparisons, "tolerance": TOLERANCE}
+
+
+def _merge(paths, out, parser) -> int:
+    from soil_dem.io_utils import atomic_write_text
+    rows = []
+    for item in paths:
+        path, _, seed = item.partition(":")
+        for row in json.loads(Path(path).read_text()):
+            if "seed" not in row:
+                if not seed:
+                    parser.error(f"--merge {item}: its rows carry no seed; name it as {path}:SEED")
+                row = {**row, "seed": int(seed)}
+            rows.append(row)
+    summary = summarize(rows)
+    text = _summary_markdown(summary)
+    print(text)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "seeds.json", json.dumps({"rows": rows, **summary}, indent=2) + "\n")
+        atomic_write_text(out / "seeds.md", text + "\n")
+    return 0
+
+
+def _summary_markdown(summary: dict) -> str:
+    lines = ["| gamma J/m^2 | engine | seeds | angle deg | H mm | R95 mm |", "| --- | --- | --- | --- | --- | --- |"]
+    for e in summary["groups"]:
+        cells = [f"{e[name]['mean']:.2f} +- {e[name]['sd']:.2f}" for name, _ in MEASURES]
+        lines.append(f"| {e['surface_energy_j_m2']:g} | {e['engine']} | {','.join(map(str, e['seeds']))} | "
+                     + " | ".join(cells) + " |")
+    lines += ["", "| gamma J/m^2 | engine - " + summary["comparisons"][0]["reference"] + " (means) | angle deg | "
+              "H | R95 |" if summary["comparisons"] else "", "| --- | --- | --- | --- | --- |"]
+    for c in summary["comparisons"]:
+        a, h, r = c["angle_diff_deg"], c["height_rel"], c["r95_rel"]
+        mark = (lambda d: "" if d["within"] else " (outside)")
+        lines.append(f"| {c['surface_energy_j_m2']:g} | {c['engine']} | {a['diff']:+.2f} +- {a['se']:.2f}{mark(a)} | "
+                     f"{100 * h['diff']:+.1f} +- {100 * h['se']:.1f} %{mark(h)} | "
+                     f"{100 * r['diff']:+.1f} +- {100 * r['se']:.1f} %{mark(r)} |")
+    tol = summary["tolerance"]
+    lines += ["", f"tolerance: angle {tol['angle_diff_deg']} deg, height and R95 {100 * tol['height_rel']:.0f} %; "
+              "+- is the standard error of the difference of the means (sd / sqrt(n) of both)"]
+    return "\n".join(lines)
 
 
 def _interrupt(signum, frame):
