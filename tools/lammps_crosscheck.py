@@ -219,8 +219,9 @@ def _summary_markdown(summary: dict) -> str:
         cells = [f"{e[name]['mean']:.2f} +- {e[name]['sd']:.2f}" for name, _ in MEASURES]
         lines.append(f"| {e['surface_energy_j_m2']:g} | {e['engine']} | {','.join(map(str, e['seeds']))} | "
                      + " | ".join(cells) + " |")
-    lines += ["", "| gamma J/m^2 | engine - " + summary["comparisons"][0]["reference"] + " (means) | angle deg | "
-              "H | R95 |" if summary["comparisons"] else "", "| --- | --- | --- | --- | --- |"]
+    if summary["comparisons"]:
+        lines += ["", f"| gamma J/m^2 | engine - {summary['comparisons'][0]['reference']} (means) | angle deg | H | R95 |",
+                  "| --- | --- | --- | --- | --- |"]
     for c in summary["comparisons"]:
         a, h, r = c["angle_diff_deg"], c["height_rel"], c["r95_rel"]
         mark = (lambda d: "" if d["within"] else " (outside)")

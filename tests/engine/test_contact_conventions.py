@@ -232,10 +232,12 @@ _SCATTER = ("the two engines run the same law to rounding (tests/lammps/test_lam
             "left is the scatter between two realisations of a chaotic collapse, as between LAMMPS on 1 and 2 ranks "
             "(full size, 0.1 J/m^2: 2.8 deg and 4.5 % in height apart); at 0.1 J/m^2 the 1,500-grain column sits "
             "between a cone and a plug, where that scatter exceeds the tolerance (issue 16)")
-# measured on 2026-12-21 (LAMMPS 2025 1 rank against the serial driver): both columns run flat (angle 0),
-# R95 42.25 against 42.06 mm (-0.4 %), the heap 6.99 against 7.66 mm high (+9.6 %): at about two grain
-# layers a realisation's height moves by more than 5 % (the full-size heap, 17 mm: -6.1 % against 1 rank,
-# -3.9 % against 2 ranks)
+# measured on 2026-12-21, seeds 1-3 (studies/lammps-crosscheck/column-1500): every cohesionless mound flat,
+# 6.45-6.99 mm high in LAMMPS, 6.52-6.99 in soil_dem (means within 0.5 %), but a single seed's heights
+# moved by 9.6 % once (seed 1 before the engine's rounding changed); at 0.1 J/m^2 seed 1 gave a flat
+# mound in LAMMPS and a 23.8-deg cone in soil_dem, seed 2 cones in both, seed 3 flat mounds in both.
+# At full size the means of 3 seeds per engine meet the tolerance at all three surface energies
+# (studies/lammps-crosscheck/seeds.md)
 _FLAT = "the cohesionless 1,500-grain column spreads flat, about two grain layers high: " + _SCATTER
 
 
@@ -258,3 +260,39 @@ def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, 
     assert abs(diff["angle_diff_deg"]) <= 2.0, (lammps_row, soil_dem_row)
     assert abs(diff["height_rel"]) <= 0.05, (lammps_row, soil_dem_row)
     assert abs(diff["r95_rel"]) <= 0.05, (lammps_row, soil_dem_row)
+
+
+def test_the_seed_summary_of_the_crosscheck_compares_means_with_their_standard_error(tmp_path):
+    """tools/lammps_crosscheck.py --merge: mean and sd per engine over the seeds (flank angle
+    where a heap is flat), soil_dem - LAMMPS (1 rank) in the means, standard error from both
+    sds, the tolerance verdict; tables without a seed need one named."""
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import json
+
+    import lammps_crosscheck as xc
+
+    def row(engine, cores, seed, angle, height, r95, flank=None):
+        return {"engine": engine, "cores": cores, "surface_energy_j_m2": 0.1, "seed": seed,
+                "angle_of_repose_deg": angle, "flank_angle_deg": flank, "heap_height_mm": height, "r95_mm": r95}
+
+    rows = [row("LAMMPS 2025", "1 rank(s)", 1, 28.0, 20.0, 50.0), row("LAMMPS 2025", "1 rank(s)", 2, 30.0, 22.0, 50.0),
+            row("soil_dem", "1 thread(s), serial", 1, 26.0, 20.0, 48.0),
+            row("soil_dem", "1 thread(s), serial", 2, None, 21.0, 49.0, flank=27.0)]
+    summary = xc.summarize(rows)
+    lammps, soil = summary["groups"]
+    assert lammps["engine"] == "LAMMPS 2025 / 1 rank(s)" and lammps["seeds"] == [1, 2]
+    assert lammps["angle"]["mean"] == pytest.approx(29.0) and lammps["angle"]["sd"] == pytest.approx(math.sqrt(2))
+    assert soil["angle"]["values"] == [26.0, 27.0]  # the flank angle of the flat heap
+    (diff,) = summary["comparisons"]
+    assert diff["angle_diff_deg"]["diff"] == pytest.approx(-2.5)
+    assert diff["angle_diff_deg"]["se"] == pytest.approx(math.hypot(math.sqrt(2) / math.sqrt(2), math.sqrt(0.5) / math.sqrt(2)))
+    assert not diff["angle_diff_deg"]["within"]  # 2.5 deg > 2
+    assert diff["height_rel"]["diff"] == pytest.approx(20.5 / 21.0 - 1.0) and diff["height_rel"]["within"]
+    assert diff["r95_rel"]["diff"] == pytest.approx(-0.03) and diff["r95_rel"]["within"]
+    old = tmp_path / "old.json"  # a table written before rows carried their seed
+    old.write_text(json.dumps([{k: v for k, v in r.items() if k != "seed"} for r in rows[:1]]))
+    with pytest.raises(SystemExit):
+        xc.main(["--merge", str(old)])
+    assert xc.main(["--merge", f"{old}:7", "--out", str(tmp_path / "out")]) == 0
+    assert json.loads((tmp_path / "out" / "seeds.json").read_text())["groups"][0]["seeds"] == [7]
+    assert "(outside)" not in (tmp_path / "out" / "seeds.md").read_text()
