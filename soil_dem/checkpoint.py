@@ -1,11 +1,11 @@
 """Checkpoints: files that restore a simulation bit for bit and cannot run code when read.
 
-Format "soil_dem checkpoint", version 2: an uncompressed ``.npz`` (a zip of ``.npy``
+Format "soil_dem checkpoint", version 3: an uncompressed ``.npz`` (a zip of ``.npy``
 members), read with ``allow_pickle=False``.  Its first member, ``soil_dem_checkpoint.npy``,
 is the header, UTF-8 JSON stored as bytes (uint8):
 
     format            "soil_dem checkpoint"
-    format_version    2
+    format_version    3
     soil_dem_version  the package version that wrote it
     materials         MaterialSet.to_dict(): the materials in index order, the interactions
     walls             walls.wall_to_dict() of each wall: its type and fields (a mesh with its
@@ -16,9 +16,11 @@ is the header, UTF-8 JSON stored as bytes (uint8):
     time_s, step_count  for a reader (the clock itself is in the arrays)
     arrays            what each array holds, its dtype and shape, for a reader
 
-The other members are the engine arrays (:data:`soil_dem.state.ARRAYS`) by name.  Version 1
-differs only in the array names (the kernels' short names of before, ``gf``, ``hid``, ...):
-:func:`read` renames them (:data:`VERSION_1_NAMES`), so those files still restart.
+The other members are the engine arrays (:data:`soil_dem.state.ARRAYS`) by name.  Version 2
+differs only in the layout of ``contact_history``, particle-major (particles x slots) where
+version 3 stores it slot-major; version 1 also in the array names (the kernels' short names of
+before, ``gf``, ``hid``, ...).  :func:`read` renames (:data:`VERSION_1_NAMES`) and transposes
+them, so those files still restart.
 A checkpoint is written atomically and flushed to disk (:func:`soil_dem.io_utils.atomic_write`).
 :func:`read` refuses, with a ValueError naming the file, an empty or foreign file ("not a
 soil_dem checkpoint"), a cut or damaged one ("truncated or damaged") and a newer format
@@ -42,7 +44,7 @@ from .state import GF_TIME, GI_STEP, SPECS, check_indices, sizes_of
 from .walls import Wall, wall_from_dict, wall_to_dict
 
 FORMAT = "soil_dem checkpoint"
-VERSION = 2
+VERSION = 3
 # version 1 named the arrays by the kernels' former short names
 VERSION_1_NAMES = {
     "tq": "torque", "roll": "roll_resistance", "xb": "pos_at_build", "bid": "bond_partners",
@@ -107,6 +109,9 @@ def read(path: str | os.PathLike) -> Saved:
             arrays = {name: npz[name] for name in npz.files if name != HEADER}
             if header["format_version"] == 1:
                 arrays = {VERSION_1_NAMES.get(name, name): arr for name, arr in arrays.items()}
+            if header["format_version"] <= 2 and np.ndim(arrays.get("contact_history")) == 4:
+                # particle-major (particles, slots, 3, 3) before version 3
+                arrays["contact_history"] = np.ascontiguousarray(np.swapaxes(arrays["contact_history"], 0, 1))
     except _Foreign as exc:
         raise ValueError(f"{path}: not a soil_dem checkpoint ({exc})") from None
     except _Unsupported as exc:

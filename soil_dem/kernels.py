@@ -401,9 +401,9 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             slot = contact_partners[i, 0]
             contact_partners[i, 0] += 1
             contact_partners[i, 1 + slot] = code
-            contact_history[i, slot, 0] = ti.Vector([0.0, 0.0, 0.0])
-            contact_history[i, slot, 1] = ti.Vector([0.0, 0.0, 0.0])
-            contact_history[i, slot, 2] = ti.Vector([0.0, 0.0, 0.0])
+            contact_history[slot, i, 0] = ti.Vector([0.0, 0.0, 0.0])
+            contact_history[slot, i, 1] = ti.Vector([0.0, 0.0, 0.0])
+            contact_history[slot, i, 2] = ti.Vector([0.0, 0.0, 0.0])
         else:
             globals_i[GI_CONTACT_OVERFLOWS] += 1
     if slot >= 0:
@@ -426,12 +426,12 @@ def apply_contact(i, j, wall, code, d, n, point, v_partner, omega_j, r_j, m_j, i
             if pair_params[mat_i, mat_j, P_CONVENTION] == LAMMPS:
                 arm_i, v_rel = lammps_contact_kinematics(v[i], w[i], v_partner, omega_j, r_i, r_j, d, n, j < 0)
         force, torque_i, rolling_force, spring_t, spring_r = contact_law_fast(
-            pair_params, mat_i, mat_j, d, n, v_rel, r_eff, inv_r_eff, m_eff, contact_history[i, slot, 0],
-            contact_history[i, slot, 1], w[i], omega_j, inv_inertia_roll, inv_m_t, globals_i[GI_ROLL_MODEL],
+            pair_params, mat_i, mat_j, d, n, v_rel, r_eff, inv_r_eff, m_eff, contact_history[slot, i, 0],
+            contact_history[slot, i, 1], w[i], omega_j, inv_inertia_roll, inv_m_t, globals_i[GI_ROLL_MODEL],
             globals_f[GF_ROLL_DAMPING], globals_f[GF_DT], lammps_law)
-        contact_history[i, slot, 0] = spring_t
-        contact_history[i, slot, 1] = spring_r
-        contact_history[i, slot, 2] = force  # kept for reporting contact forces
+        contact_history[slot, i, 0] = spring_t
+        contact_history[slot, i, 1] = spring_r
+        contact_history[slot, i, 2] = force  # kept for reporting contact forces
         f[i] += force
         torque[i] += arm_i.cross(force) + torque_i
         roll_resistance[i] += rolling_force * r_i
@@ -513,7 +513,7 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
         zero = ti.Vector([0.0, 0.0, 0.0])
         spring_t, spring_r = zero, zero
         if not fresh:
-            spring_t, spring_r = contact_history[i, slot, 0], contact_history[i, slot, 1]
+            spring_t, spring_r = contact_history[slot, i, 0], contact_history[slot, i, 1]
         arm_i = -(r_i - 0.5 * d) * n
         v_rel = own.v + own.w.cross(arm_i) - v_partner
         arm_j = (r_j - 0.5 * d) * n
@@ -527,9 +527,9 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
             spring_t, spring_r, own.w, omega_j, own.inv_j + inv_j_j, own.inv_mt + inv_mt_j,
             own.roll_model, own.roll_damp, own.dt, lammps_law)
         contact_touched[i, slot] = 1
-        contact_history[i, slot, 0] = spring_t
-        contact_history[i, slot, 1] = spring_r
-        contact_history[i, slot, 2] = force
+        contact_history[slot, i, 0] = spring_t
+        contact_history[slot, i, 1] = spring_r
+        contact_history[slot, i, 2] = force
         f_i = force
         tq_i = arm_i.cross(force) + torque_i
         roll_i = rolling_force * r_i
@@ -765,9 +765,9 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
             if contact_touched[i, k] == 1:
                 if kept != k:
                     contact_partners[i, 1 + kept] = contact_partners[i, 1 + k]
-                    contact_history[i, kept, 0] = contact_history[i, k, 0]
-                    contact_history[i, kept, 1] = contact_history[i, k, 1]
-                    contact_history[i, kept, 2] = contact_history[i, k, 2]
+                    contact_history[kept, i, 0] = contact_history[k, i, 0]
+                    contact_history[kept, i, 1] = contact_history[k, i, 1]
+                    contact_history[kept, i, 2] = contact_history[k, i, 2]
                 kept += 1
         contact_partners[i, 0] = kept
         df, dtq = bonds(gather, i, x, v, w, f, torque, bond_partners, bond_state, bond_loads, bond_radius,

@@ -453,7 +453,7 @@ class Simulation:
             tri = -1 - wcap - partner[partner < -wcap]
             wall_of[partner < -wcap] = triangle_ids[tri, 0]
         return {"i": rows, "partner": np.where(partner >= 0, partner, -1 - wall_of),
-                "is_wall": partner < 0, "force_n": contact_history[rows, slots, 2].astype(float)}
+                "is_wall": partner < 0, "force_n": contact_history[slots, rows, 2].astype(float)}
 
     def memory_bytes(self) -> dict[str, int]:
         """Bytes held on the device: ``state`` (the engine arrays, what a checkpoint saves) and

@@ -137,8 +137,10 @@ ARRAYS = (
                 "[count, partner codes]: particle id >= 0, wall k -1 - k, triangle t -1 - wall rows - t"),
     EngineArray("contact_touched", INT, ("particles", "contacts"), False,
                 "1 for a contact resolved in this step; the others are dropped"),
-    EngineArray("contact_history", REAL, ("particles", "contacts", 3), True,
-                "tangential spring (m), EPSD rolling spring (N m), last contact force on i (N)"),
+    EngineArray("contact_history", REAL, ("contacts", "particles", 3), True,
+                "[slot, particle]: tangential spring (m), EPSD rolling spring (N m), last contact force on "
+                "the particle (N); slot-major, so that a step, which reads the first few slots of every "
+                "particle in particle order, streams through memory"),
     EngineArray("cell_end", INT, ("cells",), False,
                 "end of each cell's range in cell_particles (a fill pointer while the grid is built)"),
     EngineArray("cell_start", INT, ("cells",), False, "start of each cell's range in cell_particles"),
@@ -327,10 +329,12 @@ class EngineState:
         for names, capacity, slot in plans:
             for name in names:
                 old = self.read(name)
-                extra = 1 if name in ("neighbours", "contact_partners") else 0
-                new = np.zeros((old.shape[0], capacity + extra, *old.shape[2:]), old.dtype)
-                keep = min(old.shape[1], capacity + extra)
-                new[:, :keep] = old[:, :keep]
+                axis, extra = _capacity_axis(SPECS[name])
+                shape = list(old.shape)
+                shape[axis] = capacity + extra
+                new = np.zeros(shape, old.dtype)
+                keep = (slice(None),) * axis + (slice(0, min(old.shape[axis], capacity + extra)),)
+                new[keep] = old[keep]
                 self.replace(name, new)
             globals_i[slot] = capacity
 
@@ -340,6 +344,14 @@ class EngineState:
 
     def nbytes(self) -> int:
         return int(sum(nd._get_nelement() * nd._get_element_size() for nd in self._arrays.values()))
+
+
+def _capacity_axis(spec: EngineArray) -> tuple[int, int]:
+    """(axis, extra entries) of a per-particle list's capacity ("neighbours+1", "contacts", ...)."""
+    for axis, dim in enumerate(spec.shape):
+        if isinstance(dim, str) and dim.partition("+")[0] in ("neighbours", "contacts"):
+            return axis, int(dim.partition("+")[2] or 0)
+    raise ValueError(f"engine array {spec.name} has no list capacity axis")
 
 
 def _to_device(spec: EngineArray, values: np.ndarray):

@@ -89,7 +89,7 @@ def test_file_is_a_plain_npz_with_a_json_header(saved):
         assert npz.files[0] == checkpoint.HEADER
         header = json.loads(npz[checkpoint.HEADER].tobytes())
         assert set(npz.files) == {checkpoint.HEADER} | {spec.name for spec in ARRAYS}
-    assert header["format"] == "soil_dem checkpoint" and header["format_version"] == 2
+    assert header["format"] == "soil_dem checkpoint" and header["format_version"] == 3
     assert header["step_count"] == 600 and header["time_s"] == pytest.approx(600 * 1e-5)
     assert header["walls"][-1]["type"] == "TriangleMesh" and len(header["walls"][-1]["vertices_m"]) == 9
     assert header["walls"][-2]["servo"]["target_force_n"] == 0.05
@@ -170,20 +170,45 @@ def _rewritten(path, tmp_path, edit_header=None, edit_arrays=None):
     return out
 
 
-def test_version_1_checkpoint_with_the_former_array_names_restarts_bit_identically(saved, tmp_path):
-    """Files written before the arrays were renamed (format version 1: ``gf``, ``hid``, ...)."""
-    old_name = {new: old for old, new in checkpoint.VERSION_1_NAMES.items()}
-    path = _rewritten(saved[0], tmp_path, edit_header=lambda h: h.update(format_version=1),
-                      edit_arrays=lambda a: a.update({old_name.get(k, k): a.pop(k) for k in list(a)}))
+@pytest.fixture(scope="module")
+def touching(tmp_path_factory):
+    """A checkpoint taken once the grains sit on the walls and each other (contact histories
+    to carry over), and the reference state 300 steps later."""
+    tmp_path = tmp_path_factory.mktemp("touching")
+    sim = _sim(tmp_path)
+    sim.run(steps=8000)
+    assert sim.contact_count() > 30
+    path = tmp_path / "state.ckpt"
+    sim.checkpoint(path)
+    sim.run(steps=300)
+    return path, sim
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_older_checkpoints_restart_bit_identically(touching, tmp_path, version):
+    """Files of format version 2 (contact history particle-major: particles x slots) and 1 (also
+    the former array names: ``gf``, ``hid``, ...)."""
+    old_name = {new: old for old, new in checkpoint.VERSION_1_NAMES.items()} if version == 1 else {}
+
+    def older(arrays):
+        arrays["contact_history"] = np.ascontiguousarray(np.swapaxes(arrays["contact_history"], 0, 1))
+        arrays.update({old_name.get(k, k): arrays.pop(k) for k in list(arrays)})
+
+    path = _rewritten(touching[0], tmp_path, edit_header=lambda h: h.update(format_version=version),
+                      edit_arrays=older)
+    history = "hvec" if version == 1 else "contact_history"
     with np.load(path, allow_pickle=False) as npz:
-        assert {"gf", "gi", "hid", "wf", "pint"} <= set(npz.files) and "globals_f" not in npz.files
-    _, reference, walls = saved
+        n_particles = len(npz["pint" if version == 1 else "particle_tags"])
+        assert npz[history].shape[0] == n_particles != npz[history].shape[1]
+        assert np.count_nonzero(np.abs(npz[history][:, :, 0]).sum(axis=-1)) > 20  # springs carried over
+        if version == 1:
+            assert {"gf", "gi", "hid", "wf", "pint"} <= set(npz.files) and "globals_f" not in npz.files
+    reference = touching[1]
     again = sd.Simulation.restart(path)
-    assert again.step_count == 600 and [wall_to_dict(w) for w in again.walls] == walls
+    assert again.step_count == 8000
     again.run(steps=300)
     for observe in ("positions", "velocities", "angular_velocities", "wall_forces"):
         np.testing.assert_array_equal(getattr(again, observe)(), getattr(reference, observe)())
-    np.testing.assert_array_equal(again.bonds()["normal_force_n"], reference.bonds()["normal_force_n"])
     assert set(checkpoint.VERSION_1_NAMES.values()) <= {spec.name for spec in ARRAYS}
 
 

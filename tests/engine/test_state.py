@@ -32,7 +32,7 @@ def test_every_array_is_a_kernel_argument_and_every_kernel_argument_is_in_the_ta
 def test_allocation_follows_the_table():
     host = zeros(SIZES)
     assert list(host) == [spec.name for spec in ARRAYS]
-    assert host["neighbours"].shape == (5, 8) and host["contact_history"].shape == (5, 4, 3, 3)
+    assert host["neighbours"].shape == (5, 8) and host["contact_history"].shape == (4, 5, 3, 3)
     assert host["bond_loads"].shape == (5, 2, 4, 3) and host["pair_params"].shape[:2] == (3, 3)
     assert host["x"].dtype == np.float64 and host["globals_i"].dtype == np.int32
     assert sizes_of(host) == SIZES
