@@ -383,7 +383,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
               for n, v in final["reference"]["responses"].items() if v.get("se") is not None and v["se"] > v["tolerance"]]
     if coarse:
         report["resolution_note"] = ("the verification cannot resolve the tolerance (" + "; ".join(coarse)
-                                     + "): more reference seeds (--reference-seeds) or a larger heap would")
+                                     + "): more reference seeds (--reference-seeds) or a larger heap would narrow it")
         report["message"] += ". Note: " + report["resolution_note"]
 
 

@@ -53,7 +53,8 @@ HEAP_FILE = Path(__file__).resolve().parent / "data" / "bench_heap_5000.csv"
 STATES = ("heap", "column")
 PARTICLE_STEPS = 1e8  # default timed work of one run: steps = this / N (at least MIN_STEPS)
 MIN_STEPS = 100
-REFERENCE = {"source": "LAMMPS 2025 (pair granular jkr), issue 12, same 5,000-grain heap",
+REFERENCE = {"source": "LAMMPS 2025 (pair granular jkr), same 5,000-grain heap, on the 2-core machine of issue 12; "
+                       "machines differ by 2x or more: tools/lammps_bench/compare.py runs both side by side",
              "particle_steps_per_s_1_core": 3.7e6, "particle_steps_per_s_2_cores": 7.0e6}
 
 
