@@ -49,7 +49,8 @@ def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_pat
     verified = final["reference"]["responses"]["synthetic_angle_deg"]
     assert verified["se"] == pytest.approx(verified["sd"] / np.sqrt(verified["valid"]))
     assert ("resolution_note" in report) == (verified["se"] > 0.5)
-    assert report.get("resolution_note", "would narrow it").endswith("or a larger heap would narrow it")
+    if "resolution_note" in report:  # the sentence ends saying what would help
+        assert report["resolution_note"].endswith("or a larger heap would narrow it")
     # the measured offset is the synthetic quick fidelity's (2.5 deg, +-10 % over the box)
     offset = report["rounds"][0]["offset"]["synthetic_angle_deg"]
     assert 1.0 < offset["mean"] < 4.0 and offset["se"] < 1.0
