@@ -625,14 +625,15 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                 if present(particle_tags[j, STATE]):
                     diff = own.x - x[j]
                     dist2 = diff.norm_sqr()
+                    r_sum = r_i + particle_props[j, RADIUS]
                     dist = 0.0
                     d = -own.reach
                     # a neighbour beyond the reach costs no square root: this test (1e-6 wider)
                     # passes every pair the exact one below passes
-                    cut = (r_i + particle_props[j, RADIUS] + own.reach) * (1.0 + 1e-6)
+                    cut = (r_sum + own.reach) * (1.0 + 1e-6)
                     if dist2 < cut * cut:
                         dist = ti.sqrt(dist2)
-                        d = r_i + particle_props[j, RADIUS] - dist
+                        d = r_sum - dist
                     if d > -own.reach and dist > 0.0:
                         n = diff / dist
                         if ti.static(gather):

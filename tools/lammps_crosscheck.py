@@ -147,7 +147,8 @@ def compare(lammps_row: dict, soil_dem_row: dict) -> dict:
 
 
 TOLERANCE = {"angle_diff_deg": 2.0, "height_rel": 0.05, "r95_rel": 0.05}  # what issue 16 asks
-MEASURES = (("angle", "deg"), ("heap_height_mm", "mm"), ("r95_mm", "mm"))
+# each measure of a row and the key of its difference in :func:`compare` and :func:`summarize`
+MEASURES = (("angle", "angle_diff_deg"), ("heap_height_mm", "height_rel"), ("r95_mm", "r95_rel"))
 
 
 def summarize(rows, reference: str = "LAMMPS 2025 / 1 rank(s)") -> dict:
@@ -160,16 +161,17 @@ def summarize(rows, reference: str = "LAMMPS 2025 / 1 rank(s)") -> dict:
     groups: dict = {}
     for row in rows:
         angle = row["angle_of_repose_deg"] if row["angle_of_repose_deg"] is not None else row["flank_angle_deg"]
-        key = (row["surface_energy_j_m2"], f"{row['engine']} / {row['cores']}")
-        group = groups.setdefault(key, {"seeds": [], "angle": [], "heap_height_mm": [], "r95_mm": []})
+        values = {"angle": angle, "heap_height_mm": row["heap_height_mm"], "r95_mm": row["r95_mm"]}
+        group = groups.setdefault((row["surface_energy_j_m2"], f"{row['engine']} / {row['cores']}"),
+                                  {"seeds": [], **{name: [] for name, _ in MEASURES}})
         group["seeds"].append(row["seed"])
-        for name, value in (("angle", angle), ("heap_height_mm", row["heap_height_mm"]), ("r95_mm", row["r95_mm"])):
-            group[name].append(np.nan if value is None else float(value))
+        for name, _ in MEASURES:
+            group[name].append(np.nan if values[name] is None else float(values[name]))
     stats = []
     for (gamma, engine), group in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1] != reference,
                                                                            item[0][1])):
         entry = {"surface_energy_j_m2": gamma, "engine": engine, "seeds": sorted(group["seeds"])}
-        for name, _unit in MEASURES:
+        for name, _ in MEASURES:
             values = np.array(group[name])
             entry[name] = {"mean": float(values.mean()), "sd": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
                            "n": len(values), "values": [float(v) for v in values]}
@@ -181,7 +183,7 @@ def summarize(rows, reference: str = "LAMMPS 2025 / 1 rank(s)") -> dict:
         if ref is None or entry is ref:
             continue
         out = {"surface_energy_j_m2": entry["surface_energy_j_m2"], "engine": entry["engine"], "reference": reference}
-        for name, key in (("angle", "angle_diff_deg"), ("heap_height_mm", "height_rel"), ("r95_mm", "r95_rel")):
+        for name, key in MEASURES:
             a, b = entry[name], ref[name]
             diff = a["mean"] - b["mean"]
             se = float(np.hypot(a["sd"] / np.sqrt(a["n"]), b["sd"] / np.sqrt(b["n"])))
@@ -222,9 +224,12 @@ def _summary_markdown(summary: dict) -> str:
     if summary["comparisons"]:
         lines += ["", f"| gamma J/m^2 | engine - {summary['comparisons'][0]['reference']} (means) | angle deg | H | R95 |",
                   "| --- | --- | --- | --- | --- |"]
+
+    def mark(d):
+        return "" if d["within"] else " (outside)"
+
     for c in summary["comparisons"]:
         a, h, r = c["angle_diff_deg"], c["height_rel"], c["r95_rel"]
-        mark = (lambda d: "" if d["within"] else " (outside)")
         lines.append(f"| {c['surface_energy_j_m2']:g} | {c['engine']} | {a['diff']:+.2f} +- {a['se']:.2f}{mark(a)} | "
                      f"{100 * h['diff']:+.1f} +- {100 * h['se']:.1f} %{mark(h)} | "
                      f"{100 * r['diff']:+.1f} +- {100 * r['se']:.1f} %{mark(r)} |")

@@ -189,7 +189,6 @@ def test_parallel_law_equals_the_reference_law():
     np.testing.assert_allclose(out[jkr, 1], out[jkr, 0], rtol=1e-13)
 
 
-
 def test_the_kernels_cube_root_is_exact_to_two_ulp():
     """contact.normal.cbrt (the JKR root's cube root, bit-pattern guess and three Halley steps)
     against numpy's cbrt over 300 decades; 0 for x <= 0."""
@@ -210,6 +209,7 @@ def test_the_kernels_cube_root_is_exact_to_two_ulp():
     positive = x > 0
     np.testing.assert_allclose(out[positive], np.cbrt(x[positive]), rtol=5e-16, atol=0)
     assert out[-5] == 1.0 and out[-4] == 2.0 and list(out[-2:]) == [0.0, 0.0]
+
 
 def test_bound_kernels_take_the_fast_path():
     sim = _heap("parallel", n=30)
