@@ -165,7 +165,7 @@ class ParallelDriver(_Driver):
     def _fit_inbox(self) -> None:
         """Room in every inbox for the longest reverse list of the last build (grown, never
         shrunk, in steps of INBOX_MIN)."""
-        need = int(self.state["globals_i"][GI_LONGEST_REVERSE])
+        need = int(self.state.host_view("globals_i")[GI_LONGEST_REVERSE])
         inbox = self.scratch["inbox"]
         if need > inbox.shape[1]:
             import taichi as ti
@@ -176,7 +176,7 @@ class ParallelDriver(_Driver):
     def _relist(self) -> None:
         """Build the lists; grow them while they overflow, then size the lists and the
         histories to what they hold (see :meth:`_fit_lists`)."""
-        globals_i = self.state["globals_i"]
+        globals_i = self.state.host_view("globals_i")
         while True:
             self._bound["relist"]()
             if int(globals_i[GI_NEIGHBOUR_OVERFLOWS]) == 0:
@@ -194,7 +194,7 @@ class ParallelDriver(_Driver):
         when they are more than twice that.  Compact lists keep what a step touches close
         together in memory (the worst-case capacities the serial driver needs are several
         times larger)."""
-        globals_i = self.state["globals_i"]
+        globals_i = self.state.host_view("globals_i")
         longest = max(int(globals_i[GI_LONGEST_NEIGHBOURS]), int(globals_i[GI_LONGEST_REVERSE]))
         kn = self.state["neighbours"].shape[1] - 1
         if kn > 2 * longest + 16:
@@ -238,7 +238,7 @@ class ParallelDriver(_Driver):
         if steps <= 0:
             return
         self._prepare()
-        globals_i = self.state["globals_i"]
+        globals_i = self.state.host_view("globals_i")
         every = self.settings.check_every
         step = int(globals_i[GI_STEP])
         moving = self._walls_move()

@@ -1121,6 +1121,7 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
         if mode == 2:
             kick_drift_fast(j, x, v, w, f, torque, roll_resistance, pos_at_build, inverse_props, particle_tags,
                             globals_f, globals_i)
+    ti.loop_config(block_dim=1)  # a few iterations, each over every block: spread over the threads
     for q in range(globals_i[GI_WALLS] * 6):
         total = 0.0
         for b in range((n + block - 1) // block):

@@ -305,6 +305,25 @@ class EngineState:
     def read(self, name: str) -> np.ndarray:
         return self._arrays[name].to_numpy()
 
+    def host_view(self, name: str):
+        """Array ``name`` for element reads and writes from Python each step: on the CPU backend a
+        numpy view of the ndarray's own memory (0.2 us a read, where an ndarray element read maps
+        and unmaps the memory each time: 13-65 us, and TLB shootdowns on the threads running),
+        elsewhere the ndarray itself.  The view keeps the ndarray alive; after :meth:`replace`
+        of ``name`` ask again."""
+        nd = self._arrays[name]
+        if not _host_memory():
+            return nd
+        import ctypes
+
+        from taichi.lang import impl
+        address = impl.get_runtime().prog.get_ndarray_data_ptr_as_int(nd.arr)
+        dtype = np.dtype(host_dtype(SPECS[name]))
+        shape = tuple(nd.shape) + ((3,) if SPECS[name].vec3 else ())
+        buffer = (ctypes.c_byte * (dtype.itemsize * int(np.prod(shape)))).from_address(address)
+        buffer.ndarray = nd  # the memory stays while the view does
+        return np.frombuffer(buffer, dtype).reshape(shape)
+
     def write(self, name: str, values) -> None:
         """Overwrite an array (same shape) from host values."""
         spec = SPECS[name]
@@ -352,6 +371,12 @@ def _capacity_axis(spec: EngineArray) -> tuple[int, int]:
         if isinstance(dim, str) and dim.partition("+")[0] in ("neighbours", "contacts"):
             return axis, int(dim.partition("+")[2] or 0)
     raise ValueError(f"engine array {spec.name} has no list capacity axis")
+
+
+def _host_memory() -> bool:
+    """Whether the engine's arrays live in this process's memory (Taichi's CPU backends)."""
+    from taichi.lang import impl
+    return str(impl.current_cfg().arch).split(".")[-1] in ("x64", "arm64")
 
 
 def _to_device(spec: EngineArray, values: np.ndarray):

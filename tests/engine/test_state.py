@@ -5,7 +5,18 @@ from physics_helpers import materials
 
 import soil_dem as sd
 from soil_dem import grid
-from soil_dem.state import ARRAYS, SPECS, Sizes, check_indices, host_shape, kernel_arrays, sizes_of, zeros
+from soil_dem.state import (
+    ARRAYS,
+    GI_LOST,
+    GI_STEP,
+    SPECS,
+    Sizes,
+    check_indices,
+    host_shape,
+    kernel_arrays,
+    sizes_of,
+    zeros,
+)
 
 SIZES = Sizes(particles=5, neighbours=7, contacts=4, bonds=2, cells=30, materials=3, wall_rows=2,
               triangle_rows=1)
@@ -81,3 +92,26 @@ def test_domain_and_grid_sizing():
     mixed = grid.capacities(1e-3, 2e-3, 2.5e-4, 0.0, 1, 0)
     assert mixed["neighbours"] > same["neighbours"] and mixed["contacts"] > same["contacts"]
     assert grid.capacities(1e-3, 1e-3, 2.5e-4, 0.0, 1, 5)["contacts"] == same["contacts"] + 4
+
+
+def test_host_view_reads_and_writes_the_arrays_own_memory():
+    sim = sd.Simulation(materials(), positions_m=[[0, 0, 0.002], [0.003, 0, 0.002]], radii_m=[1e-3, 1e-3],
+                        material="p", domain_min_m=(-0.01,) * 3, domain_max_m=(0.01,) * 3)
+    sim.run(steps=10)
+    for name in ("globals_i", "x", "contact_history"):
+        view = sim.state.host_view(name)
+        assert np.array_equal(np.asarray(view if isinstance(view, np.ndarray) else view.to_numpy()),
+                              sim.state.read(name)), name
+    globals_i = sim.state.host_view("globals_i")
+    if isinstance(globals_i, np.ndarray):  # the CPU backend: the same memory, both ways
+        step = int(globals_i[GI_STEP])
+        sim.run(steps=3)
+        assert int(globals_i[GI_STEP]) == step + 3 == int(sim.state.read("globals_i")[GI_STEP])
+        globals_i[GI_LOST] = 7
+        assert int(sim.state["globals_i"][GI_LOST]) == 7
+        globals_i[GI_LOST] = 0
+        x = sim.state.host_view("x")
+        del sim
+        import gc
+        gc.collect()
+        assert x.shape == (2, 3) and abs(x[0, 2] - 0.002) < 1e-3  # the view keeps the memory alive
