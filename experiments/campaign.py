@@ -44,7 +44,7 @@ from soil_dem.config import apply_overrides
 from soil_dem.io_utils import atomic_write_json, atomic_write_text, json_default
 
 BASE_COLUMNS = ["run_id", "kind", "seed", "status", "response", "wall_s", "error"]
-ENGINE_COLUMNS = ["threads", "driver"]  # what a run's simulations ran on (a seed's result depends on the driver)
+ENGINE_COLUMNS = ["threads", "driver", "precision"]  # what a run's simulations ran on (a seed's result depends on them)
 TEST_KEY = "_test"  # key of PlannedRun.point naming the virtual test (not a configuration key)
 MAX_ATTEMPTS = 3  # a failed run is tried this often in all (resumes included)
 POLL_S = 1.0  # how often the main process looks at its workers

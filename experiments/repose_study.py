@@ -304,6 +304,48 @@ def convergence_report(folders, out: str | Path) -> list[dict]:
     return summary
 
 
+def precision_report(f64_folders, f32_folders, out: str | Path) -> list[dict]:
+    """The f32 check: the same study (apparatus, points, sizes, seeds) run in f64 and in f32
+    (``simulation.precision``), group by group: both means and sds, the difference with its
+    standard error, and whether the difference is below the seed spread (the two sds pooled).
+    Writes ``out/precision.md``; returns the rows."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {name: {(r["variant"], r["point"], r["count"]): r
+                   for r in summarise("convergence", [row for folder in folders for row in read_study_rows(folder)])}
+            for name, folders in (("f64", f64_folders), ("f32", f32_folders))}
+    rows = []
+    for key in sorted(set(runs["f64"]) & set(runs["f32"])):
+        a, b = runs["f64"][key], runs["f32"][key]
+        row = {"variant": key[0], "point": key[1], "count": key[2], "f64": a, "f32": b,
+               "diff_deg": None, "diff_se_deg": None, "spread_deg": None, "within_spread": None}
+        if a["angle_mean_deg"] is not None and b["angle_mean_deg"] is not None:
+            row["diff_deg"] = b["angle_mean_deg"] - a["angle_mean_deg"]
+            row["diff_se_deg"] = math.sqrt(sum((x["angle_sd_deg"] or 0.0) ** 2 / x["n_angles"] for x in (a, b)))
+            if a["angle_sd_deg"] is not None and b["angle_sd_deg"] is not None:
+                dof = [x["n_angles"] - 1 for x in (a, b)]
+                row["spread_deg"] = math.sqrt((dof[0] * a["angle_sd_deg"] ** 2 + dof[1] * b["angle_sd_deg"] ** 2)
+                                              / sum(dof))
+                row["within_spread"] = abs(row["diff_deg"]) < row["spread_deg"]
+        rows.append(row)
+    head = ["apparatus", "point", "particles", "f64 mean +- sd (n)", "f32 mean +- sd (n)", "f32 - f64 (deg)",
+            "seed spread (deg)", "within spread", "CPU per run f64 / f32 (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def cell(x):
+        return f"{_fmt(x['angle_mean_deg'], '.2f')} +- {_fmt(x['angle_sd_deg'], '.2f')} ({x['n_angles']})"
+
+    for r in rows:
+        diff = "-" if r["diff_deg"] is None else f"{r['diff_deg']:+.2f} +- {r['diff_se_deg']:.2f}"
+        verdict = {None: "-", True: "yes", False: "no"}[r["within_spread"]]
+        lines.append("| " + " | ".join([
+            r["variant"], r["point"], f"{r['count']:,}", cell(r["f64"]), cell(r["f32"]), diff,
+            _fmt(r["spread_deg"], ".2f"), verdict,
+            f"{_fmt(r['f64']['cpu_s'], '.0f')} / {_fmt(r['f32']['cpu_s'], '.0f')}"]) + " |")
+    atomic_write_text(out / "precision.md", "# f32 against f64\n\n" + "\n".join(lines) + "\n")
+    return rows
+
+
 # ---- command line -----------------------------------------------------------------------------
 
 def _floats(text: str, option: str) -> list[float]:

@@ -22,6 +22,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable
 
+from .campaign import ENGINE_COLUMNS
+
 # the modules that define the built-in tests, in command-line order
 MODULES = (
     "soil_dem.experiments.repose",
@@ -88,7 +90,7 @@ class VirtualTest:
         for column in self.extra_columns:
             out.setdefault(column, result.get(column))
         engine = result.get("engine") if isinstance(result.get("engine"), dict) else {}
-        out.update({k: engine[k] for k in ("threads", "driver") if engine.get(k) is not None})
+        out.update({k: engine[k] for k in ENGINE_COLUMNS if engine.get(k) is not None})
         return out
 
 

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from soil_dem.experiments import repose
+from soil_dem.experiments import repose, virtual_test
 from soil_dem.experiments.cli import main
 from soil_dem.experiments.repose import default_config, parse, run_repose
 from soil_dem.recording import read_recording, recording_times
@@ -47,6 +47,9 @@ def test_small_heap_forms_and_is_measured(small_heap):
         assert key in on_disk
     assert on_disk["config"]["interactions"]["soil-soil"]["surface_energy_j_m2"] == 0
     assert on_disk["engine"]["arch"] == "cpu" and on_disk["engine"]["precision"] == "f64"
+    record = virtual_test.get("repose").outcome(on_disk)  # a campaign's row says what the run ran on
+    assert record["status"] == "ok" and record["response"] == result["angle_of_repose_deg"]
+    assert (record["driver"], record["precision"]) == (result["engine"]["driver"], "f64")
     assert on_disk["geometry"]["outlet_diameter_m"] == 0.016  # given, not derived
     assert (out / "profile.csv").read_text().startswith("sector,")
     assert (out / "heap.png").stat().st_size > 1000
