@@ -66,7 +66,8 @@ from .plotting import figure, save_png
 
 DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.05:0.25,"
                    "soil-soil.rolling_friction=0.10:0.30,soil-soil.surface_energy_j_m2=1e-4:1:log")
-SCREEN_MARGIN_DEG = 5.0  # the quick fidelity reads up to about this much below the reference (README: size convergence)
+SCREEN_MARGIN_DEG = 5.0  # how far below the reference the quick fidelity is taken to read (README: size convergence
+# measured 1.6 and 3.9 deg without and near-target cohesion, but 12.1 deg at Bo 0.3)
 SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
 CORRECTION_BUDGET = 6  # quick simulations of the corrected search per virtual test
 REFERENCE_ROUNDS = 3  # most reference rounds: the quick optimum, the corrected one, then secant steps

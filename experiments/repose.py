@@ -56,8 +56,8 @@ PLATE_ANGLE_DEG = 15.0  # the plate holds a cone of the charge this flat
 # The fidelities, chosen from the size-convergence study (README, studies/convergence.md): the
 # whole lifting cylinder (a quarter between frictionless symmetry walls reads 3-6 deg lower than
 # the whole test of the same charge, so the fidelities do not use it), charged with
-QUICK_COUNT = 2500  # grains: the search's workhorse (about 70-100 s CPU)
-PAPER_COUNT = 5000  # grains: the reference fidelity (about 160-250 s CPU)
+QUICK_COUNT = 2500  # grains: the search's workhorse (about 50-120 s CPU)
+PAPER_COUNT = 5000  # grains: the reference fidelity (about 220-250 s CPU; not converged: README)
 
 
 @dataclass(frozen=True)
