@@ -270,6 +270,11 @@ def read_study_rows(folder: str | Path) -> list[dict]:
         return list(csv.DictReader(stream))
 
 
+def _difference_se(a: dict, b: dict) -> float:
+    """Standard error of the difference of two summary rows' mean angles (their standard errors combined)."""
+    return math.sqrt(sum((x["angle_sd_deg"] or 0.0) ** 2 / max(x["n_angles"], 1) for x in (a, b)))
+
+
 def convergence_report(folders, out: str | Path) -> list[dict]:
     """One convergence table and plot from several study folders (e.g. the quarter and the whole
     cylinder): ``out/convergence.md`` and ``out/convergence.png``.  Each row also gives the
@@ -288,8 +293,7 @@ def convergence_report(folders, out: str | Path) -> list[dict]:
         r["vs_largest_deg"] = r["vs_largest_se_deg"] = None
         if ref is not None and r is not ref and r["angle_mean_deg"] is not None:
             r["vs_largest_deg"] = r["angle_mean_deg"] - ref["angle_mean_deg"]
-            se = [(x["angle_sd_deg"] or 0.0) ** 2 / max(x["n_angles"], 1) for x in (r, ref)]
-            r["vs_largest_se_deg"] = math.sqrt(sum(se))
+            r["vs_largest_se_deg"] = _difference_se(r, ref)
     head = ["apparatus", "point", "Bo", "particles (whole test)", "seeds (angles)", "angle mean (deg)", "sd (deg)",
             "minus largest size (deg)", "heap radius / d", "wall per run (s)", "CPU per run (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -321,7 +325,7 @@ def precision_report(f64_folders, f32_folders, out: str | Path) -> list[dict]:
                "diff_deg": None, "diff_se_deg": None, "spread_deg": None, "within_spread": None}
         if a["angle_mean_deg"] is not None and b["angle_mean_deg"] is not None:
             row["diff_deg"] = b["angle_mean_deg"] - a["angle_mean_deg"]
-            row["diff_se_deg"] = math.sqrt(sum((x["angle_sd_deg"] or 0.0) ** 2 / x["n_angles"] for x in (a, b)))
+            row["diff_se_deg"] = _difference_se(a, b)
             if a["angle_sd_deg"] is not None and b["angle_sd_deg"] is not None:
                 dof = [x["n_angles"] - 1 for x in (a, b)]
                 row["spread_deg"] = math.sqrt((dof[0] * a["angle_sd_deg"] ** 2 + dof[1] * b["angle_sd_deg"] ** 2)

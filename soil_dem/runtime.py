@@ -13,6 +13,7 @@ _STATE: dict = {}
 
 ARCHES = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal": "metal"}
 PRECISIONS = ("f64", "f32")
+CPU_BACKENDS = ("x64", "arm64")  # what Taichi calls its CPU backends
 
 
 def init(arch: str | None = None, precision: str | None = None, threads: int = 0) -> tuple[str, str]:
@@ -48,13 +49,18 @@ def _backend() -> str:
     return str(impl.current_cfg().arch).split(".")[-1]
 
 
+def on_cpu() -> bool:
+    """Whether the running Taichi computes on the CPU (the engine's arrays in this process's memory)."""
+    return _STATE.get("backend") in CPU_BACKENDS
+
+
 def describe() -> dict:
     """What the engine of this process runs on, for a result file: the arch asked for, the
     backend in use (``cpu`` when Taichi fell back to it), precision and CPU threads."""
     if not _STATE:
         return {"arch_requested": None, "arch": None, "backend": None, "precision": None, "threads": None}
     backend = _STATE["backend"]
-    actual = "cpu" if backend in ("x64", "arm64") else backend
+    actual = "cpu" if on_cpu() else backend
     info = {"arch_requested": _STATE["arch"], "arch": actual, "backend": backend,
             "precision": _STATE["precision"], "threads": threads()}
     if _STATE["arch"] != actual and not (_STATE["arch"] == "gpu" and actual != "cpu"):

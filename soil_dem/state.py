@@ -312,7 +312,7 @@ class EngineState:
         elsewhere the ndarray itself.  The view keeps the ndarray alive; after :meth:`replace`
         of ``name`` ask again."""
         nd = self._arrays[name]
-        if not _host_memory():
+        if not runtime.on_cpu():
             return nd
         import ctypes
 
@@ -371,12 +371,6 @@ def _capacity_axis(spec: EngineArray) -> tuple[int, int]:
         if isinstance(dim, str) and dim.partition("+")[0] in ("neighbours", "contacts"):
             return axis, int(dim.partition("+")[2] or 0)
     raise ValueError(f"engine array {spec.name} has no list capacity axis")
-
-
-def _host_memory() -> bool:
-    """Whether the engine's arrays live in this process's memory (Taichi's CPU backends)."""
-    from taichi.lang import impl
-    return str(impl.current_cfg().arch).split(".")[-1] in ("x64", "arm64")
 
 
 def _to_device(spec: EngineArray, values: np.ndarray):

@@ -1,7 +1,8 @@
 """The f32 check of issue 12: one table from the same ``soil-dem repose-study convergence`` run
 in f64 and in f32 (``--set simulation.precision=f32``), group by group.
 
-    python tools/precision_report.py --f64 studies/precision/f64-cylinder --f32 studies/precision/f32-cylinder --out studies/precision
+    python tools/precision_report.py --f64 studies/convergence-whole-cylinder studies/precision/f64-cylinder-seeds-4-6 \
+        studies/precision/f64-funnel --f32 studies/precision/f32-cylinder studies/precision/f32-funnel --out studies/precision
 """
 import argparse
 import sys
