@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .common import help_formatter, seed_number
-from .pipeline import CORRECTION_BUDGET, REFERENCE_ROUNDS
+from .pipeline import MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
 
 
 def add_command(subparsers) -> None:
@@ -50,13 +50,12 @@ def add_command(subparsers) -> None:
     g.add_argument("--screen-points", type=int, default=None, help="screen runs (default 2 x factors + 2)")
     g.add_argument("--screen-margin", type=float, default=SCREEN_MARGIN_DEG,
                    help="how far beyond the screened range a target may lie (the quick fidelity's bias)")
-    g.add_argument("--correction-budget", type=int, default=None,
-                   help=f"quick simulations of the search for the corrected target (default {CORRECTION_BUDGET} "
-                        "per virtual test)")
-    g.add_argument("--reference-seeds", type=int, default=3, help="seeds of each reference round")
+    g.add_argument("--reference-seeds", type=int, default=None,
+                   help=f"seeds of each reference round (default {REFERENCE_SEEDS}, rounded up to a whole number "
+                        f"of rounds of the workers, at most {MOST_REFERENCE_SEEDS}: 4 on 2 workers)")
     g.add_argument("--reference-rounds", type=int, default=REFERENCE_ROUNDS,
-                   help=f"most reference rounds (default {REFERENCE_ROUNDS}: the quick optimum, the corrected "
-                        "search's optimum, then secant steps on the reference means)")
+                   help=f"most reference rounds (default {REFERENCE_ROUNDS}: the quick optimum, a one-factor step "
+                        "from it, then steps on that line steered by the reference means)")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
                    help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
@@ -86,7 +85,7 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "acquisition": ("ei", ("bayes",)), "verify_probability": (0.5, ("bayes",)),
          "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
          "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
-         "correction_budget": (None, ("pipeline",)), "reference_seeds": (3, ("pipeline",)),
+         "reference_seeds": (None, ("pipeline",)),
          "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",))}
 
 
@@ -121,7 +120,7 @@ def _run_pipeline(args) -> int:
         tolerance=args.tolerance, responses=args.responses, fidelity=args.fidelity,
         reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
         scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
-        search_budget=args.budget, correction_budget=args.correction_budget,
+        search_budget=args.budget,
         reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds, screen_margin=args.screen_margin, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")

@@ -15,18 +15,22 @@ resumable campaign in ``DIR``:
    (:mod:`soil_dem.experiments.bayes`) inside the search box, learning from the screen runs as well,
    in batches that keep every worker busy, verified at the quick fidelity with fresh seeds.
 3. **Correct and verify** (reference fidelity, kind ``reference`` / ``verification``): the
-   reference fidelity at the quick optimum with ``reference_seeds`` seeds not used before.  The
+   reference fidelity at the quick optimum with ``reference_seeds`` seeds not used before
+   (default :func:`default_reference_seeds`: 3, rounded up to fill every worker).  The
    quick-to-reference offset is estimated there as an additive correction,
    ``offset = mean(reference) - mean(quick)``, with its standard error from both sets of seeds.
-   If the reference mean is within tolerance, that is the verification.  Otherwise the search
-   is resumed for the corrected quick target ``target - offset`` (``DIR/search2``), and the
-   reference fidelity verifies the new point with another ``reference_seeds`` fresh seeds.
-   Rounds after that (up to ``reference_rounds``, default :data:`REFERENCE_ROUNDS`) are steered
-   by the reference means alone (:func:`secant_step`): the quick-to-reference offset changes
-   over the box (measured on the saline soil: +3.4, -4.4, -2.4 deg at three points), so once
-   two reference rounds exist, the next point lies where a straight line through their means
-   meets the target, between them when they bracket it.  Each round has fresh seeds; the
-   first round within tolerance is the verification, else the report gives the closest one.
+   If the reference mean is within tolerance, that is the verification.  Otherwise the next
+   rounds move one factor (:func:`line_step`): the offset changes over the box (measured on
+   the saline soil: +4.8 deg at the quick optimum, -0.7 deg at a point far from it), so it is
+   trusted only near where it was measured, on the one-factor lines through the first round's
+   point.  The quick surrogate, shifted by the measured offset, predicts where each line meets
+   the target, and the smallest such move is the second round (in practice the surface
+   energy, the factor the angle is steepest in).  Later rounds (up to ``reference_rounds``,
+   default :data:`REFERENCE_ROUNDS`) stay on that line, the surrogate shifted by an offset
+   that is a straight line along it through every round so far, between the rounds that
+   bracket the target once two do, at most one span of the rounds beyond them otherwise.  Each round has
+   fresh seeds; the first round within tolerance is the verification, else the report gives
+   the closest one.
 4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
    means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
    effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``
@@ -69,9 +73,10 @@ DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.
 SCREEN_MARGIN_DEG = 5.0  # how far below the reference the quick fidelity is taken to read (README: size convergence
 # measured 1.6 and 3.9 deg without and near-target cohesion, but 12.1 deg at Bo 0.3)
 SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
-CORRECTION_BUDGET = 6  # quick simulations of the corrected search per virtual test
-REFERENCE_ROUNDS = 3  # most reference rounds: the quick optimum, the corrected one, then secant steps
-SECANT_EXTRAPOLATION = 1.0  # a secant step outside its two rounds goes at most this far beyond (segment lengths)
+REFERENCE_ROUNDS = 3  # most reference rounds: the quick optimum, then steps on one factor's line
+REFERENCE_SEEDS = 3  # fewest seeds of a reference round
+MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
+LINE_POINTS = 401  # grid of a one-factor line of the line step (unit resolution 1 / 400)
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
 STAGES = ("screen", "search", "reference", "report")
 
@@ -100,11 +105,11 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                        reference: str = "paper", workers: int | None = None, out: str | Path = "calibration",
                        seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
                        screen_points: int | None = None, search_budget: int | None = None,
-                       correction_budget: int | None = None, reference_seeds: int = 3,
+                       reference_seeds: int | None = None,
                        reference_rounds: int = REFERENCE_ROUNDS, screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
     """Screen, search, correct and verify (module docstring); returns the report dict.  The
-    budgets count simulations; by default :data:`SEARCH_BUDGET` and :data:`CORRECTION_BUDGET`
-    for each virtual test the responses need (every point runs each of them)."""
+    search budget counts simulations; by default :data:`SEARCH_BUDGET` for each virtual test
+    the responses need (every point runs each of them)."""
     from soil_dem.stats import Box
     start = time.perf_counter()
     if isinstance(responses, str):
@@ -123,9 +128,9 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     plan = plan_tests(names, specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
     reference_plan = plan_tests(names, specs, fidelity=reference, preset=preset, overrides=overrides, seed=seed)
     search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
-    correction_budget = CORRECTION_BUDGET * len(plan) if correction_budget is None else correction_budget
+    reference_seeds = default_reference_seeds(workers) if reference_seeds is None else reference_seeds
     for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
-                             ("--correction-budget", correction_budget, 3), ("--reference-rounds", reference_rounds, 1)):
+                             ("--reference-rounds", reference_rounds, 1)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
@@ -136,7 +141,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                list(overrides or []))
     identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
                 "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
-                "correction_budget": correction_budget, "reference_seeds": reference_seeds,
+                "reference_seeds": reference_seeds,
                 "reference_rounds": reference_rounds,
                 "screen_margin": screen_margin,
                 "configs": {n: b for n, (_, b, _) in plan.items()},
@@ -153,8 +158,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         if screen["stop"]:
             report.update(calibrated=False, message=screen["message"])
         else:
-            _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, correction_budget,
-                               reference_seeds, reference_rounds)
+            _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, reference_seeds,
+                               reference_rounds)
         report["simulations"] = _simulation_counts(log, report)
         report["wall_s"] = time.perf_counter() - start
         _write_outputs(job, log, report, preset)
@@ -325,7 +330,7 @@ def _search(job: _Job, log, box: dict, targets, folder: str, budget: int, preset
 
 
 def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, fidelity: str,
-                       search_budget: int, correction_budget: int, reference_seeds: int, max_rounds: int) -> None:
+                       search_budget: int, reference_seeds: int, max_rounds: int) -> None:
     box = screen["search_box"]
     prior = [r for r in log.of_kind("screen")]
     search = _search(job, log, box, job.targets, "search", search_budget, preset, fidelity, prior, job.seed + 100)
@@ -341,28 +346,16 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     rounds.append({"round": 0, "point": point, "quick": quick, "reference": ref, "offset": offset,
                    "how": "the quick search's optimum"})
     report["rounds"] = rounds
-    if not ref["within_tolerance"] and max_rounds > 1:
-        corrected = [ResponseTarget(t.name, t.target - (offset[t.name]["mean"] or 0.0), t.tolerance, t.weight)
-                     for t in job.targets]
-        prior2 = prior + [dict(r, run_id=f"search:{r['run_id']}") for r in _search_rows(job)]
-        search2 = _search(job, log, box, corrected, "search2", correction_budget, preset, fidelity, prior2,
-                          job.seed + 500)
-        report["corrected_search"] = dict(_search_summary(search2), targets=[t.as_dict() for t in corrected])
-        point2 = _chosen_point(job, search2)
-        if point2 is not None:
-            ref2 = _reference_round(job, log, point2, 1, reference_seeds)
-            quick2 = _quick_at(search2)
-            rounds.append({"round": 1, "point": point2, "quick": quick2, "reference": ref2,
-                           "offset": _offsets(job.targets, quick2, ref2), "how": "the corrected search's optimum"})
     while not rounds[-1]["reference"]["within_tolerance"] and len(rounds) < max_rounds:
-        step = secant_step(job, rounds, box)
+        step = line_step(job, rounds, box)
         if step is None:
             break
-        point3, how = step
-        ref3 = _reference_round(job, log, point3, len(rounds), reference_seeds)
-        quick3 = _quick_predicted(job, point3, box)
-        rounds.append({"round": len(rounds), "point": point3, "quick": quick3, "reference": ref3,
-                       "offset": _offsets(job.targets, quick3, ref3), "how": how})
+        point, how, factor = step
+        index = len(rounds)
+        ref = _reference_round(job, log, point, index, reference_seeds)
+        quick = _quick_predicted(job, point, box)
+        rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
+                       "offset": _offsets(job.targets, quick, ref), "how": how})
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
     final = final or min(rounds, key=lambda r: _miss(job, r))
     report["verification"] = final
@@ -407,49 +400,118 @@ def _miss(job: _Job, rnd: dict) -> float:
     return math.inf if math.isnan(total) else total
 
 
-def secant_step(job: _Job, rounds: list, box: dict) -> tuple[dict, str] | None:
-    """The next reference point from the reference rounds alone (the quick fidelity's offset
-    changes over the box, so it no longer steers): on the segment through two earlier rounds'
-    points (the unit cube of the factor box, log axes for log factors), where a straight line
-    through their reference means meets the targets (least squares in tolerances over the
-    responses).  The two rounds are the closest on each side of the first target where the
-    rounds bracket it (regula falsi: the step stays between them), else the two closest to it
-    (secant: at most :data:`SECANT_EXTRAPOLATION` segment lengths beyond); the point is kept
-    inside the search box.  None when no two rounds give a line (a missing or equal mean)."""
-    done = [r for r in rounds if math.isfinite(_miss(job, r))]
-    if len(done) < 2:
-        return None
-    first = job.targets[0]
+def default_reference_seeds(workers: int) -> int:
+    """Seeds of a reference round: :data:`REFERENCE_SEEDS`, rounded up to a whole number of
+    rounds of the workers (4 on 2 workers: the same wall time as 3, with a smaller standard
+    error), at most :data:`MOST_REFERENCE_SEEDS`."""
+    return max(REFERENCE_SEEDS, min(-(-REFERENCE_SEEDS // workers) * workers, MOST_REFERENCE_SEEDS))
 
-    def miss(r):
-        return _signed_miss(r, first)
-    below = [r for r in done if miss(r) < 0]
-    above = [r for r in done if miss(r) > 0]
-    if below and above:
-        a, b = max(below, key=miss), min(above, key=miss)
-        low, high, verb = 0.0, 1.0, "interpolated"
-    else:
-        a, b = sorted(done, key=lambda r: abs(miss(r)))[:2]
-        low, high, verb = -SECANT_EXTRAPOLATION, 1.0 + SECANT_EXTRAPOLATION, "extrapolated"
-    da = np.array([_signed_miss(a, t) for t in job.targets])
-    slope = np.array([_signed_miss(b, t) for t in job.targets]) - da
-    if not np.any(slope):
+
+def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] | None:
+    """The next reference point, on a one-factor line through the first round's point.
+
+    The quick-to-reference offset is trusted near where it was measured only, so every step
+    after the first round moves one factor (the search box's unit cube, log axes for log
+    factors, a grid of :data:`LINE_POINTS` along the line):
+
+    * after one round, the quick surrogates shifted by the offsets measured there (reference
+      mean minus surrogate mean) predict the reference response along every factor's line
+      through the round's point; of the lines that meet every target within tolerance, the
+      one that does so nearest the point wins;
+    * later steps stay on that line, the surrogates shifted by an offset that is a straight
+      line along it, fitted to every round so far (exact through two rounds, least squares
+      beyond): a regula falsi whose curve is the quick surrogate's (on the synthetic funnel
+      it calibrated 9 of 10 seeds where a straight line through the reference means alone
+      calibrated 6 to 8: the response curves).  Once two rounds bracket the first target the
+      step stays between the closest ones on either side; otherwise it goes at most one span
+      of the rounds beyond them.
+
+    On a line the step goes to the best-predicted point of the stretch within tolerance nearest
+    the round closest to the targets (where the prediction crosses the target, for one
+    response); where no point is predicted within tolerance, to the point of least squared miss
+    in tolerances (of equal misses, the smaller move).  Points where the feasibility classifier
+    of the quick runs gives a response a probability below 0.5 are left out.  None when a
+    surrogate or a reference mean is missing, or when the best point is a round's own.
+    Returns the point, how it was chosen and the key of the line's factor."""
+    from soil_dem.stats.gp import Feasibility
+    box, unit, rows, surrogates = _quick_fit(job, box_spec)
+    done = [r for r in rounds if math.isfinite(_miss(job, r))]
+    factor = next((r["factor"] for r in rounds if r.get("factor")), None)
+    if not done or not math.isfinite(_miss(job, rounds[0])) or None in surrogates.values():
         return None
-    w = float(np.clip(-(da @ slope) / (slope @ slope), low, high))
     keys = [s.key for s in job.specs]
-    ua, ub = (job.box.to_unit(np.array([[r["point"][k] for k in keys]]))[0] for r in (a, b))
-    lo, hi = job.box.to_unit(np.array([[box[k][0] for k in keys], [box[k][1] for k in keys]]))
-    point = _point(job, np.clip(ua + w * (ub - ua), lo, hi))
-    return point, f"{verb} between rounds {a['round'] + 1} and {b['round'] + 1} (w = {w:.3f})"
+    at = {r["round"]: np.clip(box.to_unit(np.array([[r["point"][k] for k in keys]]))[0], 0.0, 1.0) for r in done}
+    u0 = at[rounds[0]["round"]]
+    lines = range(len(keys)) if factor is None else [keys.index(factor)]
+    ok = np.array([r["status"] == "ok" for r in rows], bool)
+    feasibility = Feasibility(unit, ok, seed=job.seed) if len(ok) and not ok.all() else None
+    grid = np.linspace(0.0, 1.0, LINE_POINTS)
+    closest = min(done, key=lambda r: _miss(job, r))
+    first = job.targets[0]
+    below = [r for r in done if _signed_miss(r, first) < 0]
+    above = [r for r in done if _signed_miss(r, first) > 0]
+    best = None
+    for i in lines:
+        line = np.tile(u0, (LINE_POINTS, 1))
+        line[:, i] = grid
+        x = np.array([at[r["round"]][i] for r in done])
+        misses = []
+        for t in job.targets:
+            means = np.array([r["reference"]["responses"][t.name]["mean"] for r in done])
+            offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
+            slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
+            predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
+            misses.append((predicted - t.target) / t.tolerance)
+        misses = np.array(misses)
+        score = np.sum(misses ** 2, axis=0)
+        allowed = np.ones(LINE_POINTS, bool) if feasibility is None else feasibility.probability(line) >= 0.5
+        if factor is not None and below and above:  # bracketed: stay between the closest rounds on either side
+            a, b = (at[max(below, key=lambda r: _signed_miss(r, first))["round"]][i],
+                    at[min(above, key=lambda r: _signed_miss(r, first))["round"]][i])
+            allowed &= (grid >= min(a, b) - 1e-9) & (grid <= max(a, b) + 1e-9)
+        elif factor is not None:  # extrapolated: at most one span of the rounds beyond them
+            allowed &= (grid >= x.min() - np.ptp(x) - 1e-9) & (grid <= x.max() + np.ptp(x) + 1e-9)
+        anchor = at[closest["round"]][i] if factor is not None else u0[i]
+        move = np.abs(grid - anchor)
+        within = np.flatnonzero(allowed & np.all(np.abs(misses) <= 1.0, axis=0))
+        if within.size:
+            stretches = np.split(within, np.flatnonzero(np.diff(within) > 1) + 1)
+            stretch = min(stretches, key=lambda st: float(np.min(move[st])))
+            j = int(stretch[np.argmin(score[stretch])])
+            candidate = (0, float(move[j]), 0.0, i, j)
+        elif allowed.any():
+            indices = np.flatnonzero(allowed)
+            j = int(indices[np.lexsort((move[indices], score[indices]))[0]])  # ties: the smaller move
+            candidate = (1, float(score[j]), float(move[j]), i, j)
+        else:
+            continue
+        if best is None or candidate[:3] < best[:3]:
+            best = candidate
+    if best is None or any(grid[best[4]] == at[r["round"]][best[3]] for r in done):
+        return None  # no line allows a move to a new point
+    meets, _, _, i, j = best
+    spec, unit_point = job.specs[i], u0.copy()
+    unit_point[i] = grid[j]
+    point = dict(rounds[0]["point"], **{spec.key: float(box.from_unit(unit_point[None])[0][i])})
+    used = ", ".join(str(r["round"] + 1) for r in done)
+    verdict = "the target" if meets == 0 else "the least miss"
+    if factor is None:
+        how = (f"{spec.name} {rounds[0]['point'][spec.key]:.4g} -> {point[spec.key]:.4g} (one-factor line), where the "
+               f"quick surrogate shifted by round 1's offset predicts {verdict}")
+    else:
+        how = (f"{spec.name} {point[spec.key]:.4g} on the line, where the quick surrogate shifted by the offsets of "
+               f"rounds {used} (a straight line along it) predicts {verdict}"
+               + (" between the rounds that bracket it" if below and above else ""))
+    return point, how, spec.key
 
 
 def _quick_fit(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list, dict]:
-    """The quick runs inside the search box (screen, search, corrected search) and a surrogate
+    """The quick runs inside the search box (screen and search) and a surrogate
     of each response fitted to them: the box, the runs' unit coordinates in it, the runs and
     {response: surrogate, None where fewer than 4 runs gave it}."""
     from soil_dem.stats import Box
     from soil_dem.stats.gp import Surrogate
-    rows = _search_rows(job) + _search_rows(job, "search2") + job_rows_screen(job)
+    rows = _search_rows(job) + job_rows_screen(job)
     box = Box.from_bounds([box_spec[s.key] for s in job.specs], [s.name for s in job.specs],
                           [s.log_scale for s in job.specs])
     unit, surrogates = np.zeros((0, len(job.specs))), {t.name: None for t in job.targets}
@@ -565,11 +627,10 @@ def _simulation_counts(log, report: dict) -> dict:
     for r in log.rows:
         kinds[r["kind"]] = kinds.get(r["kind"], 0) + 1
     search = (report.get("search") or {}).get("runs") or 0
-    corrected = (report.get("corrected_search") or {}).get("runs") or 0
-    quick = kinds.get("screen", 0) + search + corrected
+    quick = kinds.get("screen", 0) + search
     reference = kinds.get("reference", 0) + kinds.get("verification", 0)
     wall = float(np.nansum([number(r.get("wall_s")) for r in log.rows]))
-    return {"screen": kinds.get("screen", 0), "search": search, "corrected_search": corrected,
+    return {"screen": kinds.get("screen", 0), "search": search,
             "reference": reference, "quick_total": quick, "total": quick + reference,
             "run_wall_s_this_folder": wall}
 
@@ -788,10 +849,6 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
         se = report["search"]
         lines += ["", "## Search (quick fidelity)", "", f"{se.get('runs')} runs of a budget of {se.get('budget')} "
                   f"(plus {se.get('prior_runs')} screen runs as prior data): {se.get('message')}"]
-    if report.get("corrected_search"):
-        se = report["corrected_search"]
-        lines += ["", "Corrected search for the quick targets " + ", ".join(
-            f"{t['name']} {t['target']:.3f}" for t in se["targets"]) + f": {se.get('runs')} runs; {se.get('message')}"]
     cs = report.get("consistent_set")
     if cs:
         lines += ["", "## Parameter sets consistent with the target", "",
@@ -813,8 +870,8 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             lines[-1] += (" In the paper's ANOVA (Table 5) static friction dominated (F = 153.7), then rolling "
                           "friction; its surface energies (3-15 J/m^2) lie where this engine's soil stands as a plug.")
     sims = report["simulations"]
-    lines += ["", "## Cost", "", f"{sims['total']} simulations: {sims['screen']} screen, {sims['search']} search, "
-              f"{sims['corrected_search']} corrected search (quick), {sims['reference']} reference; "
+    lines += ["", "## Cost", "", f"{sims['total']} simulations: {sims['screen']} screen, {sims['search']} search (quick), "
+              f"{sims['reference']} reference; "
               f"wall time of this command {report['wall_s'] / 60:.1f} min."]
     atomic_write_text(path, "\n".join(lines) + "\n")
 

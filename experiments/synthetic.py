@@ -30,7 +30,7 @@ def synthetic_config(fidelity: str = "quick", preset_name: str = "synthetic", ov
     ``synthetic.run_time_s`` makes each run take that long (to test interrupts)."""
     base = {"synthetic": {"restitution": 0.26, "static_friction": 0.15, "rolling_friction": 0.2,
                           "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False, "quick_offset_deg": 0.0,
-                          "run_time_s": 0.0},
+                          "quick_offset_spread_deg": 0.0, "run_time_s": 0.0},
             "seed": seed, "fidelity": fidelity, "preset": preset_name}
     return apply_overrides(base, overrides or [])
 
@@ -81,17 +81,20 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
         return {"status": "plug", "synthetic_angle_deg": None, "message": "synthetic cohesive plug", "wall_s": 0.0}
     y = synthetic_angle(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_angle_deg"] * _synthetic_rng(config, "a").normal()
     if config.get("fidelity") == "quick":
-        y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)))[0]
+        y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)),
+                          float(config["synthetic"].get("quick_offset_spread_deg", 0.0)))[0]
     # no engine here; the threads its process was given, as a simulation would report them
     engine = {"threads": int(os.environ.get("SOIL_DEM_THREADS") or 1), "driver": "none (synthetic)"}
     return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0, "engine": engine}
 
 
-def quick_offset(u, offset_deg: float):
+def quick_offset(u, offset_deg: float, spread_deg: float = 0.0):
     """How much lower the quick synthetic funnel reads than the reference one at ``u``: the
-    nominal offset, 20 % larger at the highest static friction than at the lowest."""
+    nominal offset, 20 % larger at the highest static friction than at the lowest, and (like
+    the real soil's, which changes sign over the box) ``spread_deg`` more from the corner of
+    low restitution and rolling friction to the opposite one."""
     u = np.atleast_2d(u)
-    return offset_deg * (0.9 + 0.2 * u[:, 1])
+    return offset_deg * (0.9 + 0.2 * u[:, 1]) + spread_deg * ((1 - u[:, 0]) + u[:, 2] - 1.0) / 2
 
 
 def synthetic_density_test(config: dict, progress: bool = False) -> dict:

@@ -1,7 +1,8 @@
 """The main job's pipeline (screen, search, reference correction and verification) on the
-synthetic funnel, whose quick fidelity reads low by a known offset and which stands as a plug
-in a cohesive corner: it recovers the known answer, says when the target is out of reach, and
-resumes after a kill without redoing or losing runs."""
+synthetic funnel, whose quick fidelity reads low by a known offset (constant, or changing over
+the box as the real soil's does) and which stands as a plug in a cohesive corner: it recovers
+the known answer, says when the target is out of reach, and resumes after a kill without
+redoing or losing runs."""
 import json
 import signal
 import subprocess
@@ -14,12 +15,18 @@ import numpy as np
 import pytest
 
 from soil_dem.experiments.campaign import RunLog, worker_threads
-from soil_dem.experiments.pipeline import CORRECTION_BUDGET, SEARCH_BUDGET, calibrate_pipeline, material_file
-from soil_dem.experiments.synthetic import SYNTHETIC_BOX, synthetic_angle
+from soil_dem.experiments.pipeline import (
+    SEARCH_BUDGET,
+    calibrate_pipeline,
+    default_reference_seeds,
+    material_file,
+)
+from soil_dem.experiments.synthetic import SYNTHETIC_BOX, quick_offset, synthetic_angle
 
 FACTORS = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.05:0.25,"
            "synthetic.rolling_friction=0.10:0.30,synthetic.surface_energy_j_m2=1e-3:0.3:log")
 OFFSET = 2.5
+SPREAD = 8.0  # the real soil's offset changed by up to 9 deg over the box (+4.8 to -4.4 deg)
 
 
 def _run(out, seed, target=36.6, extra=(), workers=1, **kwargs):
@@ -39,8 +46,10 @@ def _truth(point: dict) -> float:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_path, seed):
-    report = _run(tmp_path, seed)
+def test_pipeline_recovers_the_reference_answer_despite_an_offset_that_changes_over_the_box(tmp_path, seed):
+    # measured over seeds 1-10 (not a test): 9 of 10 calibrated in 3 rounds, 16.3 quick and 7.8 reference
+    # runs on average, here; 9 of 10 with a constant offset (spread 0)
+    report = _run(tmp_path, seed, extra=(f"synthetic.quick_offset_spread_deg={SPREAD}",))
     assert report["calibrated"], report["message"]
     final = report["verification"]
     assert abs(final["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6) <= 0.5
@@ -51,11 +60,14 @@ def test_pipeline_recovers_the_reference_answer_despite_the_quick_offset(tmp_pat
     assert ("resolution_note" in report) == (verified["se"] > 0.5)
     if "resolution_note" in report:  # the sentence ends saying what would help
         assert report["resolution_note"].endswith("or a larger heap would narrow it")
-    # the measured offset is the synthetic quick fidelity's (2.5 deg, +-10 % over the box)
+    # the offset measured at the first round is the synthetic quick fidelity's there
     offset = report["rounds"][0]["offset"]["synthetic_angle_deg"]
-    assert 1.0 < offset["mean"] < 4.0 and offset["se"] < 1.0
+    names = list(SYNTHETIC_BOX)
+    unit = [(report["rounds"][0]["point"][f"synthetic.{n}"] - SYNTHETIC_BOX[n][0]) / np.ptp(SYNTHETIC_BOX[n])
+            for n in names]
+    assert offset["se"] < 1.0 and abs(offset["mean"] - quick_offset(unit, OFFSET, SPREAD)[0]) < 3 * offset["se"]
     sims = report["simulations"]
-    assert sims["total"] <= 40 and sims["reference"] <= 6
+    assert sims["total"] <= 40 and sims["reference"] <= 9  # at most the 3 rounds of 3 seeds
     for name in ("report.md", "optimum.json", "screen.png", "consistent_set.png"):
         assert (tmp_path / name).exists()
     assert report["consistent_set"]["n_hits"] > 0
@@ -84,8 +96,8 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
         from soil_dem.experiments.pipeline import calibrate_pipeline
         calibrate_pipeline(preset="synthetic", factors={FACTORS!r}, response="synthetic_angle_deg", target=36.6,
                            tolerance=0.5, out={str(out)!r}, seed=4, workers=2, progress=False,
-                           overrides=["synthetic.plug=true", "synthetic.quick_offset_deg={OFFSET}",
-                                      "synthetic.run_time_s=0.4"])
+                           reference_seeds=3, overrides=["synthetic.plug=true", "synthetic.quick_offset_deg={OFFSET}",
+                                                         "synthetic.run_time_s=0.4"])
     """)
     first = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -98,7 +110,7 @@ def test_pipeline_resumes_after_a_kill_without_redoing_or_losing_runs(tmp_path):
     first.wait()
     before = {p: RunLog.open(p.parent, [], []).records for p in out.rglob("runs.jsonl")}
     assert sum(len(r) for r in before.values()) >= 13
-    report = _run(out, 4, extra=("synthetic.run_time_s=0.4",), workers=2)  # the same command again
+    report = _run(out, 4, extra=("synthetic.run_time_s=0.4",), workers=2, reference_seeds=3)  # the same command again
     for path, records in before.items():  # nothing finished was redone or lost
         after = RunLog.open(path.parent, [], []).records
         assert after[:len(records)] == records
@@ -123,8 +135,14 @@ def test_default_budgets_count_simulations_of_every_test_a_point_runs(tmp_path):
                                 overrides=["synthetic.plug=true"])
     assert "target out of reach" in report["message"]  # 80 deg: the screen stops, nothing more is run
     identity = json.loads((tmp_path / "campaign.json").read_text())["identity"]
-    assert (identity["search_budget"], identity["correction_budget"]) == (2 * SEARCH_BUDGET, 2 * CORRECTION_BUDGET)
+    assert identity["search_budget"] == 2 * SEARCH_BUDGET
+    assert identity["reference_seeds"] == 3  # one worker: 3 seeds a round
     assert report["simulations"]["total"] == 2 * report["screen"]["runs"]
+
+
+def test_reference_rounds_fill_the_workers():
+    # 3 seeds at least; as many as fill whole rounds of the workers (the wall time of 3), at most 6
+    assert [default_reference_seeds(w) for w in (1, 2, 3, 4, 5, 6, 8, 64)] == [3, 4, 3, 4, 5, 6, 6, 6]
 
 
 def test_an_unverified_best_point_is_not_written_as_the_calibrated_soil():
@@ -132,7 +150,7 @@ def test_an_unverified_best_point_is_not_written_as_the_calibrated_soil():
     assert material_file({"calibrated": False}) == "best-unverified.toml"
 
 
-def _secant_job():
+def _line_job_and_box():
     from soil_dem.experiments.bayes import ResponseTarget
     from soil_dem.experiments.calibrate import parse_factors
     from soil_dem.experiments.pipeline import DEFAULT_FACTORS, _Job
@@ -147,60 +165,95 @@ def _round(index, point, mean):
     return {"round": index, "point": point, "reference": {"responses": {"angle_of_repose_deg": {"mean": mean}}}}
 
 
-# the main job's two reference rounds at 2c53435 (studies/main-job): 32.09 and 38.47 deg
-P1 = {"soil-soil.restitution": 0.3415, "soil-soil.static_friction": 0.07241, "soil-soil.rolling_friction": 0.2483,
-      "soil-soil.surface_energy_j_m2": 0.06701}
-P2 = {"soil-soil.restitution": 0.3224, "soil-soil.static_friction": 0.07659, "soil-soil.rolling_friction": 0.2480,
-      "soil-soil.surface_energy_j_m2": 0.08875}
+class _Linear:
+    """A stand-in quick surrogate: the angle linear in the unit coordinates, no uncertainty."""
+
+    def __init__(self, base, slopes):
+        self.base, self.slopes = base, np.asarray(slopes, float)
+
+    def predict(self, unit):
+        unit = np.atleast_2d(unit)
+        return self.base + unit @ self.slopes, np.zeros(len(unit))
 
 
-def test_secant_step_interpolates_between_rounds_that_bracket_the_target():
-    from soil_dem.experiments.pipeline import secant_step
-    job, box = _secant_job()
-    point, how = secant_step(job, [_round(0, P1, 32.09), _round(1, P2, 38.47)], box)
-    w = (36.6 - 32.09) / (38.47 - 32.09)
-    assert how == f"interpolated between rounds 1 and 2 (w = {w:.3f})"
-    for key in ("soil-soil.restitution", "soil-soil.static_friction", "soil-soil.rolling_friction"):
-        assert point[key] == pytest.approx(P1[key] + w * (P2[key] - P1[key]), rel=1e-9)
-    # the surface energy is a log factor: the step is taken on its log axis
-    g1, g2 = P1["soil-soil.surface_energy_j_m2"], P2["soil-soil.surface_energy_j_m2"]
-    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g1 * (g2 / g1) ** w, rel=1e-9)
-    # regula falsi: of three rounds, the closest on each side of the target
-    far = dict(P1, **{"soil-soil.surface_energy_j_m2": 0.01})
-    _, how3 = secant_step(job, [_round(0, far, 20.0), _round(1, P2, 38.47), _round(2, P1, 32.09)], box)
-    assert how3.startswith("interpolated between rounds 3 and 2")
+def _line_job(monkeypatch, slopes, statuses=("ok",) * 6):
+    from soil_dem.experiments import pipeline
+    job, box_spec = _line_job_and_box()
+    box = job.box
+    rows = [{"status": st} for st in statuses]
+    unit = np.random.default_rng(0).random((len(rows), 4))
+    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows,
+                                                                 {"angle_of_repose_deg": _Linear(20.0, slopes)}))
+    return job, box_spec
 
 
-def test_secant_step_extrapolates_a_bounded_step_inside_the_search_box_and_needs_a_slope():
-    from soil_dem.experiments.pipeline import SECANT_EXTRAPOLATION, secant_step
-    job, box = _secant_job()
-    # both below the target: the secant step goes beyond the closer round, at most SECANT_EXTRAPOLATION further
-    point, how = secant_step(job, [_round(0, P1, 30.0), _round(1, P2, 30.5)], box)
-    assert how == f"extrapolated between rounds 2 and 1 (w = {-SECANT_EXTRAPOLATION:.3f})"
-    assert point["soil-soil.restitution"] == pytest.approx(P2["soil-soil.restitution"] + SECANT_EXTRAPOLATION
-                                                           * (P2["soil-soil.restitution"] - P1["soil-soil.restitution"]))
-    # kept inside the search box: here the surface energy is capped at 0.1 J/m^2
-    capped = dict(box, **{"soil-soil.surface_energy_j_m2": (1e-4, 0.1)})
-    point, _ = secant_step(job, [_round(0, P1, 30.0), _round(1, P2, 30.5)], capped)
-    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(0.1)
-    # equal means (no slope) or a round without a mean: no step
-    assert secant_step(job, [_round(0, P1, 33.0), _round(1, P2, 33.0)], box) is None
-    assert secant_step(job, [_round(0, P1, 33.0), _round(1, P2, None)], box) is None
+def test_line_step_moves_the_factor_that_reaches_the_target_nearest(monkeypatch):
+    from soil_dem.experiments.pipeline import line_step
+    # the angle steep in the surface energy (20 deg over the unit axis), shallow in restitution (2 deg)
+    job, box_spec = _line_job(monkeypatch, [2.0, 0.5, 0.5, 20.0])
+    centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    # the quick surrogate reads 31.5 there, the reference 41.0: shifted by +9.5, the surface-energy line
+    # meets 36.6 at u = 0.5 - 4.4 / 20 = 0.28; restitution (2 deg over the whole axis) cannot reach it
+    point, how, factor = line_step(job, [_round(0, centre, 41.0)], box_spec)
+    g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.28, rel=1e-9)
+    assert {k: v for k, v in point.items() if not k.endswith("j_m2")} == \
+        {k: v for k, v in centre.items() if not k.endswith("j_m2")}  # the other factors stay where they were
+    assert factor == "soil-soil.surface_energy_j_m2" and how.startswith("surface_energy_j_m2 0.01 -> ")
+    assert how.endswith("shifted by round 1's offset predicts the target")
+    # a small miss: of the lines within tolerance, the one nearest the point (restitution here: 0.6 deg
+    # needs a restitution move of 0.3 but a surface-energy move of only 0.03, so the surface energy wins)
+    point, _, _ = line_step(job, [_round(0, centre, 37.2)], box_spec)
+    assert point["soil-soil.surface_energy_j_m2"] < centre["soil-soil.surface_energy_j_m2"]
+    assert point["soil-soil.restitution"] == centre["soil-soil.restitution"]
+    # out of reach on every line (the shifted surrogate reads 50 deg at the lowest surface energy): the least miss
+    point, how, _ = line_step(job, [_round(0, centre, 60.0)], box_spec)
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo) and how.endswith("the least miss")
+    # no reference mean (every seed clogged): no step
+    assert line_step(job, [_round(0, centre, None)], box_spec) is None
+
+
+def test_line_step_stays_where_the_quick_runs_gave_a_response(monkeypatch):
+    from soil_dem.experiments import pipeline
+    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 20.0], statuses=("ok", "plug") * 3)
+
+    class _Feasible:  # a response only below 0.65 of the surface-energy axis
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def probability(self, unit):
+            return (np.atleast_2d(unit)[:, 3] <= 0.65).astype(float)
+    monkeypatch.setattr("soil_dem.stats.gp.Feasibility", _Feasible)
+    centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    # the quick surrogate reads 30 deg at the point, the reference 30.6: the target needs u = 0.8 on the
+    # surface-energy line, where the runs plugged; the step stops at 0.65
+    point, how, _ = pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec)
+    g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.65, rel=1e-9)
+    assert how.endswith("the least miss")
+    # where nothing but the point itself is allowed, there is no step (a second round there is no move)
+    monkeypatch.setattr(_Feasible, "probability", lambda self, unit: (np.atleast_2d(unit)[:, 3] == 0.5).astype(float))
+    assert pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec) is None
 
 
 @pytest.mark.slow
-def test_rounds_after_the_corrected_search_are_steered_by_the_reference_means(tmp_path):
+def test_the_second_round_moves_one_factor_and_later_rounds_follow_the_reference_means(tmp_path):
     # a tolerance finer than the synthetic reference's 3-seed resolution: the first two rounds miss
     report = calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
                                 tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False,
                                 overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
     rounds = report["rounds"]
     assert [r["reference"]["within_tolerance"] for r in rounds[:2]] == [False, False]
-    assert len(rounds) == 3 and rounds[2]["how"].startswith(("interpolated", "extrapolated"))
+    moved = [k for k in rounds[0]["point"] if rounds[1]["point"][k] != rounds[0]["point"][k]]
+    assert len(moved) == 1 and rounds[1]["factor"] == moved[0]
+    assert rounds[1]["how"].startswith(moved[0].replace(".", "_") + " ") and "round 1's offset" in rounds[1]["how"]
+    assert len(rounds) == 3 and "offsets of rounds 1, 2 (a straight line along it)" in rounds[2]["how"]
+    # the third step stays on the line of the first two rounds
+    assert all(rounds[2]["point"][k] == pytest.approx(rounds[0]["point"][k]) for k in rounds[0]["point"] if k != moved[0])
     assert rounds[2]["reference"]["seeds"] == [2201, 2202, 2203]  # fresh seeds
-    means = [r["reference"]["responses"]["synthetic_angle_deg"]["mean"] for r in rounds]
-    # the secant point's true response lies nearer the target than the worse of the two rounds it came from
-    assert abs(_truth(rounds[2]["point"]) - 36.6) < max(abs(m - 36.6) for m in means[:2])
+    # the second round's true response lies nearer the target than the first round's (the third need not:
+    # here the quick surrogate is flat beyond its runs and the third step overshoots to 33 deg)
+    assert abs(_truth(rounds[1]["point"]) - 36.6) < abs(_truth(rounds[0]["point"]) - 36.6)
     # not calibrated: the report names the round closest to the target as the best point
     closest = min(rounds, key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
     assert report["calibrated"] is any(r["reference"]["within_tolerance"] for r in rounds)
@@ -208,3 +261,39 @@ def test_rounds_after_the_corrected_search_are_steered_by_the_reference_means(tm
         assert report["verification"]["point"] == closest["point"]
     assert "Reference round 3 (" in (tmp_path / "report.md").read_text()
     assert report["simulations"]["reference"] == 9
+
+
+def _on_line(centre, box_spec, u):
+    g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
+    return dict(centre, **{"soil-soil.surface_energy_j_m2": g_lo * (g_hi / g_lo) ** u})
+
+
+def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracket(monkeypatch):
+    from soil_dem.experiments.pipeline import line_step
+    job, box_spec = _line_job(monkeypatch, [2.0, 0.5, 0.5, 20.0])
+    centre = _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+    r0, r1 = _round(0, centre, 41.0), dict(_round(1, _on_line(centre, box_spec, 0.3), 33.0),
+                                          factor="soil-soil.surface_energy_j_m2")
+    # the surrogate is linear here, so the step is the regula falsi of the two rounds: the reference
+    # means 33.0 and 41.0 at u = 0.3 and 0.5 meet 36.6 at u = 0.3 + 0.2 * 3.6 / 8 = 0.39
+    point, how, factor = line_step(job, [r0, r1], box_spec)
+    assert point == pytest.approx(_on_line(centre, box_spec, 0.39), rel=1e-9)
+    assert factor == "soil-soil.surface_energy_j_m2"
+    assert how.endswith("offsets of rounds 1, 2 (a straight line along it) predicts the target between the "
+                        "rounds that bracket it")
+    # with three rounds the offset's line is a least-squares fit; with a linear surrogate the prediction is
+    # the least-squares line through the means (33, 38, 41 deg at u = 0.3, 0.39, 0.5 meet 36.6 at
+    # u = 0.362), and the step stays between the closest bracketing rounds (0.3 and 0.39)
+    r2 = dict(_round(2, _on_line(centre, box_spec, 0.39), 38.0), factor="soil-soil.surface_energy_j_m2")
+    point, how, _ = line_step(job, [r0, r1, r2], box_spec)
+    u = np.log(point["soil-soil.surface_energy_j_m2"] / box_spec["soil-soil.surface_energy_j_m2"][0]) / \
+        np.log(box_spec["soil-soil.surface_energy_j_m2"][1] / box_spec["soil-soil.surface_energy_j_m2"][0])
+    fit = np.polyfit([0.5, 0.3, 0.39], [41.0, 33.0, 38.0], 1)
+    assert u == pytest.approx(round((36.6 - fit[1]) / fit[0] * 400) / 400, abs=1e-9) and "rounds 1, 2, 3" in how
+    # both rounds below the target, the second (u = 0.3) closer: the line through them meets 36.6 at
+    # u = -0.02, but the step goes at most one span (0.2) beyond the rounds, to u = 0.1
+    r1_low = dict(r1, reference={"responses": {"angle_of_repose_deg": {"mean": 35.0}}})
+    r0_low = dict(r0, reference={"responses": {"angle_of_repose_deg": {"mean": 34.0}}})
+    point, how, _ = line_step(job, [r0_low, r1_low], box_spec)
+    assert point == pytest.approx(_on_line(centre, box_spec, 0.1), rel=1e-9)
+    assert how.endswith("predicts the least miss")
