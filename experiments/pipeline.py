@@ -424,14 +424,18 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
       it calibrated 9 of 10 seeds where a straight line through the reference means alone
       calibrated 6 to 8: the response curves).  Once two rounds bracket the first target the
       step stays between the closest ones on either side; otherwise it goes at most one span
-      of the rounds beyond them.
+      of the rounds beyond them.  Where that prediction picks a round's own point (on the
+      saline soil the quick surrogate near the optimum is a spike, 44 to 29 deg within 0.1 of
+      the surface-energy axis where its seeds crowd, and the offset's line through two rounds
+      then cancels it), a straight line through the rounds' reference means along the line
+      takes over (a plain regula falsi or secant).
 
     On a line the step goes to the best-predicted point of the stretch within tolerance nearest
     the round closest to the targets (where the prediction crosses the target, for one
     response); where no point is predicted within tolerance, to the point of least squared miss
     in tolerances (of equal misses, the smaller move).  Points where the feasibility classifier
     of the quick runs gives a response a probability below 0.5 are left out.  None when a
-    surrogate or a reference mean is missing, or when the best point is a round's own.
+    surrogate or a reference mean is missing, or when both predictions pick a round's own point.
     Returns the point, how it was chosen and the key of the line's factor."""
     from soil_dem.stats.gp import Feasibility
     box, unit, rows, surrogates = _quick_fit(job, box_spec)
@@ -450,6 +454,38 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
     first = job.targets[0]
     below = [r for r in done if _signed_miss(r, first) < 0]
     above = [r for r in done if _signed_miss(r, first) > 0]
+    def stays(best):
+        return best is None or any(grid[best[4]] == at[r["round"]][best[3]] for r in done)
+    plain = False
+    best = _best_on_lines(job, lines, u0, at, done, surrogates, feasibility, grid, factor, closest, below, above, plain)
+    if factor is not None and stays(best):  # the shifted surrogate stays put: the reference means' own line
+        plain = True
+        best = _best_on_lines(job, lines, u0, at, done, surrogates, feasibility, grid, factor, closest, below, above,
+                              plain)
+    if stays(best):
+        return None  # no line allows a move to a new point
+    meets, _, _, i, j = best
+    spec, unit_point = job.specs[i], u0.copy()
+    unit_point[i] = grid[j]
+    point = dict(rounds[0]["point"], **{spec.key: float(box.from_unit(unit_point[None])[0][i])})
+    used = ", ".join(str(r["round"] + 1) for r in done)
+    verdict = "the target" if meets == 0 else "the least miss"
+    if factor is None:
+        how = (f"{spec.name} {rounds[0]['point'][spec.key]:.4g} -> {point[spec.key]:.4g} (one-factor line), where the "
+               f"quick surrogate shifted by round 1's offset predicts {verdict}")
+    else:
+        curve = (f"a straight line through the reference means of rounds {used}" if plain else
+                 f"the quick surrogate shifted by the offsets of rounds {used} (a straight line along it)")
+        how = (f"{spec.name} {point[spec.key]:.4g} on the line, where {curve} predicts {verdict}"
+               + (" between the rounds that bracket it" if below and above else ""))
+    return point, how, spec.key
+
+
+def _best_on_lines(job: _Job, lines, u0, at: dict, done: list, surrogates: dict, feasibility, grid, factor,
+                   closest: dict, below: list, above: list, plain: bool):
+    """:func:`line_step`'s choice over ``lines``: (0 if within tolerance else 1, move or
+    miss, move, factor index, grid index) of the best point, None where no point is allowed."""
+    first = job.targets[0]
     best = None
     for i in lines:
         line = np.tile(u0, (LINE_POINTS, 1))
@@ -458,9 +494,13 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
         misses = []
         for t in job.targets:
             means = np.array([r["reference"]["responses"][t.name]["mean"] for r in done])
-            offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
-            slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
-            predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
+            if plain:  # the reference means' straight line along the factor
+                slope, intercept = np.polyfit(x, means, 1)
+                predicted = intercept + slope * grid
+            else:  # the quick surrogate, shifted by an offset that is a straight line along the factor
+                offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
+                slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
+                predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
             misses.append((predicted - t.target) / t.tolerance)
         misses = np.array(misses)
         score = np.sum(misses ** 2, axis=0)
@@ -481,28 +521,13 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
             candidate = (0, float(move[j]), 0.0, i, j)
         elif allowed.any():
             indices = np.flatnonzero(allowed)
-            j = int(indices[np.lexsort((move[indices], score[indices]))[0]])  # ties: the smaller move
+            j = int(indices[np.lexsort((move[indices], np.round(score[indices], 9)))[0]])  # ties: the smaller move
             candidate = (1, float(score[j]), float(move[j]), i, j)
         else:
             continue
         if best is None or candidate[:3] < best[:3]:
             best = candidate
-    if best is None or any(grid[best[4]] == at[r["round"]][best[3]] for r in done):
-        return None  # no line allows a move to a new point
-    meets, _, _, i, j = best
-    spec, unit_point = job.specs[i], u0.copy()
-    unit_point[i] = grid[j]
-    point = dict(rounds[0]["point"], **{spec.key: float(box.from_unit(unit_point[None])[0][i])})
-    used = ", ".join(str(r["round"] + 1) for r in done)
-    verdict = "the target" if meets == 0 else "the least miss"
-    if factor is None:
-        how = (f"{spec.name} {rounds[0]['point'][spec.key]:.4g} -> {point[spec.key]:.4g} (one-factor line), where the "
-               f"quick surrogate shifted by round 1's offset predicts {verdict}")
-    else:
-        how = (f"{spec.name} {point[spec.key]:.4g} on the line, where the quick surrogate shifted by the offsets of "
-               f"rounds {used} (a straight line along it) predicts {verdict}"
-               + (" between the rounds that bracket it" if below and above else ""))
-    return point, how, spec.key
+    return best
 
 
 def _quick_fit(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list, dict]:

@@ -297,3 +297,29 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
     point, how, _ = line_step(job, [r0_low, r1_low], box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.1), rel=1e-9)
     assert how.endswith("predicts the least miss")
+
+
+class _Spike(_Linear):
+    """A quick surrogate steep near the middle of the surface-energy axis only (300 deg per unit
+    within 0.02 of it, flat beyond), as the saline soil's was where its seeds crowded."""
+
+    def predict(self, unit):
+        unit = np.atleast_2d(unit)
+        return 20.0 + 300.0 * np.clip(unit[:, 3] - 0.5, -0.02, 0.02), np.zeros(len(unit))
+
+
+def test_later_line_steps_fall_back_on_the_reference_means_where_the_surrogate_stays_put(monkeypatch):
+    from soil_dem.experiments import pipeline
+    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 0.0])
+    box, unit, rows, _ = pipeline._quick_fit(job, box_spec)
+    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows,
+                                                                 {"angle_of_repose_deg": _Spike(0.0, [0] * 4)}))
+    centre = _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+    # rounds of 42.0 and 40.4 deg at u = 0.5 and 0.48: the spike shifted through both predicts its least
+    # miss at the second round's own point; the means' straight line (80 deg per unit) meets 36.6 at
+    # u = 0.4325, beyond one span (0.02) of the rounds, so the step goes to u = 0.46
+    rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4),
+                                            factor="soil-soil.surface_energy_j_m2")]
+    point, how, _ = pipeline.line_step(job, rounds, box_spec)
+    assert point == pytest.approx(_on_line(centre, box_spec, 0.46), rel=1e-9)
+    assert "a straight line through the reference means of rounds 1, 2 predicts the least miss" in how
