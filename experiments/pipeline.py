@@ -454,14 +454,61 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
     first = job.targets[0]
     below = [r for r in done if _signed_miss(r, first) < 0]
     above = [r for r in done if _signed_miss(r, first) > 0]
-    def stays(best):
-        return best is None or any(grid[best[4]] == at[r["round"]][best[3]] for r in done)
+
+    def choose(plain: bool):
+        """(0 if within tolerance else 1, move or miss, move, factor index, grid index) of the
+        best point over the lines; None where no point is allowed."""
+        best = None
+        for i in lines:
+            line = np.tile(u0, (LINE_POINTS, 1))
+            line[:, i] = grid
+            x = np.array([at[r["round"]][i] for r in done])
+            misses = []
+            for t in job.targets:
+                means = np.array([r["reference"]["responses"][t.name]["mean"] for r in done])
+                if plain:  # the reference means' straight line along the factor
+                    slope, intercept = np.polyfit(x, means, 1)
+                    predicted = intercept + slope * grid
+                else:  # the quick surrogate, shifted by an offset that is a straight line along the factor
+                    offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
+                    slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
+                    predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
+                misses.append((predicted - t.target) / t.tolerance)
+            misses = np.array(misses)
+            score = np.sum(misses ** 2, axis=0)
+            allowed = np.ones(LINE_POINTS, bool) if feasibility is None else feasibility.probability(line) >= 0.5
+            if factor is not None and below and above:  # bracketed: stay between the closest rounds on either side
+                a, b = (at[max(below, key=lambda r: _signed_miss(r, first))["round"]][i],
+                        at[min(above, key=lambda r: _signed_miss(r, first))["round"]][i])
+                allowed &= (grid >= min(a, b) - 1e-9) & (grid <= max(a, b) + 1e-9)
+            elif factor is not None:  # extrapolated: at most one span of the rounds beyond them
+                allowed &= (grid >= x.min() - np.ptp(x) - 1e-9) & (grid <= x.max() + np.ptp(x) + 1e-9)
+            anchor = at[closest["round"]][i] if factor is not None else u0[i]
+            move = np.abs(grid - anchor)
+            within = np.flatnonzero(allowed & np.all(np.abs(misses) <= 1.0, axis=0))
+            if within.size:
+                stretches = np.split(within, np.flatnonzero(np.diff(within) > 1) + 1)
+                stretch = min(stretches, key=lambda st: float(np.min(move[st])))
+                j = int(stretch[np.argmin(score[stretch])])
+                candidate = (0, float(move[j]), 0.0, i, j)
+            elif allowed.any():
+                indices = np.flatnonzero(allowed)
+                j = int(indices[np.lexsort((move[indices], np.round(score[indices], 9)))[0]])  # ties: the smaller move
+                candidate = (1, float(score[j]), float(move[j]), i, j)
+            else:
+                continue
+            if best is None or candidate[:3] < best[:3]:
+                best = candidate
+        return best
+
+    def stays(best):  # no best point, or a round's own (within half a grid step: the rounds' points went
+        # through real units and back)
+        return best is None or any(abs(grid[best[4]] - at[r["round"]][best[3]]) < 0.5 / (LINE_POINTS - 1) for r in done)
     plain = False
-    best = _best_on_lines(job, lines, u0, at, done, surrogates, feasibility, grid, factor, closest, below, above, plain)
-    if factor is not None and stays(best):  # the shifted surrogate stays put: the reference means' own line
+    best = choose(plain)
+    if factor is not None and len(done) > 1 and stays(best):  # the shifted surrogate stays put: the means' own line
         plain = True
-        best = _best_on_lines(job, lines, u0, at, done, surrogates, feasibility, grid, factor, closest, below, above,
-                              plain)
+        best = choose(plain)
     if stays(best):
         return None  # no line allows a move to a new point
     meets, _, _, i, j = best
@@ -479,55 +526,6 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
         how = (f"{spec.name} {point[spec.key]:.4g} on the line, where {curve} predicts {verdict}"
                + (" between the rounds that bracket it" if below and above else ""))
     return point, how, spec.key
-
-
-def _best_on_lines(job: _Job, lines, u0, at: dict, done: list, surrogates: dict, feasibility, grid, factor,
-                   closest: dict, below: list, above: list, plain: bool):
-    """:func:`line_step`'s choice over ``lines``: (0 if within tolerance else 1, move or
-    miss, move, factor index, grid index) of the best point, None where no point is allowed."""
-    first = job.targets[0]
-    best = None
-    for i in lines:
-        line = np.tile(u0, (LINE_POINTS, 1))
-        line[:, i] = grid
-        x = np.array([at[r["round"]][i] for r in done])
-        misses = []
-        for t in job.targets:
-            means = np.array([r["reference"]["responses"][t.name]["mean"] for r in done])
-            if plain:  # the reference means' straight line along the factor
-                slope, intercept = np.polyfit(x, means, 1)
-                predicted = intercept + slope * grid
-            else:  # the quick surrogate, shifted by an offset that is a straight line along the factor
-                offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
-                slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
-                predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
-            misses.append((predicted - t.target) / t.tolerance)
-        misses = np.array(misses)
-        score = np.sum(misses ** 2, axis=0)
-        allowed = np.ones(LINE_POINTS, bool) if feasibility is None else feasibility.probability(line) >= 0.5
-        if factor is not None and below and above:  # bracketed: stay between the closest rounds on either side
-            a, b = (at[max(below, key=lambda r: _signed_miss(r, first))["round"]][i],
-                    at[min(above, key=lambda r: _signed_miss(r, first))["round"]][i])
-            allowed &= (grid >= min(a, b) - 1e-9) & (grid <= max(a, b) + 1e-9)
-        elif factor is not None:  # extrapolated: at most one span of the rounds beyond them
-            allowed &= (grid >= x.min() - np.ptp(x) - 1e-9) & (grid <= x.max() + np.ptp(x) + 1e-9)
-        anchor = at[closest["round"]][i] if factor is not None else u0[i]
-        move = np.abs(grid - anchor)
-        within = np.flatnonzero(allowed & np.all(np.abs(misses) <= 1.0, axis=0))
-        if within.size:
-            stretches = np.split(within, np.flatnonzero(np.diff(within) > 1) + 1)
-            stretch = min(stretches, key=lambda st: float(np.min(move[st])))
-            j = int(stretch[np.argmin(score[stretch])])
-            candidate = (0, float(move[j]), 0.0, i, j)
-        elif allowed.any():
-            indices = np.flatnonzero(allowed)
-            j = int(indices[np.lexsort((move[indices], np.round(score[indices], 9)))[0]])  # ties: the smaller move
-            candidate = (1, float(score[j]), float(move[j]), i, j)
-        else:
-            continue
-        if best is None or candidate[:3] < best[:3]:
-            best = candidate
-    return best
 
 
 def _quick_fit(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list, dict]:
