@@ -454,6 +454,11 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
     first = job.targets[0]
     below = [r for r in done if _signed_miss(r, first) < 0]
     above = [r for r in done if _signed_miss(r, first) > 0]
+    bracket = ((max(below, key=lambda r: _signed_miss(r, first)), min(above, key=lambda r: _signed_miss(r, first)))
+               if factor is not None and below and above else None)  # the closest rounds on either side
+    at_rounds = np.array([at[r["round"]] for r in done])
+    means = {t.name: np.array([r["reference"]["responses"][t.name]["mean"] for r in done]) for t in job.targets}
+    offsets = {t.name: means[t.name] - surrogates[t.name].predict(at_rounds)[0] for t in job.targets}
 
     def choose(plain: bool):
         """(0 if within tolerance else 1, move or miss, move, factor index, grid index) of the
@@ -462,24 +467,22 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
         for i in lines:
             line = np.tile(u0, (LINE_POINTS, 1))
             line[:, i] = grid
-            x = np.array([at[r["round"]][i] for r in done])
+            x = at_rounds[:, i]
             misses = []
             for t in job.targets:
-                means = np.array([r["reference"]["responses"][t.name]["mean"] for r in done])
                 if plain:  # the reference means' straight line along the factor
-                    slope, intercept = np.polyfit(x, means, 1)
+                    slope, intercept = np.polyfit(x, means[t.name], 1)
                     predicted = intercept + slope * grid
                 else:  # the quick surrogate, shifted by an offset that is a straight line along the factor
-                    offsets = means - surrogates[t.name].predict(np.array([at[r["round"]] for r in done]))[0]
-                    slope, intercept = np.polyfit(x, offsets, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(offsets)))
+                    o = offsets[t.name]
+                    slope, intercept = np.polyfit(x, o, 1) if np.ptp(x) > 0 else (0.0, float(np.mean(o)))
                     predicted = surrogates[t.name].predict(line)[0] + intercept + slope * grid
                 misses.append((predicted - t.target) / t.tolerance)
             misses = np.array(misses)
             score = np.sum(misses ** 2, axis=0)
             allowed = np.ones(LINE_POINTS, bool) if feasibility is None else feasibility.probability(line) >= 0.5
-            if factor is not None and below and above:  # bracketed: stay between the closest rounds on either side
-                a, b = (at[max(below, key=lambda r: _signed_miss(r, first))["round"]][i],
-                        at[min(above, key=lambda r: _signed_miss(r, first))["round"]][i])
+            if bracket:  # bracketed: stay between the closest rounds on either side
+                a, b = (at[r["round"]][i] for r in bracket)
                 allowed &= (grid >= min(a, b) - 1e-9) & (grid <= max(a, b) + 1e-9)
             elif factor is not None:  # extrapolated: at most one span of the rounds beyond them
                 allowed &= (grid >= x.min() - np.ptp(x) - 1e-9) & (grid <= x.max() + np.ptp(x) + 1e-9)
