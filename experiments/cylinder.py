@@ -17,7 +17,10 @@ Dimensions (a 0 in the configuration means "derive it"):
 * lift: at ``lift_speed_m_s`` until the rim is ``clearance_grain_diameters`` largest grains
   above the highest grain; the cylinder is then taken away (its wall switched off).  A
   cohesive soil that stands: once the rim is one diameter above the plate with the soil at
-  rest and no grain outside the wall, the lift ends there and the result is a ``plug``.
+  rest and no grain outside the wall, the lift ends there and the result is a ``plug``; one
+  that the cylinder carries up with it (held by its friction, or adhesion, on the wall): once
+  the soil's top has risen ``CARRIED_GRAIN_DIAMETERS`` largest grains above the settled fill,
+  the lift ends there and the result is a ``plug`` too.
 
 ``sector_deg = 90`` simulates a quarter of the test: the quarter x > 0, y > 0 of the charge
 (``particles.count`` is the whole test's, a quarter of it is simulated) between two
@@ -45,6 +48,7 @@ SECTORS_DEG = (360.0, 90.0)
 SYMMETRY = "symmetry"  # material of the symmetry walls (added to the materials by the test)
 LIFT_CHECK_S = 0.005  # simulated time between checks of the rim during the lift
 STANDING_RIM_DIAMETERS = 1.0  # lifted this many diameters with nothing run out and at rest: it stands
+CARRIED_GRAIN_DIAMETERS = 2.0  # the soil's top risen this many largest grains above the fill: carried
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,8 @@ def form_heap(sim, setup, geometry: CylinderSpec, *, label: str, progress: bool,
     clear_at = geometry.clearance_grain_diameters * d_max
     curve = []
     standing = {"at_rim_m": None}
+    carried = {"at_rim_m": None, "top_m": None}
+    carried_top = fill_top + CARRIED_GRAIN_DIAMETERS * d_max
     still = SettleMonitor(setup.fill.settle_speed_m_s, 0.0)
 
     lift_s = (geometry.height_m + clear_at) / geometry.lift_speed_m_s
@@ -184,6 +190,9 @@ def form_heap(sim, setup, geometry: CylinderSpec, *, label: str, progress: bool,
         if rim > STANDING_RIM_DIAMETERS * geometry.diameter_m and still.update(s) and not _ran_out(s, geometry, d_max):
             standing["at_rim_m"] = rim  # lifted a diameter and more, and nothing ran out: it stands
             return True
+        if top > carried_top:
+            carried.update(at_rim_m=rim, top_m=top)  # the soil rises with the cylinder
+            return True
         return rim > top + clear_at or rim > geometry.height_m
 
     try:
@@ -191,7 +200,8 @@ def form_heap(sim, setup, geometry: CylinderSpec, *, label: str, progress: bool,
     finally:
         bar.done()
     sim.set_wall_motion(WALL, velocity_m_s=(0.0, 0.0, 0.0))
-    cleared = standing["at_rim_m"] is not None or (curve[-1][1] > _highest_top(sim) + clear_at if curve else False)
+    cleared = (standing["at_rim_m"] is not None or carried["at_rim_m"] is not None
+               or (curve[-1][1] > _highest_top(sim) + clear_at if curve else False))
     sim.set_wall_enabled(WALL, False)  # taken away
     lift_end_s = sim.time_s
     monitor = settle(sim, setup.run, label=f"{label} heap", progress=progress, recorder=recorder)
@@ -204,6 +214,7 @@ def form_heap(sim, setup, geometry: CylinderSpec, *, label: str, progress: bool,
             "fill_packing_fraction": _packing_fraction(sim, geometry, fill_top),
             "lift_end_s": lift_end_s, "lift_s": lift_end_s - fill_end_s,
             "stood_at_rim_height_m": standing["at_rim_m"],
+            "carried_at_rim_height_m": carried["at_rim_m"], "carried_top_m": carried["top_m"],
             "lift_curve": {"time_s": t.tolist(), "rim_height_m": rim.tolist(), "soil_top_m": top.tolist(),
                            "wall_force_z_n": force.tolist()},
             "clog_message": ""}

@@ -264,6 +264,12 @@ def run_repose(config: dict, out_dir: str | Path | None = None, record: str | Pa
         message = (f"the soil stood as a column: with the cylinder lifted {1e3 * formed['stood_at_rim_height_m']:.0f} mm "
                    f"(more than its diameter) it was at rest and none had run out; a cohesive plug, not an "
                    f"angle of repose")
+    elif apparatus is cylinder and formed.get("carried_at_rim_height_m") is not None:
+        status, angle = "plug", None
+        message = (f"the soil rose with the cylinder: with the rim lifted {1e3 * formed['carried_at_rim_height_m']:.0f} "
+                   f"mm its top stood at {1e3 * formed['carried_top_m']:.0f} mm, "
+                   f"{1e3 * (formed['carried_top_m'] - formed['fill_height_m']):.0f} mm above the settled fill "
+                   f"(the wall carries a cohesive column); a plug, not an angle of repose")
     elif (apparatus is cylinder and status == "heap"
           and cylinder.stood(geometry, md.get("base_radius_m"), setup.particles.largest_diameter_m)):
         status, angle = "plug", None

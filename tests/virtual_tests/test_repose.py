@@ -97,6 +97,7 @@ def test_lifted_cylinder_forms_a_measured_heap(cylinder_heap):
     # the inserted lattice settled into a denser packing inside the cylinder
     assert 0.3 < result["fill_packing_fraction"] < 0.65
     assert result["fill_height_m"] < 0.8 * g["height_m"]
+    assert result["stood_at_rim_height_m"] is None and result["carried_at_rim_height_m"] is None
     # lifted at the set speed until the rim cleared the highest grain by one grain diameter
     curve = result["lift_curve"]
     t, rim = np.array(curve["time_s"]), np.array(curve["rim_height_m"])
@@ -152,6 +153,26 @@ def test_cohesive_column_that_stands_is_a_plug_not_an_angle():
     assert result["status"] == "plug" and result["angle_of_repose_deg"] is None
     assert "plug" in result["message"]
     assert result["measurement"]["base_radius_m"] < result["geometry"]["diameter_m"] / 2 + 0.004
+
+
+@pytest.mark.slow
+def test_soil_the_cylinder_carries_up_is_a_plug_found_at_once():
+    """Soil that sticks to the glass (1 J/m^2 soil-glass and soil-soil): the wall lifts the
+    whole column, so its top rises with the rim; the lift ends once it has risen two largest
+    grains, not after the wall's whole height (a saline-soil screen run carried its column
+    300 mm, 7 s simulated, before it fell out)."""
+    config = default_config("quick", overrides=CYLINDER + ["soil-soil.surface_energy_j_m2=1.0",
+                                                           "soil-glass.surface_energy_j_m2=1.0"], seed=2)
+    result = run_repose(config, progress=False)
+    assert result["status"] == "plug" and result["angle_of_repose_deg"] is None
+    assert "rose with the cylinder" in result["message"] and result["stood_at_rim_height_m"] is None
+    d_max = 2e-3
+    rise = result["carried_top_m"] - result["fill_height_m"]
+    assert 2 * d_max < rise < 3 * d_max
+    curve = result["lift_curve"]
+    rim, top = np.array(curve["rim_height_m"]), np.array(curve["soil_top_m"])
+    assert top[-1] - top[0] == pytest.approx(rim[-1] - rim[0], abs=0.25 * d_max)  # carried: it rose as the rim did
+    assert result["carried_at_rim_height_m"] == pytest.approx(rim[-1]) and rim[-1] < 3 * d_max
 
 
 def test_dimensionless_numbers_against_hand_computation():
