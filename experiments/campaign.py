@@ -3,8 +3,11 @@
 * **Folder** (:class:`CampaignFolder`): ``campaign.json`` holds the campaign's *identity*, a
   fingerprint of everything that changes a run (strategy, factors and ranges, responses and
   targets, the resolved configuration of every test -- preset materials, fidelity and ``--set``
-  values included --, replicates, design, the package version).  Opening a folder with the same
-  identity resumes it; any other identity is refused, naming what differs.  A lock
+  values included --, replicates, design, the package version, and the fingerprint of the code a
+  run's result depends on: :func:`code_fingerprint`).  Opening a folder with the same identity
+  resumes it; any other identity is refused, naming what differs.  A resumed campaign reuses a
+  finished run only where the log holds it at the point, seed and kind the campaign plans for
+  its id (else it is refused: the code that plans the runs changed).  A lock
   (``.lock``, released when the process ends, however it ends) keeps a second process out.
 * **Run log** (:class:`RunLog`): ``runs.jsonl`` gets one line per finished attempt, written and
   fsynced at once, each with a CRC32 of its record; a line cut by a crash (or damaged) fails
@@ -82,6 +85,35 @@ def _version() -> str:
         return "unknown"
 
 
+# Modules of soil_dem.experiments that plan campaigns, reduce lab data and write reports but do not
+# change a virtual test's result.  Everything else in the package (the engine, the virtual tests and
+# their helpers, a new test module too) is the code a run's result depends on.
+ORCHESTRATION = frozenset({"__init__.py", "bayes.py", "bench_command.py", "calibrate.py", "calibrate_command.py",
+                           "campaign.py", "cli.py", "export_command.py", "lammps_decks.py", "pipeline.py",
+                           "plotting.py", "repose_study.py", "rsm_analysis.py", "rsm_command.py"})
+
+
+def code_fingerprint(engine_dir: str | Path | None = None, experiments_dir: str | Path | None = None) -> str:
+    """A hash of the source of the code a run's result depends on: every module of the engine
+    (``soil_dem``) and of ``soil_dem.experiments`` except :data:`ORCHESTRATION` and the lab
+    reduction (``lab/``), by path relative to its package (the same in a checkout and a wheel)."""
+    import hashlib
+    if engine_dir is None or experiments_dir is None:
+        import soil_dem
+        import soil_dem.experiments as experiments
+        engine_dir, experiments_dir = Path(soil_dem.__file__).parent, Path(experiments.__file__).parent
+    engine_dir, experiments_dir = Path(engine_dir).resolve(), Path(experiments_dir).resolve()
+    files = [("soil_dem/" + p.relative_to(engine_dir).as_posix(), p) for p in engine_dir.rglob("*.py")
+             if experiments_dir not in p.resolve().parents]
+    files += [("experiments/" + rel, p) for p in experiments_dir.rglob("*.py")
+              if (rel := p.relative_to(experiments_dir).as_posix()) not in ORCHESTRATION and not rel.startswith("lab/")]
+    digest = hashlib.sha256()
+    for name, path in sorted(files):
+        if "__pycache__" not in name:
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
 def _canonical(value):
     return json.loads(json.dumps(value, sort_keys=True, default=json_default))
 
@@ -112,7 +144,7 @@ class CampaignFolder:
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock = self._take_lock()
         try:
-            self.identity = _canonical(dict(identity, soil_dem_version=_version()))
+            self.identity = _canonical(dict(identity, soil_dem_version=_version(), code=code_fingerprint()))
             self.fingerprint = f"{zlib.crc32(json.dumps(self.identity, sort_keys=True).encode()):08x}"
             self._check_identity()
             atomic_write_json(self.path / "campaign.json", {
@@ -499,6 +531,7 @@ def execute(specs: list, worker: Callable, args: tuple, log: RunLog, *, workers:
     if workers < 1:
         raise ValueError(f"--workers {workers}: must be >= 1")
     done = log.done(max_attempts)
+    _check_reused(specs, log, done)
     pending = [s for s in specs if s.run_id not in done]
     bar = _Bar(len(specs), len(specs) - len(pending), label, progress, status)
     try:
@@ -515,6 +548,25 @@ def execute(specs: list, worker: Callable, args: tuple, log: RunLog, *, workers:
         raise Interrupted(f"interrupted: the {kept} finished runs are kept in {log.folder}; run the same "
                           "command again to resume") from None
     bar.finish()
+
+
+def _check_reused(specs: list, log: RunLog, done: set) -> None:
+    """Refuse to reuse a finished run that the log holds at another point, seed or kind than
+    the campaign now plans for its id."""
+    rows = {row["run_id"]: row for row in log.rows}
+    for spec in specs:
+        row = rows.get(spec.run_id)
+        if spec.run_id not in done or row is None:
+            continue
+        keys = [k for k in log.factor_keys if k in spec.point]
+        held = {k: row.get(k) for k in keys}
+        planned = {k: _cell(spec.point[k]) for k in keys}
+        if held != planned or row.get("seed") != spec.seed or row.get("kind") != spec.kind:
+            def text(point, seed, kind):
+                return ", ".join(f"{k} = {v}" for k, v in point.items()) + f", seed {seed}, kind {kind}"
+            raise ValueError(f"{log.folder}: run {spec.run_id} is held at ({text(held, row.get('seed'), row.get('kind'))}) "
+                             f"but this campaign plans it at ({text(planned, spec.seed, spec.kind)}): the code "
+                             "that plans the runs has changed since; give another --out to start afresh")
 
 
 def _retry(spec: PlannedRun, outcome: dict, log: RunLog, max_attempts: int) -> bool:

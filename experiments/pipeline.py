@@ -73,7 +73,7 @@ DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.
 SCREEN_MARGIN_DEG = 5.0  # how far below the reference the quick fidelity is taken to read (README: size convergence
 # measured 1.6 and 3.9 deg without and near-target cohesion, but 12.1 deg at Bo 0.3)
 SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
-REFERENCE_ROUNDS = 3  # most reference rounds: the quick optimum, then steps on one factor's line
+REFERENCE_ROUNDS = 4  # most reference rounds: the quick optimum, then steps on one factor's line
 REFERENCE_SEEDS = 3  # fewest seeds of a reference round
 MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
 LINE_POINTS = 401  # grid of a one-factor line of the line step (unit resolution 1 / 400)
@@ -427,8 +427,12 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
       of the rounds beyond them.  Where that prediction picks a round's own point (on the
       saline soil the quick surrogate near the optimum is a spike, 44 to 29 deg within 0.1 of
       the surface-energy axis where its seeds crowd, and the offset's line through two rounds
-      then cancels it), a straight line through the rounds' reference means along the line
-      takes over (a plain regula falsi or secant).
+      then cancels it), or steps back from the round closest to the target towards the others
+      while they all read on the same side of the target (on a monotone response the target
+      lies beyond the closest round; on the saline soil a fourth step went back between the
+      second and third rounds), a straight line through the rounds' reference means along the
+      line takes over (a plain regula falsi or secant), stepping onwards past the closest
+      round (at least one grid step).
 
     On a line the step goes to the best-predicted point of the stretch within tolerance nearest
     the round closest to the targets (where the prediction crosses the target, for one
@@ -450,6 +454,7 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
     ok = np.array([r["status"] == "ok" for r in rows], bool)
     feasibility = Feasibility(unit, ok, seed=job.seed) if len(ok) and not ok.all() else None
     grid = np.linspace(0.0, 1.0, LINE_POINTS)
+    half_step = 0.5 / (LINE_POINTS - 1)
     closest = min(done, key=lambda r: _miss(job, r))
     first = job.targets[0]
     below = [r for r in done if _signed_miss(r, first) < 0]
@@ -486,6 +491,8 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
                 allowed &= (grid >= min(a, b) - 1e-9) & (grid <= max(a, b) + 1e-9)
             elif factor is not None:  # extrapolated: at most one span of the rounds beyond them
                 allowed &= (grid >= x.min() - np.ptp(x) - 1e-9) & (grid <= x.max() + np.ptp(x) + 1e-9)
+                if plain:  # and onwards (see stalls)
+                    allowed &= onwards(i)
             anchor = at[closest["round"]][i] if factor is not None else u0[i]
             move = np.abs(grid - anchor)
             within = np.flatnonzero(allowed & np.all(np.abs(misses) <= 1.0, axis=0))
@@ -504,12 +511,26 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
                 best = candidate
         return best
 
+    def onwards(i):
+        """Grid points past the round closest to the target, away from the other rounds, where
+        they all lie on one side of it (unbracketed, every round reads on the same side of the
+        target: on a monotone response it lies beyond the closest one); else every point."""
+        x, c = at_rounds[:, i], at[closest["round"]][i]
+        if len(done) > 1 and not bracket and np.all(x <= c + 1e-9):
+            return grid > c + half_step
+        if len(done) > 1 and not bracket and np.all(x >= c - 1e-9):
+            return grid < c - half_step
+        return np.ones(LINE_POINTS, bool)
+
     def stays(best):  # no best point, or a round's own (within half a grid step: the rounds' points went
         # through real units and back)
-        return best is None or any(abs(grid[best[4]] - at[r["round"]][best[3]]) < 0.5 / (LINE_POINTS - 1) for r in done)
+        return best is None or any(abs(grid[best[4]] - at[r["round"]][best[3]]) < half_step for r in done)
+
+    def stalls(best):  # stays, or steps back towards rounds that all read on the same side of the target
+        return stays(best) or (factor is not None and not onwards(best[3])[best[4]])
     plain = False
     best = choose(plain)
-    if factor is not None and len(done) > 1 and stays(best):  # the shifted surrogate stays put: the means' own line
+    if factor is not None and len(done) > 1 and stalls(best):  # the shifted surrogate stalls: the means' own line
         plain = True
         best = choose(plain)
     if stays(best):

@@ -16,11 +16,13 @@ from locations import REPO_ROOT, TESTS_DIR
 
 from soil_dem.experiments.campaign import (
     MAX_ATTEMPTS,
+    ORCHESTRATION,
     CampaignFolder,
     Interrupted,
     PlannedRun,
     RunLog,
     check_output_folder,
+    code_fingerprint,
     execute,
     worker_threads,
 )
@@ -96,6 +98,57 @@ def test_campaign_identity_resumes_the_same_and_refuses_another(tmp_path):
     (foreign / "runs.csv").write_text("run_id,kind\n")
     with pytest.raises(ValueError, match="without a campaign identity"):
         CampaignFolder(foreign, identity)
+
+
+def test_a_campaign_resumes_only_under_the_code_that_made_its_runs(tmp_path, monkeypatch):
+    from soil_dem.experiments import campaign
+    identity = {"strategy": "ccd", "configs": {"t": {"x": 1}}}
+    with CampaignFolder(tmp_path, identity):
+        pass
+    assert json.loads((tmp_path / "campaign.json").read_text())["identity"]["code"] == code_fingerprint()
+    (tmp_path / "runs.jsonl").write_text("")
+    monkeypatch.setattr(campaign, "code_fingerprint", lambda: "0123456789abcdef")  # the engine was edited
+    with pytest.raises(ValueError, match=r'holds another campaign \(it differs in: code: .* -> "0123456789abcdef"'):
+        CampaignFolder(tmp_path, identity)
+
+
+def test_the_code_fingerprint_follows_the_engine_and_the_virtual_tests_not_the_orchestration(tmp_path):
+    import shutil
+
+    import soil_dem
+    import soil_dem.experiments as experiments
+    engine, tests = tmp_path / "soil_dem", tmp_path / "experiments"
+    shutil.copytree(Path(soil_dem.__file__).parent, engine, ignore=shutil.ignore_patterns("__pycache__", "experiments"))
+    shutil.copytree(Path(experiments.__file__).parent, tests, ignore=shutil.ignore_patterns("__pycache__"))
+    base = code_fingerprint(engine, tests)
+    assert base == code_fingerprint()  # by relative path: the copy is the same code
+    assert "pipeline.py" in ORCHESTRATION and "cylinder.py" not in ORCHESTRATION
+    for edited in (tests / "pipeline.py", tests / "lab" / "__init__.py"):  # plans and reduces, runs nothing
+        edited.write_text(edited.read_text() + "\n# edited\n")
+        assert code_fingerprint(engine, tests) == base
+    for edited in (tests / "cylinder.py", engine / "contact" / "jkr.py"):
+        before = edited.read_text()
+        edited.write_text(before + "\n# edited\n")
+        assert code_fingerprint(engine, tests) != base, edited
+        edited.write_text(before)
+    (tests / "new_test.py").write_text("# a new virtual test module\n")
+    assert code_fingerprint(engine, tests) != base
+
+
+def test_a_finished_run_is_reused_only_at_the_point_it_was_made(tmp_path):
+    log = RunLog.open(tmp_path, ["x"], [])
+    execute(_specs(3)[1:], square, (0.0,), log, workers=1, progress=False)
+    moved = [PlannedRun("r1", "design", 1, {"x": 0.5}), PlannedRun("r2", "design", 2, {"x": 1.0})]
+    with pytest.raises(ValueError, match=r"run r1 is held at \(x = 0.0, seed 1, kind design\) but this campaign "
+                                         r"plans it at \(x = 0.5, seed 1, kind design\).*another --out"):
+        execute(moved, square, (0.0,), RunLog.open(tmp_path, ["x"], []), workers=1, progress=False)
+    reseeded = [PlannedRun("r1", "design", 7, {"x": 0.0})]
+    with pytest.raises(ValueError, match="seed 7"):
+        execute(reseeded, square, (0.0,), RunLog.open(tmp_path, ["x"], []), workers=1, progress=False)
+    calls = []
+    execute(_specs(4)[1:], lambda spec, off: calls.append(spec.run_id) or square(spec, off), (0.0,),
+            RunLog.open(tmp_path, ["x"], []), workers=1, progress=False)
+    assert calls == ["r3"]  # the same plan: r1 and r2 reused
 
 
 @pytest.mark.slow

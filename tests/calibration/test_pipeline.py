@@ -323,3 +323,38 @@ def test_later_line_steps_fall_back_on_the_reference_means_where_the_surrogate_s
     point, how, _ = pipeline.line_step(job, rounds, box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.46), rel=1e-9)
     assert "a straight line through the reference means of rounds 1, 2 predicts the least miss" in how
+
+
+class _Dip(_Linear):
+    """A quick surrogate flat at 20 deg but for a narrow dip to 10 deg at u = 0.475 of the
+    surface-energy axis, between two rounds' points."""
+
+    def predict(self, unit):
+        unit = np.atleast_2d(unit)
+        return 20.0 - 10.0 * np.exp(-((unit[:, 3] - 0.475) / 0.01) ** 2), np.zeros(len(unit))
+
+
+def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkeypatch):
+    from soil_dem.experiments import pipeline
+    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 0.0])
+    box, unit, rows, _ = pipeline._quick_fit(job, box_spec)
+    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows,
+                                                                 {"angle_of_repose_deg": _Dip(0.0, [0] * 4)}))
+    centre = _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+    line = "soil-soil.surface_energy_j_m2"
+    # three rounds walking down the line, all above the target (42.0, 40.4, 38.1 deg at u = 0.5, 0.48,
+    # 0.46, as the saline soil's did): the dip shifted by the offsets' line predicts 36.6 at u = 0.4675,
+    # between the second and third rounds, a step back; the means' straight line (97.5 deg per unit)
+    # meets it at u = 0.4434, onwards
+    rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4), factor=line),
+              dict(_round(2, _on_line(centre, box_spec, 0.46), 38.1), factor=line)]
+    point, how, _ = pipeline.line_step(job, rounds, box_spec)
+    u = np.log(point[line] / box_spec[line][0]) / np.log(box_spec[line][1] / box_spec[line][0])
+    fit = np.polyfit([0.5, 0.48, 0.46], [42.0, 40.4, 38.1], 1)
+    assert u == pytest.approx(round((36.6 - fit[1]) / fit[0] * 400) / 400, abs=1e-9) and u < 0.46
+    assert "a straight line through the reference means of rounds 1, 2, 3 predicts the target" in how
+    # the same rounds reading below the target (34.0, 35.0, 36.0: rising towards it) go on past the third
+    low = [dict(r, reference={"responses": {"angle_of_repose_deg": {"mean": m}}})
+           for r, m in zip(rounds, (34.0, 35.0, 36.0))]
+    point, _, _ = pipeline.line_step(job, low, box_spec)
+    assert point[line] < _on_line(centre, box_spec, 0.46)[line]
