@@ -47,8 +47,8 @@ def _truth(point: dict) -> float:
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pipeline_recovers_the_reference_answer_despite_an_offset_that_changes_over_the_box(tmp_path, seed):
-    # measured over seeds 1-10 (not a test): 9 of 10 calibrated in 3 rounds, 16.3 quick and 7.8 reference
-    # runs on average, here; 9 of 10 with a constant offset (spread 0)
+    # measured over seeds 1-10 (not a test): 10 of 10 calibrated in at most 4 rounds (9 of 10 in 3), 16.3
+    # quick and 8.1 reference runs on average, here; 10 of 10 with a constant offset (spread 0)
     report = _run(tmp_path, seed, extra=(f"synthetic.quick_offset_spread_deg={SPREAD}",))
     assert report["calibrated"], report["message"]
     final = report["verification"]
