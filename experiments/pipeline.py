@@ -142,11 +142,13 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
                 "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
                 "reference_seeds": reference_seeds,
-                "reference_rounds": reference_rounds,
                 "screen_margin": screen_margin,
                 "configs": {n: b for n, (_, b, _) in plan.items()},
                 "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()}}
-    with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference}) as folder:
+    # the most rounds is not part of the identity: it changes no run, so a campaign resumed with
+    # more rounds reuses its rounds and adds the next (the reuse check refuses a changed plan)
+    with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
+                                        "reference_rounds": reference_rounds}) as folder:
         extra = ["test", "test_status", *names]
         for test, _, _ in list(plan.values()) + list(reference_plan.values()):
             extra += [c for c in test.extra_columns if c not in extra]

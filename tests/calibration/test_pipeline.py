@@ -358,3 +358,20 @@ def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkey
            for r, m in zip(rounds, (34.0, 35.0, 36.0))]
     point, _, _ = pipeline.line_step(job, low, box_spec)
     assert point[line] < _on_line(centre, box_spec, 0.46)[line]
+
+
+@pytest.mark.slow
+def test_a_campaign_resumed_with_more_reference_rounds_adds_rounds_and_redoes_nothing(tmp_path):
+    def run(rounds):
+        return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
+                                  tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False, reference_rounds=rounds,
+                                  overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
+    first = run(1)
+    assert len(first["rounds"]) == 1 and not first["calibrated"]  # 0.2 deg is finer than round 1 reads
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    second = run(2)
+    assert len(second["rounds"]) == 2 and second["rounds"][0] == first["rounds"][0]
+    added = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert added[:len(lines)] == lines  # every run of the first invocation reused, none redone
+    assert sorted(json.loads(line)["record"]["run_id"] for line in added[len(lines):]) == ["ref1s0", "ref1s1", "ref1s2"]
+    assert json.loads((tmp_path / "campaign.json").read_text())["reference_rounds"] == 2
