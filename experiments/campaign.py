@@ -109,8 +109,7 @@ def code_fingerprint(engine_dir: str | Path | None = None, experiments_dir: str 
               if (rel := p.relative_to(experiments_dir).as_posix()) not in ORCHESTRATION and not rel.startswith("lab/")]
     digest = hashlib.sha256()
     for name, path in sorted(files):
-        if "__pycache__" not in name:
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+        digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
 
 
@@ -562,11 +561,13 @@ def _check_reused(specs: list, log: RunLog, done: set) -> None:
         held = {k: row.get(k) for k in keys}
         planned = {k: _cell(spec.point[k]) for k in keys}
         if held != planned or row.get("seed") != spec.seed or row.get("kind") != spec.kind:
-            def text(point, seed, kind):
-                return ", ".join(f"{k} = {v}" for k, v in point.items()) + f", seed {seed}, kind {kind}"
-            raise ValueError(f"{log.folder}: run {spec.run_id} is held at ({text(held, row.get('seed'), row.get('kind'))}) "
-                             f"but this campaign plans it at ({text(planned, spec.seed, spec.kind)}): the code "
+            raise ValueError(f"{log.folder}: run {spec.run_id} is held at ({_where(held, row.get('seed'), row.get('kind'))}) "
+                             f"but this campaign plans it at ({_where(planned, spec.seed, spec.kind)}): the code "
                              "that plans the runs has changed since; give another --out to start afresh")
+
+
+def _where(point: dict, seed, kind) -> str:
+    return ", ".join(f"{k} = {v}" for k, v in point.items()) + f", seed {seed}, kind {kind}"
 
 
 def _retry(spec: PlannedRun, outcome: dict, log: RunLog, max_attempts: int) -> bool:

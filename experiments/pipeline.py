@@ -518,10 +518,11 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
         they all lie on one side of it (unbracketed, every round reads on the same side of the
         target: on a monotone response it lies beyond the closest one); else every point."""
         x, c = at_rounds[:, i], at[closest["round"]][i]
-        if len(done) > 1 and not bracket and np.all(x <= c + 1e-9):
-            return grid > c + half_step
-        if len(done) > 1 and not bracket and np.all(x >= c - 1e-9):
-            return grid < c - half_step
+        if len(done) > 1 and not bracket:
+            if np.all(x <= c + 1e-9):
+                return grid > c + half_step
+            if np.all(x >= c - 1e-9):
+                return grid < c - half_step
         return np.ones(LINE_POINTS, bool)
 
     def stays(best):  # no best point, or a round's own (within half a grid step: the rounds' points went

@@ -299,6 +299,16 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
     assert how.endswith("predicts the least miss")
 
 
+def _surrogate_line_job(monkeypatch, surrogate):
+    """A line-step job whose quick surrogate is ``surrogate``, and the box centre with the surface
+    energy at u = 0.5."""
+    from soil_dem.experiments import pipeline
+    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 0.0])
+    box, unit, rows, _ = pipeline._quick_fit(job, box_spec)
+    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows, {"angle_of_repose_deg": surrogate}))
+    return job, box_spec, _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+
+
 class _Spike(_Linear):
     """A quick surrogate steep near the middle of the surface-energy axis only (300 deg per unit
     within 0.02 of it, flat beyond), as the saline soil's was where its seeds crowded."""
@@ -310,11 +320,7 @@ class _Spike(_Linear):
 
 def test_later_line_steps_fall_back_on_the_reference_means_where_the_surrogate_stays_put(monkeypatch):
     from soil_dem.experiments import pipeline
-    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 0.0])
-    box, unit, rows, _ = pipeline._quick_fit(job, box_spec)
-    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows,
-                                                                 {"angle_of_repose_deg": _Spike(0.0, [0] * 4)}))
-    centre = _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+    job, box_spec, centre = _surrogate_line_job(monkeypatch, _Spike(0.0, [0] * 4))
     # rounds of 42.0 and 40.4 deg at u = 0.5 and 0.48: the spike shifted through both predicts its least
     # miss at the second round's own point; the means' straight line (80 deg per unit) meets 36.6 at
     # u = 0.4325, beyond one span (0.02) of the rounds, so the step goes to u = 0.46
@@ -336,11 +342,7 @@ class _Dip(_Linear):
 
 def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkeypatch):
     from soil_dem.experiments import pipeline
-    job, box_spec = _line_job(monkeypatch, [0.0, 0.0, 0.0, 0.0])
-    box, unit, rows, _ = pipeline._quick_fit(job, box_spec)
-    monkeypatch.setattr(pipeline, "_quick_fit", lambda job, spec: (box, unit, rows,
-                                                                 {"angle_of_repose_deg": _Dip(0.0, [0] * 4)}))
-    centre = _on_line({k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}, box_spec, 0.5)
+    job, box_spec, centre = _surrogate_line_job(monkeypatch, _Dip(0.0, [0] * 4))
     line = "soil-soil.surface_energy_j_m2"
     # three rounds walking down the line, all above the target (42.0, 40.4, 38.1 deg at u = 0.5, 0.48,
     # 0.46, as the saline soil's did): the dip shifted by the offsets' line predicts 36.6 at u = 0.4675,
