@@ -361,6 +361,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
     final = final or min(rounds, key=lambda r: _miss(job, r))
     report["verification"] = final
+    report["line"] = line_summary(job, rounds)
     report["calibrated"] = bool(final["reference"]["within_tolerance"])
     report["optimum"] = final["point"]
     parts = "; ".join(f"{n} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; target {v['target']:g} +- "
@@ -373,6 +374,12 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
                              f"fidelity, outside the tolerance after {len(rounds)} verification round(s)"
                              + ("" if len(rounds) < 2 else " (the best point is the round closest to the target)"))
+        meets = [f"{n} at {ln['factor'].replace('soil-soil.', '')} {ln['crossing']:.3g} ({ln['crossing_low']:.3g}-"
+                 f"{ln['crossing_high']:.3g} within 2 standard errors)" for n, ln in report["line"].items()
+                 if ln.get("crossing") is not None]
+        if meets:
+            report["message"] += ("; the straight line through the reference runs on the line meets the target of "
+                                  + "; ".join(meets) + " (report.md: the line)")
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -381,6 +388,78 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["resolution_note"] = ("the verification cannot resolve the tolerance (" + "; ".join(coarse)
                                      + "): more reference seeds (--reference-seeds) or a larger heap would narrow it")
         report["message"] += ". Note: " + report["resolution_note"]
+
+
+def line_summary(job: _Job, rounds: list) -> dict:
+    """{response: the straight line through every reference run of the rounds on the line}:
+    along the line's factor (log10 of it for a log factor), from the third round on (3 points,
+    so the lack of fit can be tested against the seeds' pure error).  Information, not the
+    verdict: where it meets the target, with a range of 2 standard errors (delta method:
+    the standard error of the line's mean there over the slope; None unless the slope differs
+    from 0 by 2 standard errors), the slope, residual sd, lack-of-fit p and the line's value
+    at the best round's point.
+
+    Measured, not used as the verdict: a round judged by the line's value at its point (pooled
+    over the rounds, a smaller standard error than its own seeds') verified 9 of 17 claims
+    truly within tolerance on the synthetic funnel at the saline soil's seed scatter (noise
+    sd 1.5, tolerance 0.5, 20 seeds), against 11 of 17 for the round's own mean: the line's
+    curvature and a stop at the first lucky round outweigh the pooling (README: the main job).
+    """
+    factor = next((r["factor"] for r in rounds if r.get("factor")), None)
+    if factor is None:
+        return {}
+    spec = next(s for s in job.specs if s.key == factor)
+
+    def coordinate(value):
+        return math.log10(value) if spec.log_scale else value
+
+    def real(x):
+        return 10.0 ** x if spec.log_scale else x
+    best = min(rounds, key=lambda r: _miss(job, r))
+    out = {}
+    for t in job.targets:
+        held = [(coordinate(r["point"][factor]), [v for v in r["reference"]["responses"][t.name]["values"] if v is not None])
+                for r in rounds]
+        held = [(x, ys) for x, ys in held if ys]
+        if len({x for x, _ in held}) < 3:
+            continue
+        x = np.concatenate([[x] * len(ys) for x, ys in held])
+        y = np.concatenate([ys for _, ys in held])
+        at = straight_line_estimate(x, y, coordinate(best["point"][factor]))
+        summary = {"factor": factor, "log10": spec.log_scale, "runs": len(y), "rounds": len(held),
+                   "slope": at["slope"], "slope_se": at["slope_se"], "residual_sd": at["residual_sd"],
+                   "lack_of_fit_p": at["lack_of_fit_p"], "at_best_round": {"mean": at["mean"], "se": at["se"]},
+                   "crossing": None, "crossing_low": None, "crossing_high": None}
+        if abs(at["slope"]) > 2.0 * at["slope_se"]:
+            crossing = float(np.mean(x)) + (t.target - float(np.mean(y))) / at["slope"]
+            spread = 2.0 * straight_line_estimate(x, y, crossing)["se"] / abs(at["slope"])
+            summary.update(crossing=real(crossing), crossing_low=real(crossing - spread),
+                           crossing_high=real(crossing + spread))
+        out[t.name] = summary
+    return out
+
+
+def straight_line_estimate(x, y, at: float) -> dict | None:
+    """Least-squares line y = a + b x through runs (x repeated for replicates): its value at
+    ``at`` with the standard error of that mean, s sqrt(1/n + (at - mean x)^2 / Sxx), the slope
+    b and its standard error s / sqrt(Sxx), the residual sd s and the p of the lack-of-fit F
+    test against the replicates' pure error (:func:`soil_dem.stats.rsm.anova_table`; nan where
+    there are fewer than 3 distinct x or no replicates).  None with fewer than 2 distinct x or
+    3 runs."""
+    from soil_dem.stats.rsm import anova_table
+    from soil_dem.stats.terms import linear_terms
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(y) < 3 or len(np.unique(x)) < 2:
+        return None
+    centre, half = float(np.mean(x)), float(np.ptp(x)) / 2.0
+    table = anova_table(((x - centre) / half)[:, None], y, linear_terms(1), ["x"])
+    slope, intercept = np.polyfit(x, y, 1)
+    s2 = table["Residual"].mean_square
+    sxx = float(np.sum((x - centre) ** 2))
+    p = table["Lack of fit"].p if "Lack of fit" in table else math.nan
+    return {"mean": float(intercept + slope * at), "se": math.sqrt(s2 * (1.0 / len(y) + (at - centre) ** 2 / sxx)),
+            "slope": float(slope), "slope_se": math.sqrt(s2 / sxx), "residual_sd": math.sqrt(s2),
+            "lack_of_fit_p": float(p)}
 
 
 def _search_rows(job: _Job, folder: str = "search") -> list:
@@ -882,6 +961,17 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
                          + f": {vals} (seeds {', '.join(map(str, dict.fromkeys(rnd['reference']['seeds'])))}; "
                          + ", ".join(rnd["reference"].get("engines", [])) + ").")
+        for n, line in (report.get("line") or {}).items():
+            per = "decade of " if line["log10"] else "unit of "
+            lines.append(f"\nThe line: the straight line through the {line['runs']} reference runs of the {line['rounds']} "
+                         f"rounds, {n} against {'log10 ' if line['log10'] else ''}{line['factor']}: slope "
+                         f"{line['slope']:.3g} +- {line['slope_se']:.2g} per {per}{line['factor']}, residual sd "
+                         f"{line['residual_sd']:.2f}, lack of fit p = {line['lack_of_fit_p']:.2f}; at the best round's "
+                         f"point {line['at_best_round']['mean']:.2f} +- {line['at_best_round']['se']:.2f}"
+                         + (f"; it meets the target at {line['crossing']:.4g} ({line['crossing_low']:.4g}-"
+                            f"{line['crossing_high']:.4g} within 2 standard errors)" if line["crossing"] is not None else
+                            "; its slope is not resolved (within 2 standard errors of 0)")
+                         + ".  Information, not the verdict (`soil_dem.experiments.pipeline.line_summary`).")
         name = material_file(report)
         if (job.out / name).exists():
             what = "the calibrated soil" if report.get("calibrated") else "the best point, NOT verified"

@@ -128,12 +128,14 @@ def test_the_fits_do_not_depend_on_the_order_runs_finished_in():
 
 @pytest.mark.slow
 def test_missing_responses_are_a_constraint_and_an_all_plug_box_is_out_of_reach(tmp_path):
-    # a plug region in a corner of the box: the campaign still calibrates
-    out = tmp_path / "some"
-    report = bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=out, seed=7,
-                             budget=15, workers=1, progress=False, overrides=["synthetic.plug=true"])
-    assert report["statuses"].get("plug", 0) >= 1
-    assert report["calibrated"], report["message"]
+    # a plug region in a corner of the box: the campaign still calibrates (measured over seeds 1-10 with
+    # scikit-learn 1.9.1: 9 of 10 within 15 runs, 8 of them with a plug run or two; which seed misses
+    # changes with the libraries' versions, so three seeds, and two of them must calibrate)
+    reports = [bayes_calibrate(factors=SYNTHETIC_FACTORS, responses=ANGLE, preset="synthetic", out=tmp_path / f"some{seed}",
+                               seed=seed, budget=15, workers=1, progress=False, overrides=["synthetic.plug=true"])
+               for seed in (1, 2, 3)]
+    assert sum(r["statuses"].get("plug", 0) for r in reports) >= 1
+    assert sum(r["calibrated"] for r in reports) >= 2, [r["message"] for r in reports]
     # every run plugs (cohesive corner only): target out of reach, honestly
     plug_box = ("synthetic.restitution=0.12:0.40,synthetic.static_friction=0.21:0.25,"
                 "synthetic.rolling_friction=0.22:0.30,synthetic.surface_energy_j_m2=0.25:0.3")

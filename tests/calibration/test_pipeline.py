@@ -4,6 +4,7 @@ the box as the real soil's does) and which stands as a plug in a cohesive corner
 the known answer, says when the target is out of reach, and resumes after a kill without
 redoing or losing runs."""
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 
 from soil_dem.experiments.campaign import RunLog, worker_threads
 from soil_dem.experiments.pipeline import (
+    REFERENCE_ROUNDS,
     SEARCH_BUDGET,
     calibrate_pipeline,
     default_reference_seeds,
@@ -65,9 +67,11 @@ def test_pipeline_recovers_the_reference_answer_despite_an_offset_that_changes_o
     names = list(SYNTHETIC_BOX)
     unit = [(report["rounds"][0]["point"][f"synthetic.{n}"] - SYNTHETIC_BOX[n][0]) / np.ptp(SYNTHETIC_BOX[n])
             for n in names]
-    assert offset["se"] < 1.0 and abs(offset["mean"] - quick_offset(unit, OFFSET, SPREAD)[0]) < 3 * offset["se"]
+    # within 3 standard errors of the difference of two 3-run means of the synthetic noise (sd 0.5): the
+    # estimated se, from 3 seeds each, is itself too rough to bound it (0.24 against 0.41 for seed 3)
+    assert offset["se"] < 1.0 and abs(offset["mean"] - quick_offset(unit, OFFSET, SPREAD)[0]) < 3 * 0.5 * np.sqrt(2 / 3)
     sims = report["simulations"]
-    assert sims["total"] <= 40 and sims["reference"] <= 9  # at most the 3 rounds of 3 seeds
+    assert sims["total"] <= 40 and sims["reference"] <= 12  # at most the 4 rounds of 3 seeds
     for name in ("report.md", "optimum.json", "screen.png", "consistent_set.png"):
         assert (tmp_path / name).exists()
     assert report["consistent_set"]["n_hits"] > 0
@@ -247,20 +251,25 @@ def test_the_second_round_moves_one_factor_and_later_rounds_follow_the_reference
     moved = [k for k in rounds[0]["point"] if rounds[1]["point"][k] != rounds[0]["point"][k]]
     assert len(moved) == 1 and rounds[1]["factor"] == moved[0]
     assert rounds[1]["how"].startswith(moved[0].replace(".", "_") + " ") and "round 1's offset" in rounds[1]["how"]
-    assert len(rounds) == 3 and "offsets of rounds 1, 2 (a straight line along it)" in rounds[2]["how"]
-    # the third step stays on the line of the first two rounds
-    assert all(rounds[2]["point"][k] == pytest.approx(rounds[0]["point"][k]) for k in rounds[0]["point"] if k != moved[0])
-    assert rounds[2]["reference"]["seeds"] == [2201, 2202, 2203]  # fresh seeds
+    assert 3 <= len(rounds) <= REFERENCE_ROUNDS and "offsets of rounds 1, 2 (a straight line along it)" in rounds[2]["how"]
+    # later steps stay on the line of the first two rounds, with fresh seeds
+    for rnd in rounds[2:]:
+        assert all(rnd["point"][k] == pytest.approx(rounds[0]["point"][k]) for k in rounds[0]["point"] if k != moved[0])
+    assert rounds[2]["reference"]["seeds"] == [2201, 2202, 2203]
     # the second round's true response lies nearer the target than the first round's (the third need not:
-    # here the quick surrogate is flat beyond its runs and the third step overshoots to 33 deg)
+    # the quick surrogate may be flat beyond its runs, and the third step overshoot)
     assert abs(_truth(rounds[1]["point"]) - 36.6) < abs(_truth(rounds[0]["point"]) - 36.6)
+    # the straight line through every reference run of the rounds, reported (information, not the verdict)
+    line = report["line"]["synthetic_angle_deg"]
+    assert line["runs"] == 3 * len(rounds) and line["factor"] == moved[0]
+    assert "The line: the straight line through the" in (tmp_path / "report.md").read_text()
     # not calibrated: the report names the round closest to the target as the best point
     closest = min(rounds, key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
     assert report["calibrated"] is any(r["reference"]["within_tolerance"] for r in rounds)
     if not report["calibrated"]:
         assert report["verification"]["point"] == closest["point"]
     assert "Reference round 3 (" in (tmp_path / "report.md").read_text()
-    assert report["simulations"]["reference"] == 9
+    assert report["simulations"]["reference"] == 3 * len(rounds)
 
 
 def _on_line(centre, box_spec, u):
@@ -377,3 +386,68 @@ def test_a_campaign_resumed_with_more_reference_rounds_adds_rounds_and_redoes_no
     assert added[:len(lines)] == lines  # every run of the first invocation reused, none redone
     assert sorted(json.loads(line)["record"]["run_id"] for line in added[len(lines):]) == ["ref1s0", "ref1s1", "ref1s2"]
     assert json.loads((tmp_path / "campaign.json").read_text())["reference_rounds"] == 2
+
+
+def test_straight_line_estimate_agrees_with_statsmodels_and_tests_the_lack_of_fit():
+    import statsmodels.api as sm
+    from statsmodels.stats.anova import anova_lm
+
+    from soil_dem.experiments.pipeline import straight_line_estimate
+    rng = np.random.default_rng(3)
+    x = np.repeat([-2.25, -2.32, -2.38, -2.44], 4)  # four rounds of four seeds along log10(gamma)
+    y = 42.0 + 22.0 * (x + 2.25) + rng.normal(0.0, 1.3, len(x))
+    at = -2.49  # a little beyond the rounds
+    e = straight_line_estimate(x, y, at)
+    fit = sm.OLS(y, sm.add_constant(x)).fit()
+    prediction = fit.get_prediction(np.array([[1.0, at]]))
+    assert e["mean"] == pytest.approx(prediction.predicted_mean[0], rel=1e-12)
+    assert e["se"] == pytest.approx(prediction.se_mean[0], rel=1e-9)
+    assert e["slope"] == pytest.approx(fit.params[1], rel=1e-12)
+    assert e["slope_se"] == pytest.approx(fit.bse[1], rel=1e-9)
+    assert e["residual_sd"] == pytest.approx(np.sqrt(fit.scale), rel=1e-12)
+    # lack of fit: the line against a free mean at every x, the nested models' F test
+    groups = (x[:, None] == np.unique(x)[None, :]).astype(float)
+    assert e["lack_of_fit_p"] == pytest.approx(anova_lm(fit, sm.OLS(y, groups).fit())["Pr(>F)"].iloc[1], rel=1e-9)
+    assert e["lack_of_fit_p"] > 0.05  # a straight line, noise only
+    curved = 42.0 + 4000.0 * (x + 2.345) ** 2 + rng.normal(0.0, 1.3, len(x))  # 0 to 36 deg and back
+    assert straight_line_estimate(x, curved, at)["lack_of_fit_p"] < 1e-3
+    # two points: a line, no lack-of-fit test; one point: no line
+    two = straight_line_estimate(x[:8], y[:8], at)
+    assert math.isnan(two["lack_of_fit_p"]) and np.isfinite(two["mean"])
+    assert straight_line_estimate(x[:4], y[:4], at) is None
+
+
+# the main job's four reference rounds on the saline soil's surface-energy line (studies/main-job)
+MAIN_JOB_ROUNDS = ((0.005682, (44.39, 40.48, 41.90, 41.29)), (0.004835, (40.65, 40.87, 40.13, 39.92)),
+                   (0.00414, (38.57, 39.44, 36.03, 38.37)), (0.003615, (37.39, 37.57, 35.80, 39.57)))
+
+
+def _seeded_round(index, centre, gamma, values):
+    responses = {"angle_of_repose_deg": {"values": list(values), "mean": float(np.mean(values))}}
+    rnd = {"round": index, "point": dict(centre, **{"soil-soil.surface_energy_j_m2": gamma}),
+           "reference": {"responses": responses}}
+    return rnd if index == 0 else dict(rnd, factor="soil-soil.surface_energy_j_m2")
+
+
+def test_the_line_through_the_rounds_says_where_it_meets_the_target():
+    from soil_dem.experiments.pipeline import line_summary
+    job, box_spec = _line_job_and_box()
+    centre = {k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    rounds = [_seeded_round(i, centre, g, v) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)]
+    assert line_summary(job, rounds[:2]) == {}  # two points: no line to test
+    line = line_summary(job, rounds)["angle_of_repose_deg"]
+    x = np.repeat(np.log10([g for g, _ in MAIN_JOB_ROUNDS]), 4)
+    y = np.concatenate([v for _, v in MAIN_JOB_ROUNDS])
+    slope, intercept = np.polyfit(x, y, 1)
+    assert line["runs"] == 16 and line["rounds"] == 4 and line["log10"]
+    assert line["slope"] == pytest.approx(slope) and line["slope"] == pytest.approx(23.9, abs=0.05)  # deg per decade
+    assert line["crossing"] == pytest.approx(10 ** ((36.6 - intercept) / slope), rel=1e-9)
+    assert line["crossing"] == pytest.approx(0.00340, abs=5e-6) and line["lack_of_fit_p"] > 0.5
+    # 2 standard errors of the line's mean there over the slope: 0.0030 to 0.0038 J/m^2, which takes in
+    # the fourth round's point (its mean, 37.58, within 2 standard errors of the target too)
+    assert line["crossing_low"] == pytest.approx(0.00301, abs=1e-5) and line["crossing_high"] == pytest.approx(0.00384, abs=1e-5)
+    # the best round is the closest to the target (the fourth, 37.58 on its own): the line reads 37.25 there
+    assert line["at_best_round"]["mean"] == pytest.approx(intercept + slope * np.log10(0.003615))
+    # a flat line (the rounds' means within noise of each other) meets the target nowhere it can say
+    flat = [_seeded_round(i, centre, g, np.array(v) - np.mean(v) + 40.0) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)]
+    assert line_summary(job, flat)["angle_of_repose_deg"]["crossing"] is None

@@ -189,11 +189,16 @@ def test_parallel_law_equals_the_reference_law():
     np.testing.assert_allclose(out[jkr, 1], out[jkr, 0], rtol=1e-13)
 
 
-def test_the_kernels_cube_root_is_exact_to_two_ulp():
+def test_the_kernels_cube_root_is_exact_to_three_ulp():
     """contact.normal.cbrt (the JKR root's cube root, bit-pattern guess and three Halley steps)
-    against numpy's cbrt over 300 decades; 0 for x <= 0."""
+    over 300 decades against the correctly rounded cube root (50-digit decimal arithmetic;
+    numpy's own cbrt is no reference: numpy 2.4.6's is up to 3 ulp off, where an earlier one
+    agreed with the kernel's to 2.25 ulp); 0 for x <= 0.  Measured on 20,000 values: 60 %
+    correctly rounded, 38 % 1 ulp off, 2.4 % 2 ulp, 4 values 3 ulp."""
     from soil_dem import runtime
     runtime.init()
+    from decimal import Decimal, getcontext
+
     import taichi as ti
 
     from soil_dem.contact.normal import cbrt
@@ -207,7 +212,10 @@ def test_the_kernels_cube_root_is_exact_to_two_ulp():
     out = np.zeros_like(x)
     cube_roots(x, out)
     positive = x > 0
-    np.testing.assert_allclose(out[positive], np.cbrt(x[positive]), rtol=5e-16, atol=0)
+    getcontext().prec = 50
+    exact = np.array([float(Decimal(float(v)) ** (Decimal(1) / 3)) for v in x[positive]])
+    ulps = np.abs(out[positive] - exact) / np.spacing(exact)
+    assert np.max(ulps) <= 3.0 and np.mean(ulps <= 1.0) > 0.95
     assert out[-5] == 1.0 and out[-4] == 2.0 and list(out[-2:]) == [0.0, 0.0]
 
 
