@@ -402,8 +402,9 @@ def line_summary(job: _Job, rounds: list) -> dict:
     Measured, not used as the verdict: a round judged by the line's value at its point (pooled
     over the rounds, a smaller standard error than its own seeds') verified 9 of 17 claims
     truly within tolerance on the synthetic funnel at the saline soil's seed scatter (noise
-    sd 1.5, tolerance 0.5, 20 seeds), against 11 of 17 for the round's own mean: the line's
-    curvature and a stop at the first lucky round outweigh the pooling (README: the main job).
+    sd 1.5, tolerance 0.5, 20 seeds), against 11 of 17 for the round's own mean (likely: a
+    straight line over rounds where the response bends, and a stop at the first round that
+    lands inside by chance, cost more than the pooling gains; README: the main job).
     """
     factor = next((r["factor"] for r in rounds if r.get("factor")), None)
     if factor is None:

@@ -22,9 +22,10 @@ CBRT_GUESS = 0x2A9F7893782DA1CE  # bits(x) / 3 + this: x^(1/3) within 3.2 % for 
 
 @ti.func
 def cbrt(x):
-    """x^(1/3) for x > 0 (0 for x <= 0), to 2 ulp in f64: the exponent divided by 3 in the
-    bit pattern, then three Halley steps y <- y (y^3 + 2x) / (2y^3 + x) (the error goes
-    3e-2 -> 2e-5 -> 6e-15 -> rounding).  Computed in f64 at either precision.  It replaces
+    """x^(1/3) for x > 0 (0 for x <= 0), within 3 ulp in f64 (60 % correctly rounded, 38 %
+    1 ulp off: tests/engine/test_drivers.py): the exponent divided by 3 in the bit pattern,
+    then three Halley steps y <- y (y^3 + 2x) / (2y^3 + x) (the error goes 3e-2 -> 2e-5 ->
+    6e-15 -> rounding).  Computed in f64 at either precision.  It replaces
     ``pow(x, 1/3)``: pow was a quarter of the serial driver's time on a JKR heap (perf)."""
     xd = ti.cast(x, ti.f64)
     y = ti.cast(0.0, ti.f64)
