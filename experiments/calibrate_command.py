@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .common import help_formatter, seed_number
-from .pipeline import MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
+from .pipeline import MOST_CONFIRM_SEEDS, MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
 
 
 def add_command(subparsers) -> None:
@@ -56,6 +56,10 @@ def add_command(subparsers) -> None:
     g.add_argument("--reference-rounds", type=int, default=REFERENCE_ROUNDS,
                    help=f"most reference rounds (default {REFERENCE_ROUNDS}: the quick optimum, a one-factor step "
                         "from it, then steps on that line steered by the reference means)")
+    g.add_argument("--confirm-seeds", type=int, default=MOST_CONFIRM_SEEDS,
+                   help=f"most seeds of the round that gives the verdict (default {MOST_CONFIRM_SEEDS}): a round "
+                        "within tolerance, or the closest when none is, first gets enough fresh seeds for a "
+                        "standard error of the mean at most the tolerance (0: no confirmation)")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
                    help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
@@ -86,7 +90,7 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
          "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
          "reference_seeds": (None, ("pipeline",)),
-         "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",))}
+         "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",)), "confirm_seeds": (MOST_CONFIRM_SEEDS, ("pipeline",))}
 
 
 def run(args) -> int:
@@ -121,7 +125,8 @@ def _run_pipeline(args) -> int:
         reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
         scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
         search_budget=args.budget,
-        reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds, screen_margin=args.screen_margin, progress=not args.quiet)
+        reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds,
+        confirm_seeds=args.confirm_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")
     if cs and cs.get("n_hits"):

@@ -24,13 +24,18 @@ resumable campaign in ``DIR``:
    the saline soil: +4.8 deg at the quick optimum, -0.7 deg at a point far from it), so it is
    trusted only near where it was measured, on the one-factor lines through the first round's
    point.  The quick surrogate, shifted by the measured offset, predicts where each line meets
-   the target, and the smallest such move is the second round (in practice the surface
-   energy, the factor the angle is steepest in).  Later rounds (up to ``reference_rounds``,
+   the target, and the smallest such move is the second round (on the saline soil the surface
+   energy or the restitution, by the run).  Later rounds (up to ``reference_rounds``,
    default :data:`REFERENCE_ROUNDS`) stay on that line, the surrogate shifted by an offset
    that is a straight line along it through every round so far, between the rounds that
    bracket the target once two do, at most one span of the rounds beyond them otherwise.  Each round has
-   fresh seeds; the first round within tolerance is the verification, else the report gives
-   the closest one.
+   fresh seeds.  A round within tolerance is confirmed before it counts: fresh seeds are added
+   until its mean's standard error is at most the tolerance at the seeds' sd pooled over the
+   rounds (:func:`confirmation_seeds`, at most ``confirm_seeds``); if the confirmed mean is still
+   within tolerance that is the verification, else the rounds go on.  With no round within
+   tolerance, the closest one is confirmed the same way if its mean lies within the tolerance
+   plus 2 standard errors (at the pooled sd) of the target (a near miss may be noise; a clear
+   one is a verdict).
 4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
    means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
    effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``
@@ -76,6 +81,7 @@ SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quic
 REFERENCE_ROUNDS = 4  # most reference rounds: the quick optimum, then steps on one factor's line
 REFERENCE_SEEDS = 3  # fewest seeds of a reference round
 MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
+MOST_CONFIRM_SEEDS = 12  # most seeds of the round that gives the verdict once it is confirmed
 LINE_POINTS = 401  # grid of a one-factor line of the line step (unit resolution 1 / 400)
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
 STAGES = ("screen", "search", "reference", "report")
@@ -105,7 +111,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                        reference: str = "paper", workers: int | None = None, out: str | Path = "calibration",
                        seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
                        screen_points: int | None = None, search_budget: int | None = None,
-                       reference_seeds: int | None = None,
+                       reference_seeds: int | None = None, confirm_seeds: int = MOST_CONFIRM_SEEDS,
                        reference_rounds: int = REFERENCE_ROUNDS, screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
     """Screen, search, correct and verify (module docstring); returns the report dict.  The
     search budget counts simulations; by default :data:`SEARCH_BUDGET` for each virtual test
@@ -130,7 +136,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
     reference_seeds = default_reference_seeds(workers) if reference_seeds is None else reference_seeds
     for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
-                             ("--reference-rounds", reference_rounds, 1)):
+                             ("--reference-rounds", reference_rounds, 1), ("--confirm-seeds", confirm_seeds, 0)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
@@ -145,10 +151,11 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                 "screen_margin": screen_margin,
                 "configs": {n: b for n, (_, b, _) in plan.items()},
                 "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()}}
-    # the most rounds is not part of the identity: it changes no run, so a campaign resumed with
-    # more rounds reuses its rounds and adds the next (the reuse check refuses a changed plan)
+    # the most rounds and confirmation seeds are not part of the identity: they change no run, so a
+    # campaign resumed with more reuses its runs and adds the next (the reuse check refuses a changed plan)
     with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
-                                        "reference_rounds": reference_rounds}) as folder:
+                                        "reference_rounds": reference_rounds,
+                                        "confirm_seeds": confirm_seeds}) as folder:
         extra = ["test", "test_status", *names]
         for test, _, _ in list(plan.values()) + list(reference_plan.values()):
             extra += [c for c in test.extra_columns if c not in extra]
@@ -161,7 +168,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
             report.update(calibrated=False, message=screen["message"])
         else:
             _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, reference_seeds,
-                               reference_rounds)
+                               reference_rounds, confirm_seeds)
         report["simulations"] = _simulation_counts(log, report)
         report["wall_s"] = time.perf_counter() - start
         _write_outputs(job, log, report, preset)
@@ -332,7 +339,7 @@ def _search(job: _Job, log, box: dict, targets, folder: str, budget: int, preset
 
 
 def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, fidelity: str,
-                       search_budget: int, reference_seeds: int, max_rounds: int) -> None:
+                       search_budget: int, reference_seeds: int, max_rounds: int, confirm_seeds: int) -> None:
     box = screen["search_box"]
     prior = [r for r in log.of_kind("screen")]
     search = _search(job, log, box, job.targets, "search", search_budget, preset, fidelity, prior, job.seed + 100)
@@ -348,7 +355,18 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     rounds.append({"round": 0, "point": point, "quick": quick, "reference": ref, "offset": offset,
                    "how": "the quick search's optimum"})
     report["rounds"] = rounds
-    while not rounds[-1]["reference"]["within_tolerance"] and len(rounds) < max_rounds:
+
+    def confirm(rnd: dict) -> None:  # the verdict's round gets the seeds that resolve the tolerance
+        seeds, pooled = confirmation_seeds(job, rounds, rnd, confirm_seeds)
+        rnd["confirmation"] = {"seeds": seeds, "added": seeds - len(rnd["reference"]["seeds"]), "pooled_sd": pooled}
+        if rnd["confirmation"]["added"] > 0:
+            rnd["reference"] = _reference_round(job, log, rnd["point"], rnd["round"], seeds, " confirmation")
+            rnd["offset"] = _offsets(job.targets, rnd["quick"], rnd["reference"])
+    while True:
+        if rounds[-1]["reference"]["within_tolerance"] and "confirmation" not in rounds[-1]:
+            confirm(rounds[-1])
+        if rounds[-1]["reference"]["within_tolerance"] or len(rounds) >= max_rounds:
+            break
         step = line_step(job, rounds, box)
         if step is None:
             break
@@ -359,7 +377,10 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
                        "offset": _offsets(job.targets, quick, ref), "how": how})
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
-    final = final or min(rounds, key=lambda r: _miss(job, r))
+    if final is None:  # no round verified: the closest is confirmed too if its miss may be noise
+        final = min(rounds, key=lambda r: _miss(job, r))
+        if "confirmation" not in final and _may_be_noise(job, rounds, final):
+            confirm(final)
     report["verification"] = final
     report["line"] = line_summary(job, rounds)
     report["calibrated"] = bool(final["reference"]["within_tolerance"])
@@ -368,15 +389,15 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                       f"{v['tolerance']:g})" for n, v in final["reference"]["responses"].items() if v["mean"] is not None)
     where = ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in final["point"].items())
     if report["calibrated"]:
-        report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {reference_seeds} fresh seeds is "
-                             f"within tolerance: {parts}")
+        report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {len(final['reference']['seeds'])} "
+                             f"fresh seeds is within tolerance: {parts}")
     else:
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
                              f"fidelity, outside the tolerance after {len(rounds)} verification round(s)"
                              + ("" if len(rounds) < 2 else " (the best point is the round closest to the target)"))
         meets = [f"{n} at {ln['factor'].replace('soil-soil.', '')} {ln['crossing']:.3g} ({ln['crossing_low']:.3g}-"
-                 f"{ln['crossing_high']:.3g} within 2 standard errors)" for n, ln in report["line"].items()
-                 if ln.get("crossing") is not None]
+                 f"{ln['crossing_high']:.3g} within 2 standard errors)" + _beyond_text(ln)
+                 for n, ln in report["line"].items() if ln.get("crossing") is not None]
         if meets:
             report["message"] += ("; the straight line through the reference runs on the line meets the target of "
                                   + "; ".join(meets) + " (report.md: the line)")
@@ -386,7 +407,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
               for n, v in final["reference"]["responses"].items() if v.get("se") is not None and v["se"] > v["tolerance"]]
     if coarse:
         report["resolution_note"] = ("the verification cannot resolve the tolerance (" + "; ".join(coarse)
-                                     + "): more reference seeds (--reference-seeds) or a larger heap would narrow it")
+                                     + "): more confirmation seeds (--confirm-seeds) or a larger heap would narrow it")
         report["message"] += ". Note: " + report["resolution_note"]
 
 
@@ -430,12 +451,14 @@ def line_summary(job: _Job, rounds: list) -> dict:
         summary = {"factor": factor, "log10": spec.log_scale, "runs": len(y), "rounds": len(held),
                    "slope": at["slope"], "slope_se": at["slope_se"], "residual_sd": at["residual_sd"],
                    "lack_of_fit_p": at["lack_of_fit_p"], "at_best_round": {"mean": at["mean"], "se": at["se"]},
-                   "crossing": None, "crossing_low": None, "crossing_high": None}
+                   "crossing": None, "crossing_low": None, "crossing_high": None,
+                   "factor_range": [spec.low, spec.high], "crossing_in_range": None}
         if abs(at["slope"]) > 2.0 * at["slope_se"]:
             crossing = float(np.mean(x)) + (t.target - float(np.mean(y))) / at["slope"]
             spread = 2.0 * straight_line_estimate(x, y, crossing)["se"] / abs(at["slope"])
             summary.update(crossing=real(crossing), crossing_low=real(crossing - spread),
-                           crossing_high=real(crossing + spread))
+                           crossing_high=real(crossing + spread),
+                           crossing_in_range=bool(spec.low <= real(crossing) <= spec.high))
         out[t.name] = summary
     return out
 
@@ -697,7 +720,47 @@ def _quick_at(search: dict) -> dict:
     return {n: {"mean": v["mean"], "sd": v["sd"], "n": None, "source": "surrogate"} for n, v in predicted.items()}
 
 
-def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dict:
+def confirmation_seeds(job: _Job, rounds: list, rnd: dict, most: int) -> tuple[int, dict]:
+    """Seeds the round ``rnd`` needs before its mean gives the verdict: enough that the mean's
+    standard error is at most the tolerance, ``(s / tolerance)^2`` with ``s`` the seeds' sd pooled
+    within every reference round so far (steadier than one round's 3-4 seeds), for the response
+    that needs most, rounded up to a whole number of rounds of the workers, at least the round's
+    own seeds and at most ``most`` (0 turns the confirmation off).  Returns the seeds and the
+    pooled sd of each response (None with no round of 2 seeds).
+
+    Why: at the saline soil's seed sd of 1.4 deg (the reference heap's) a 4-seed mean has a
+    standard error of 0.7 deg against a tolerance of 0.45, so a round passes or fails largely by
+    chance (README: the main job)."""
+    have = len(rnd["reference"]["seeds"])
+    need, pooled = have, {}
+    for t in job.targets:
+        squares, dof = 0.0, 0
+        for r in rounds:
+            values = [v for v in r["reference"]["responses"][t.name]["values"] if v is not None]
+            if len(values) > 1:
+                squares += float(np.sum((np.asarray(values) - np.mean(values)) ** 2))
+                dof += len(values) - 1
+        pooled[t.name] = math.sqrt(squares / dof) if dof else None
+        if pooled[t.name] is not None:
+            need = max(need, math.ceil((pooled[t.name] / t.tolerance) ** 2 - 1e-9))
+    need = -(-need // job.workers) * job.workers
+    return max(have, min(need, most)), pooled
+
+
+def _may_be_noise(job: _Job, rounds: list, rnd: dict) -> bool:
+    """Whether every response's mean of round ``rnd`` lies within the tolerance plus 2 standard
+    errors of its target, the standard error from the seeds' sd pooled over the rounds (a
+    3-4-seed round's own sd is too rough to call a miss clear)."""
+    pooled = confirmation_seeds(job, rounds, rnd, 0)[1]
+    for t in job.targets:
+        v = rnd["reference"]["responses"][t.name]
+        sd = pooled[t.name] if pooled[t.name] is not None else v["sd"]
+        if v["mean"] is None or sd is None or abs(v["mean"] - t.target) > t.tolerance + 2.0 * sd / math.sqrt(v["valid"]):
+            return False
+    return True
+
+
+def _reference_round(job: _Job, log, point: dict, index: int, seeds: int, note: str = "") -> dict:
     runs = [PlannedRun(f"ref{index}s{j}" + ("" if len(job.reference_plan) == 1 else f"-{name}"),
                     "reference" if index == 0 else "verification", job.seed + 2000 + 100 * index + j,
                     {**point, TEST_KEY: name})
@@ -705,10 +768,10 @@ def _reference_round(job: _Job, log, point: dict, index: int, seeds: int) -> dic
     # runs left over once every worker has one (3 seeds on 2 workers) go last, sharing all the cores, so
     # the reference fidelity's parallel driver speeds them up instead of one core idling
     whole = len(runs) - len(runs) % job.workers if len(runs) > job.workers else len(runs)
-    for part, what in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
+    for part, tail in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
         if part:
             execute(part, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
-                    progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1}{what})")
+                    progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1}{note}{tail})")
     by_id = {r["run_id"]: r for r in log.rows}
     rows = [by_id[r.run_id] for r in runs if r.run_id in by_id]  # in seed order, as "seeds" lists them
     out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True,
@@ -961,7 +1024,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             lines.append(f"\nReference round {rnd['round'] + 1}{how} at "
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
                          + f": {vals} (seeds {', '.join(map(str, dict.fromkeys(rnd['reference']['seeds'])))}; "
-                         + ", ".join(rnd["reference"].get("engines", [])) + ").")
+                         + ", ".join(rnd["reference"].get("engines", [])) + ")." + _confirmation_text(rnd))
         for n, line in (report.get("line") or {}).items():
             per = "decade of " if line["log10"] else "unit of "
             lines.append(f"\nThe line: the straight line through the {line['runs']} reference runs of the {line['rounds']} "
@@ -970,7 +1033,8 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                          f"{line['residual_sd']:.2f}, lack of fit p = {line['lack_of_fit_p']:.2f}; at the best round's "
                          f"point {line['at_best_round']['mean']:.2f} +- {line['at_best_round']['se']:.2f}"
                          + (f"; it meets the target at {line['crossing']:.4g} ({line['crossing_low']:.4g}-"
-                            f"{line['crossing_high']:.4g} within 2 standard errors)" if line["crossing"] is not None else
+                            f"{line['crossing_high']:.4g} within 2 standard errors){_beyond_text(line)}"
+                            if line["crossing"] is not None else
                             "; its slope is not resolved (within 2 standard errors of 0)")
                          + ".  Information, not the verdict (`soil_dem.experiments.pipeline.line_summary`).")
         name = material_file(report)
@@ -1015,6 +1079,23 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
               f"{sims['reference']} reference; "
               f"wall time of this command {report['wall_s'] / 60:.1f} min."]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _beyond_text(line: dict) -> str:
+    if line.get("crossing_in_range") is not False:
+        return ""
+    low, high = line["factor_range"]
+    return f", outside the factor's range {low:g}-{high:g}: this line does not reach the target"
+
+
+def _confirmation_text(rnd: dict) -> str:
+    c = rnd.get("confirmation")
+    if not c:
+        return ""
+    sds = ", ".join(f"{n} {_f(v, '.2f')}" for n, v in c["pooled_sd"].items())
+    return (f"  Confirmed before its verdict: {c['seeds']} seeds ({c['added']} added), enough for a standard error "
+            f"of the mean at most the tolerance at the seeds' sd pooled over the rounds ({sds}; at most "
+            f"--confirm-seeds).")
 
 
 def _spec_name(spec: dict) -> str:

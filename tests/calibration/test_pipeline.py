@@ -260,16 +260,26 @@ def test_the_second_round_moves_one_factor_and_later_rounds_follow_the_reference
     # the quick surrogate may be flat beyond its runs, and the third step overshoot)
     assert abs(_truth(rounds[1]["point"]) - 36.6) < abs(_truth(rounds[0]["point"]) - 36.6)
     # the straight line through every reference run of the rounds, reported (information, not the verdict)
+    # (with the seeds that the verdict's round got in its confirmation)
+    added = sum(r["confirmation"]["added"] for r in rounds if "confirmation" in r)
     line = report["line"]["synthetic_angle_deg"]
-    assert line["runs"] == 3 * len(rounds) and line["factor"] == moved[0]
+    assert line["runs"] == 3 * len(rounds) + added and line["factor"] == moved[0]
     assert "The line: the straight line through the" in (tmp_path / "report.md").read_text()
-    # not calibrated: the report names the round closest to the target as the best point
-    closest = min(rounds, key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
-    assert report["calibrated"] is any(r["reference"]["within_tolerance"] for r in rounds)
-    if not report["calibrated"]:
-        assert report["verification"]["point"] == closest["point"]
+    # the verdict: a confirmed round within tolerance, or else the closest to the target, confirmed if
+    # its miss may be noise (within the tolerance plus 2 standard errors at the rounds' pooled sd)
+    final = report["verification"]
+    assert any(final is r for r in rounds)
+    assert report["calibrated"] is final["reference"]["within_tolerance"]
+    if report["calibrated"]:
+        assert "confirmation" in final
+    elif "confirmation" not in final:
+        closest = min(rounds, key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
+        values = [np.array(r["reference"]["responses"]["synthetic_angle_deg"]["values"]) for r in rounds]
+        pooled = np.sqrt(sum(np.sum((v - v.mean()) ** 2) for v in values) / sum(len(v) - 1 for v in values))
+        miss = abs(final["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6)
+        assert final is closest and miss > 0.2 + 2 * pooled / np.sqrt(3)
     assert "Reference round 3 (" in (tmp_path / "report.md").read_text()
-    assert report["simulations"]["reference"] == 3 * len(rounds)
+    assert report["simulations"]["reference"] == 3 * len(rounds) + added
 
 
 def _on_line(centre, box_spec, u):
@@ -451,3 +461,90 @@ def test_the_line_through_the_rounds_says_where_it_meets_the_target():
     # a flat line (the rounds' means within noise of each other) meets the target nowhere it can say
     flat = [_seeded_round(i, centre, g, np.array(v) - np.mean(v) + 40.0) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)]
     assert line_summary(job, flat)["angle_of_repose_deg"]["crossing"] is None
+
+
+# the main job's rounds on the restitution line, rerun on 2026-12-22's libraries (README: the main job)
+RESTITUTION_ROUNDS = ((0.16825, (42.97, 41.98, 40.91, 40.53)), (0.2341, (40.31, 39.46, 41.02, 40.33)),
+                      (0.2999, (38.65, 38.51, 41.73, 40.85)), (0.40, (38.49, 37.99, 38.40, 37.93)))
+
+
+def test_the_line_says_when_it_meets_the_target_outside_the_factors_range():
+    from soil_dem.experiments.pipeline import _beyond_text, line_summary
+    job, box_spec = _line_job_and_box()
+    centre = {k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    rounds = []
+    for i, (e, values) in enumerate(RESTITUTION_ROUNDS):
+        rnd = _seeded_round(i, centre, 0.004457, values)
+        rnd["point"]["soil-soil.restitution"] = e
+        rounds.append(rnd if i == 0 else dict(rnd, factor="soil-soil.restitution"))
+    line = line_summary(job, rounds)["angle_of_repose_deg"]
+    x = np.repeat([e for e, _ in RESTITUTION_ROUNDS], 4)
+    slope, intercept = np.polyfit(x, np.concatenate([v for _, v in RESTITUTION_ROUNDS]), 1)
+    assert not line["log10"] and line["slope"] == pytest.approx(slope) == pytest.approx(-13.9, abs=0.05)
+    # 36.6 deg at a restitution of 0.52, beyond the box's 0.40: the message says this line cannot reach it
+    assert line["crossing"] == pytest.approx((36.6 - intercept) / slope) == pytest.approx(0.520, abs=5e-4)
+    assert line["factor_range"] == [0.12, 0.40] and line["crossing_in_range"] is False
+    assert _beyond_text(line) == ", outside the factor's range 0.12-0.4: this line does not reach the target"
+    # the surface-energy rounds of the earlier run meet it inside the range: nothing to add
+    gamma = line_summary(job, [_seeded_round(i, centre, g, v) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)])
+    assert gamma["angle_of_repose_deg"]["crossing_in_range"] is True and _beyond_text(gamma["angle_of_repose_deg"]) == ""
+
+
+def test_the_verdicts_round_gets_the_seeds_that_resolve_the_tolerance():
+    import dataclasses
+
+    from soil_dem.experiments.pipeline import MOST_CONFIRM_SEEDS, confirmation_seeds
+    job, box_spec = _line_job_and_box()  # tolerance 0.45 deg, one worker
+    centre = {k: (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    rounds = [_seeded_round(i, centre, g, v) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)]
+    for i, r in enumerate(rounds):
+        r["reference"]["seeds"] = [3001 + 100 * i + j for j in range(4)]
+    values = np.array([v for _, v in MAIN_JOB_ROUNDS])
+    pooled = math.sqrt(np.mean(values.var(axis=1, ddof=1)))  # four rounds of four: equal weights
+    assert pooled == pytest.approx(1.374, abs=5e-4)
+    # (1.374 / 0.45)^2 = 9.33: 10 seeds for a standard error of at most the tolerance, on 1 or 2 workers
+    seeds, sd = confirmation_seeds(job, rounds, rounds[3], MOST_CONFIRM_SEEDS)
+    assert (seeds, sd["angle_of_repose_deg"]) == (10, pytest.approx(pooled, rel=1e-12))
+    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds, rounds[3], MOST_CONFIRM_SEEDS)[0] == 10
+    # three rounds pool to 1.312 deg: 8.5 -> 9 seeds on one worker, 10 on two (whole rounds of the workers)
+    assert confirmation_seeds(job, rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)[0] == 9
+    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)[0] == 10
+    assert confirmation_seeds(dataclasses.replace(job, workers=3), rounds[:3], rounds[2], 8)[0] == 8  # at most 8
+    # the second round alone scatters 0.44 deg: its own 4 seeds already resolve 0.45; 0 turns it off
+    assert confirmation_seeds(job, rounds[1:2], rounds[1], MOST_CONFIRM_SEEDS)[0] == 4
+    assert confirmation_seeds(job, rounds, rounds[3], 0)[0] == 4
+    # a response no round has two seeds of gives no estimate: the round stays as it is
+    lone = [_seeded_round(0, centre, 0.004, [37.0])]
+    lone[0]["reference"]["seeds"] = [2001]
+    assert confirmation_seeds(job, lone, lone[0], MOST_CONFIRM_SEEDS) == (1, {"angle_of_repose_deg": None})
+
+
+def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_adds_only_those(tmp_path):
+    def run(confirm):
+        return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
+                                  tolerance=0.5, out=tmp_path, seed=1, workers=1, progress=False, reference_rounds=1,
+                                  confirm_seeds=confirm, overrides=["synthetic.plug=true", "synthetic.noise=3",
+                                                                    f"synthetic.quick_offset_deg={OFFSET}"])
+    first = run(0)  # no confirmation: the round's own 3 seeds give the verdict
+    assert len(first["rounds"]) == 1 and first["rounds"][0]["confirmation"]["added"] == 0
+    values = first["rounds"][0]["reference"]["responses"]["synthetic_angle_deg"]["values"]
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    second = run(12)
+    # the synthetic noise at the saline soil's seed scatter (sd 1.5) against a tolerance of 0.5: (sd of the
+    # 3 seeds / 0.5)^2 seeds, fresh ones
+    need = min(12, math.ceil((np.std(values, ddof=1) / 0.5) ** 2))
+    assert need > 3
+    final = second["verification"]
+    assert final["confirmation"] == {"seeds": need, "added": need - 3,
+                                     "pooled_sd": {"synthetic_angle_deg": pytest.approx(np.std(values, ddof=1))}}
+    confirmed = final["reference"]["responses"]["synthetic_angle_deg"]
+    assert confirmed["values"][:3] == values and confirmed["valid"] == need
+    assert final["reference"]["seeds"] == [1 + 2000 + j for j in range(need)]
+    assert confirmed["mean"] == pytest.approx(np.mean(confirmed["values"]))
+    assert confirmed["within_tolerance"] == (abs(confirmed["mean"] - 36.6) <= 0.5) == second["calibrated"]
+    added = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert added[:len(lines)] == lines  # nothing redone
+    assert sorted(json.loads(line)["record"]["run_id"] for line in added[len(lines):]) == sorted(
+        f"ref0s{j}" for j in range(3, need))
+    assert "Confirmed before its verdict: " in (tmp_path / "report.md").read_text()
+    assert json.loads((tmp_path / "campaign.json").read_text())["confirm_seeds"] == 12
