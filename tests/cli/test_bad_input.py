@@ -107,6 +107,8 @@ CASES = [
     (("calibrate", "--strategy", "ccd", "--budget", "10"), r"--budget is an option of --strategy pipeline or bayes"),
     (("calibrate", "--reference-seeds", "1"), r"--reference-seeds 1"),
     (("calibrate", "--reference-rounds", "0"), r"--reference-rounds 0: must be an integer >= 1"),
+    (("calibrate", "--confirm-seeds", "-1"), r"--confirm-seeds -1: must be an integer >= 0"),
+    (("calibrate", "--strategy", "bayes", "--confirm-seeds", "5"), r"--confirm-seeds is an option of --strategy pipeline"),
     (("calibrate", "--reference-fidelity", "quick"), r"--reference-fidelity quick is the search fidelity"),
     (("calibrate", "--screen-margin", "-1"), r"--screen-margin -1"),
     (("calibrate", "--out", "@a_file"), r"a_file is a file"),
