@@ -7,7 +7,12 @@
   run's result depends on: :func:`code_fingerprint`).  Opening a folder with the same identity
   resumes it; any other identity is refused, naming what differs.  A resumed campaign reuses a
   finished run only where the log holds it at the point, seed and kind the campaign plans for
-  its id (else it is refused: the code that plans the runs changed).  A lock
+  its id (else it is refused: the code that plans the runs changed).  ``campaign.json`` also
+  records the versions of the numerical libraries (:data:`NUMERICAL_LIBRARIES`) the runs were
+  made with; a campaign resumed under other versions goes on, with a
+  :class:`LibraryChangeWarning` and the new versions added to the record, since the same seed
+  then gives another realisation of a chaotic heap (measured: the main job's screen runs read
+  37.47 against 33.85 deg at the same point and seed after a numpy update).  A lock
   (``.lock``, released when the process ends, however it ends) keeps a second process out.
 * **Run log** (:class:`RunLog`): ``runs.jsonl`` gets one line per finished attempt, written and
   fsynced at once, each with a CRC32 of its record; a line cut by a crash (or damaged) fails
@@ -75,6 +80,25 @@ def check_output_folder(path: str | Path, option: str = "--out") -> Path:
             where = "is a file" if part == path else f"lies under the file {part}"
             raise ValueError(f"{option} {path} {where}; give a folder")
     return path
+
+
+NUMERICAL_LIBRARIES = ("numpy", "scipy", "scikit-learn", "statsmodels", "pandas", "taichi")
+
+
+class LibraryChangeWarning(UserWarning):
+    """A campaign resumed under other versions of the numerical libraries than its runs had."""
+
+
+def library_versions() -> dict:
+    """{distribution: version} of :data:`NUMERICAL_LIBRARIES` in this process (None if absent)."""
+    from importlib.metadata import PackageNotFoundError, version
+    out = {}
+    for name in NUMERICAL_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def _version() -> str:
@@ -147,10 +171,30 @@ class CampaignFolder:
             self.fingerprint = f"{zlib.crc32(json.dumps(self.identity, sort_keys=True).encode()):08x}"
             self._check_identity()
             atomic_write_json(self.path / "campaign.json", {
-                "identity": self.identity, "fingerprint": self.fingerprint, **(description or {})})
+                "identity": self.identity, "fingerprint": self.fingerprint, **self._libraries(),
+                **(description or {})})
         except BaseException:
             self.close()
             raise
+
+    def _libraries(self) -> dict:
+        """The record's library versions: those the campaign started with, and every other set
+        it was resumed with (warning once per new set)."""
+        now = library_versions()
+        try:
+            old = json.loads((self.path / "campaign.json").read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            old = {}
+        first = old.get("libraries") or now
+        later = [v for v in old.get("resumed_with_libraries", []) if v != first]
+        if now != first and now not in later:
+            changed = ", ".join(f"{k} {first.get(k)} -> {now.get(k)}" for k in now if first.get(k) != now.get(k))
+            import warnings
+            warnings.warn(f"{self.path}: its runs were made with other library versions ({changed}); finished runs "
+                          "are kept, new ones are made with these, and the same seed may give another "
+                          "realisation of a chaotic heap than it did then", LibraryChangeWarning, stacklevel=3)
+            later.append(now)
+        return {"libraries": first, **({"resumed_with_libraries": later} if later else {})}
 
     def _take_lock(self):
         import fcntl

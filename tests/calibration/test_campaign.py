@@ -112,6 +112,37 @@ def test_a_campaign_resumes_only_under_the_code_that_made_its_runs(tmp_path, mon
         CampaignFolder(tmp_path, identity)
 
 
+def test_a_campaign_records_its_library_versions_and_warns_when_resumed_under_others(tmp_path, monkeypatch):
+    import re
+    import warnings
+
+    import numpy as np
+
+    from soil_dem.experiments import campaign
+    identity = {"strategy": "ccd", "configs": {"t": {"x": 1}}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a new campaign, and one resumed under the same versions: no warning
+        with CampaignFolder(tmp_path, identity):
+            pass
+        with CampaignFolder(tmp_path, identity):
+            pass
+    record = json.loads((tmp_path / "campaign.json").read_text())
+    assert record["libraries"] == campaign.library_versions() and "resumed_with_libraries" not in record
+    assert record["libraries"]["numpy"] == np.__version__ and set(record["libraries"]) == set(campaign.NUMERICAL_LIBRARIES)
+    updated = dict(record["libraries"], numpy="9.9.9")
+    monkeypatch.setattr(campaign, "library_versions", lambda: updated)
+    with pytest.warns(campaign.LibraryChangeWarning, match=re.escape(f"numpy {np.__version__} -> 9.9.9") + ".*finished runs are kept"):
+        with CampaignFolder(tmp_path, identity):  # resumed, not refused
+            pass
+    record = json.loads((tmp_path / "campaign.json").read_text())
+    assert record["libraries"]["numpy"] == np.__version__ and record["resumed_with_libraries"] == [updated]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # that set is on record now: warned once
+        with CampaignFolder(tmp_path, identity):
+            pass
+    assert json.loads((tmp_path / "campaign.json").read_text())["resumed_with_libraries"] == [updated]
+
+
 def test_the_code_fingerprint_follows_the_engine_and_the_virtual_tests_not_the_orchestration(tmp_path):
     import shutil
 
