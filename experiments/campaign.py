@@ -186,7 +186,7 @@ class CampaignFolder:
         except (OSError, json.JSONDecodeError, UnicodeDecodeError):
             old = {}
         first = old.get("libraries") or now
-        later = [v for v in old.get("resumed_with_libraries", []) if v != first]
+        later = list(old.get("resumed_with_libraries", []))
         if now != first and now not in later:
             changed = ", ".join(f"{k} {first.get(k)} -> {now.get(k)}" for k in now if first.get(k) != now.get(k))
             import warnings

@@ -357,10 +357,9 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     report["rounds"] = rounds
 
     def confirm(rnd: dict) -> None:  # the verdict's round gets the seeds that resolve the tolerance
-        seeds, pooled = confirmation_seeds(job, rounds, rnd, confirm_seeds)
-        rnd["confirmation"] = {"seeds": seeds, "added": seeds - len(rnd["reference"]["seeds"]), "pooled_sd": pooled}
-        if rnd["confirmation"]["added"] > 0:
-            rnd["reference"] = _reference_round(job, log, rnd["point"], rnd["round"], seeds, " confirmation")
+        rnd["confirmation"] = plan = confirmation_seeds(job, rounds, rnd, confirm_seeds)
+        if plan["added"] > 0:
+            rnd["reference"] = _reference_round(job, log, rnd["point"], rnd["round"], plan["seeds"], " confirmation")
             rnd["offset"] = _offsets(job.targets, rnd["quick"], rnd["reference"])
     while True:
         if rounds[-1]["reference"]["within_tolerance"] and "confirmation" not in rounds[-1]:
@@ -720,19 +719,9 @@ def _quick_at(search: dict) -> dict:
     return {n: {"mean": v["mean"], "sd": v["sd"], "n": None, "source": "surrogate"} for n, v in predicted.items()}
 
 
-def confirmation_seeds(job: _Job, rounds: list, rnd: dict, most: int) -> tuple[int, dict]:
-    """Seeds the round ``rnd`` needs before its mean gives the verdict: enough that the mean's
-    standard error is at most the tolerance, ``(s / tolerance)^2`` with ``s`` the seeds' sd pooled
-    within every reference round so far (steadier than one round's 3-4 seeds), for the response
-    that needs most, rounded up to a whole number of rounds of the workers, at least the round's
-    own seeds and at most ``most`` (0 turns the confirmation off).  Returns the seeds and the
-    pooled sd of each response (None with no round of 2 seeds).
-
-    Why: at the saline soil's seed sd of 1.4 deg (the reference heap's) a 4-seed mean has a
-    standard error of 0.7 deg against a tolerance of 0.45, so a round passes or fails largely by
-    chance (README: the main job)."""
-    have = len(rnd["reference"]["seeds"])
-    need, pooled = have, {}
+def pooled_sd(job: _Job, rounds: list) -> dict:
+    """{response: the reference seeds' sd pooled within every round} (None with no round of 2)."""
+    out = {}
     for t in job.targets:
         squares, dof = 0.0, 0
         for r in rounds:
@@ -740,18 +729,35 @@ def confirmation_seeds(job: _Job, rounds: list, rnd: dict, most: int) -> tuple[i
             if len(values) > 1:
                 squares += float(np.sum((np.asarray(values) - np.mean(values)) ** 2))
                 dof += len(values) - 1
-        pooled[t.name] = math.sqrt(squares / dof) if dof else None
-        if pooled[t.name] is not None:
-            need = max(need, math.ceil((pooled[t.name] / t.tolerance) ** 2 - 1e-9))
+        out[t.name] = math.sqrt(squares / dof) if dof else None
+    return out
+
+
+def confirmation_seeds(job: _Job, rounds: list, rnd: dict, most: int) -> dict:
+    """The seeds round ``rnd`` gets before its mean gives the verdict: ``needed`` for a standard
+    error of the mean at most the tolerance, ``(s / tolerance)^2`` with ``s`` the seeds' sd
+    pooled within every reference round so far (:func:`pooled_sd`, steadier than one round's 3-4
+    seeds), for the response that needs most, rounded up to a whole number of rounds of the
+    workers; ``seeds`` that, at least the round's own and at most ``most`` (0 turns the
+    confirmation off); ``added`` the difference to the round's own; ``pooled_sd``.
+
+    Why: at the saline soil's seed sd of 1.4 deg (the reference heap's) a 4-seed mean has a
+    standard error of 0.7 deg against a tolerance of 0.45, so a round passes or fails largely by
+    chance (README: the main job)."""
+    have = len(rnd["reference"]["seeds"])
+    pooled = pooled_sd(job, rounds)
+    need = max([have] + [math.ceil((pooled[t.name] / t.tolerance) ** 2 - 1e-9) for t in job.targets
+                         if pooled[t.name] is not None])
     need = -(-need // job.workers) * job.workers
-    return max(have, min(need, most)), pooled
+    seeds = max(have, min(need, most))
+    return {"seeds": seeds, "needed": need, "added": seeds - have, "pooled_sd": pooled}
 
 
 def _may_be_noise(job: _Job, rounds: list, rnd: dict) -> bool:
     """Whether every response's mean of round ``rnd`` lies within the tolerance plus 2 standard
     errors of its target, the standard error from the seeds' sd pooled over the rounds (a
     3-4-seed round's own sd is too rough to call a miss clear)."""
-    pooled = confirmation_seeds(job, rounds, rnd, 0)[1]
+    pooled = pooled_sd(job, rounds)
     for t in job.targets:
         v = rnd["reference"]["responses"][t.name]
         sd = pooled[t.name] if pooled[t.name] is not None else v["sd"]
@@ -1093,9 +1099,9 @@ def _confirmation_text(rnd: dict) -> str:
     if not c:
         return ""
     sds = ", ".join(f"{n} {_f(v, '.2f')}" for n, v in c["pooled_sd"].items())
-    return (f"  Confirmed before its verdict: {c['seeds']} seeds ({c['added']} added), enough for a standard error "
-            f"of the mean at most the tolerance at the seeds' sd pooled over the rounds ({sds}; at most "
-            f"--confirm-seeds).")
+    return (f"  Confirmed before its verdict: {c['seeds']} seeds ({c['added']} added); a standard error of the mean "
+            f"at most the tolerance needs {c['needed']} at the seeds' sd pooled over the rounds ({sds})"
+            + (" (capped by --confirm-seeds)." if c["seeds"] < c["needed"] else "."))
 
 
 def _spec_name(spec: dict) -> str:

@@ -36,15 +36,16 @@ def truth(point: dict) -> float:
 
 def upper_bound_plan(plain):
     def plan(job, rounds, rnd, most):
-        _, pooled = plain(job, rounds, rnd, most)
+        out = plain(job, rounds, rnd, most)
         have = len(rnd["reference"]["seeds"])
         name = job.targets[0].name
         dof = sum(max(0, sum(v is not None for v in r["reference"]["responses"][name]["values"]) - 1) for r in rounds)
-        if pooled[name] is None or dof == 0:
-            return have, pooled
-        upper = pooled[name] * math.sqrt(dof / st.chi2.ppf(0.2, dof))
+        if out["pooled_sd"][name] is None or dof == 0:
+            return out
+        upper = out["pooled_sd"][name] * math.sqrt(dof / st.chi2.ppf(0.2, dof))
         need = -(-math.ceil((upper / TOLERANCE) ** 2 - 1e-9) // job.workers) * job.workers
-        return max(have, min(need, most)), pooled
+        seeds = max(have, min(need, most))
+        return dict(out, seeds=seeds, needed=need, added=seeds - have)
     return plan
 
 

@@ -503,20 +503,23 @@ def test_the_verdicts_round_gets_the_seeds_that_resolve_the_tolerance():
     pooled = math.sqrt(np.mean(values.var(axis=1, ddof=1)))  # four rounds of four: equal weights
     assert pooled == pytest.approx(1.374, abs=5e-4)
     # (1.374 / 0.45)^2 = 9.33: 10 seeds for a standard error of at most the tolerance, on 1 or 2 workers
-    seeds, sd = confirmation_seeds(job, rounds, rounds[3], MOST_CONFIRM_SEEDS)
-    assert (seeds, sd["angle_of_repose_deg"]) == (10, pytest.approx(pooled, rel=1e-12))
-    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds, rounds[3], MOST_CONFIRM_SEEDS)[0] == 10
+    plan = confirmation_seeds(job, rounds, rounds[3], MOST_CONFIRM_SEEDS)
+    assert plan == {"seeds": 10, "needed": 10, "added": 6, "pooled_sd": {"angle_of_repose_deg": pytest.approx(pooled, rel=1e-12)}}
+    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds, rounds[3], MOST_CONFIRM_SEEDS)["seeds"] == 10
     # three rounds pool to 1.312 deg: 8.5 -> 9 seeds on one worker, 10 on two (whole rounds of the workers)
-    assert confirmation_seeds(job, rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)[0] == 9
-    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)[0] == 10
-    assert confirmation_seeds(dataclasses.replace(job, workers=3), rounds[:3], rounds[2], 8)[0] == 8  # at most 8
+    assert confirmation_seeds(job, rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)["seeds"] == 9
+    assert confirmation_seeds(dataclasses.replace(job, workers=2), rounds[:3], rounds[2], MOST_CONFIRM_SEEDS)["seeds"] == 10
+    capped = confirmation_seeds(dataclasses.replace(job, workers=3), rounds[:3], rounds[2], 8)
+    assert (capped["seeds"], capped["needed"], capped["added"]) == (8, 9, 4)  # at most 8
     # the second round alone scatters 0.44 deg: its own 4 seeds already resolve 0.45; 0 turns it off
-    assert confirmation_seeds(job, rounds[1:2], rounds[1], MOST_CONFIRM_SEEDS)[0] == 4
-    assert confirmation_seeds(job, rounds, rounds[3], 0)[0] == 4
+    assert confirmation_seeds(job, rounds[1:2], rounds[1], MOST_CONFIRM_SEEDS)["seeds"] == 4
+    off = confirmation_seeds(job, rounds, rounds[3], 0)
+    assert (off["seeds"], off["needed"], off["added"]) == (4, 10, 0)
     # a response no round has two seeds of gives no estimate: the round stays as it is
     lone = [_seeded_round(0, centre, 0.004, [37.0])]
     lone[0]["reference"]["seeds"] = [2001]
-    assert confirmation_seeds(job, lone, lone[0], MOST_CONFIRM_SEEDS) == (1, {"angle_of_repose_deg": None})
+    assert confirmation_seeds(job, lone, lone[0], MOST_CONFIRM_SEEDS) == {
+        "seeds": 1, "needed": 1, "added": 0, "pooled_sd": {"angle_of_repose_deg": None}}
 
 
 def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_adds_only_those(tmp_path):
@@ -535,7 +538,7 @@ def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_
     need = min(12, math.ceil((np.std(values, ddof=1) / 0.5) ** 2))
     assert need > 3
     final = second["verification"]
-    assert final["confirmation"] == {"seeds": need, "added": need - 3,
+    assert final["confirmation"] == {"seeds": need, "needed": need, "added": need - 3,
                                      "pooled_sd": {"synthetic_angle_deg": pytest.approx(np.std(values, ddof=1))}}
     confirmed = final["reference"]["responses"]["synthetic_angle_deg"]
     assert confirmed["values"][:3] == values and confirmed["valid"] == need
