@@ -381,7 +381,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         if "confirmation" not in final and _may_be_noise(job, rounds, final):
             confirm(final)
     report["verification"] = final
-    report["line"] = line_summary(job, rounds)
+    report["line"] = line_summary(job, rounds, final)
     report["calibrated"] = bool(final["reference"]["within_tolerance"])
     report["optimum"] = final["point"]
     parts = "; ".join(f"{n} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; target {v['target']:g} +- "
@@ -410,14 +410,15 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["message"] += ". Note: " + report["resolution_note"]
 
 
-def line_summary(job: _Job, rounds: list) -> dict:
+def line_summary(job: _Job, rounds: list, best: dict | None = None) -> dict:
     """{response: the straight line through every reference run of the rounds on the line}:
     along the line's factor (log10 of it for a log factor), from the third round on (3 points,
     so the lack of fit can be tested against the seeds' pure error).  Information, not the
     verdict: where it meets the target, with a range of 2 standard errors (delta method:
     the standard error of the line's mean there over the slope; None unless the slope differs
     from 0 by 2 standard errors), the slope, residual sd, lack-of-fit p and the line's value
-    at the best round's point.
+    at the best round's point (``best``, the verdict's round; by default the round closest to
+    the targets).
 
     Measured, not used as the verdict: a round judged by the line's value at its point (pooled
     over the rounds, a smaller standard error than its own seeds') verified 9 of 17 claims
@@ -436,7 +437,7 @@ def line_summary(job: _Job, rounds: list) -> dict:
 
     def real(x):
         return 10.0 ** x if spec.log_scale else x
-    best = min(rounds, key=lambda r: _miss(job, r))
+    best = best or min(rounds, key=lambda r: _miss(job, r))
     out = {}
     for t in job.targets:
         held = [(coordinate(r["point"][factor]), [v for v in r["reference"]["responses"][t.name]["values"] if v is not None])

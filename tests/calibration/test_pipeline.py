@@ -458,6 +458,9 @@ def test_the_line_through_the_rounds_says_where_it_meets_the_target():
     assert line["crossing_low"] == pytest.approx(0.00301, abs=1e-5) and line["crossing_high"] == pytest.approx(0.00384, abs=1e-5)
     # the best round is the closest to the target (the fourth, 37.58 on its own): the line reads 37.25 there
     assert line["at_best_round"]["mean"] == pytest.approx(intercept + slope * np.log10(0.003615))
+    # or at the verdict's round where the pipeline names another (a confirmation may move a round's mean)
+    third = line_summary(job, rounds, rounds[2])["angle_of_repose_deg"]["at_best_round"]["mean"]
+    assert third == pytest.approx(intercept + slope * np.log10(0.00414))
     # a flat line (the rounds' means within noise of each other) meets the target nowhere it can say
     flat = [_seeded_round(i, centre, g, np.array(v) - np.mean(v) + 40.0) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)]
     assert line_summary(job, flat)["angle_of_repose_deg"]["crossing"] is None
