@@ -28,7 +28,11 @@ resumable campaign in ``DIR``:
    energy or the restitution, by the run).  Later rounds (up to ``reference_rounds``,
    default :data:`REFERENCE_ROUNDS`) stay on that line, the surrogate shifted by an offset
    that is a straight line along it through every round so far, between the rounds that
-   bracket the target once two do, at most one span of the rounds beyond them otherwise.  Each round has
+   bracket the target once two do, at most one span of the rounds beyond them otherwise.  A line
+   whose rounds' straight line (every seed, a slope resolved beyond 2 standard errors) meets the
+   target outside the search box's range of its factor is left: the next step takes the best
+   line through the round closest to the target, chosen like the second round's (the offset
+   measured there), among the factors that have had no line.  Each round has
    fresh seeds.  A round within tolerance is confirmed before it counts: fresh seeds are added
    until its mean's standard error is at most the tolerance at the seeds' sd pooled over the
    rounds (:func:`confirmation_seeds`, at most ``confirm_seeds``); if the confirmed mean is still
@@ -104,6 +108,10 @@ class _Job:
     def key_of(self, name: str) -> str:
         """The configuration key of the factor named ``name``."""
         return next(s.key for s in self.specs if s.name == name)
+
+    def spec(self, key: str):
+        """The factor range of the factor whose configuration key is ``key``."""
+        return next(s for s in self.specs if s.key == key)
 
 
 def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FACTORS, response: str = "angle_of_repose_deg",
@@ -369,12 +377,12 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         step = line_step(job, rounds, box)
         if step is None:
             break
-        point, how, factor = step
+        point, how, factor, through = step
         index = len(rounds)
         ref = _reference_round(job, log, point, index, reference_seeds)
         quick = _quick_predicted(job, point, box)
         rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
-                       "offset": _offsets(job.targets, quick, ref), "how": how})
+                       "through": through, "offset": _offsets(job.targets, quick, ref), "how": how})
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
     if final is None:  # no round verified: the closest is confirmed too if its miss may be noise
         final = min(rounds, key=lambda r: _miss(job, r))
@@ -412,13 +420,13 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
 
 def line_summary(job: _Job, rounds: list, best: dict | None = None) -> dict:
     """{response: the straight line through every reference run of the rounds on the line}:
-    along the line's factor (log10 of it for a log factor), from the third round on (3 points,
-    so the lack of fit can be tested against the seeds' pure error).  Information, not the
-    verdict: where it meets the target, with a range of 2 standard errors (delta method:
-    the standard error of the line's mean there over the slope; None unless the slope differs
-    from 0 by 2 standard errors), the slope, residual sd, lack-of-fit p and the line's value
-    at the best round's point (``best``, the verdict's round; by default the round closest to
-    the targets).
+    the line of ``best`` (the verdict's round; by default the round closest to the targets;
+    :func:`_line_of`), along its factor (log10 of it for a log factor), from its third round on
+    (3 points, so the lack of fit can be tested against the seeds' pure error).  Information,
+    not the verdict: where it meets the target, with a range of 2 standard errors (delta
+    method: the standard error of the line's mean there over the slope; None unless the slope
+    differs from 0 by 2 standard errors), whether that lies inside the factor's range, the
+    slope, residual sd, lack-of-fit p and the line's value at the best round's point.
 
     Measured, not used as the verdict: a round judged by the line's value at its point (pooled
     over the rounds, a smaller standard error than its own seeds') verified 9 of 17 claims
@@ -427,40 +435,85 @@ def line_summary(job: _Job, rounds: list, best: dict | None = None) -> dict:
     straight line over rounds where the response bends, and a stop at the first round that
     lands inside by chance, cost more than the pooling gains; README: the main job).
     """
-    factor = next((r["factor"] for r in rounds if r.get("factor")), None)
-    if factor is None:
+    best = best or min(rounds, key=lambda r: _miss(job, r))
+    key = _line_of(rounds, best)
+    if key is None:
         return {}
-    spec = next(s for s in job.specs if s.key == factor)
+    on_line = _line_rounds(rounds, key)
+    out = {}
+    for t in job.targets:
+        fit = _line_fit(job, on_line, key[0], t, best["point"][key[0]], (job.spec(key[0]).low, job.spec(key[0]).high))
+        if fit is not None and fit["rounds"] >= 3:
+            out[t.name] = dict(fit, round_numbers=[r["round"] + 1 for r in on_line])
+    return out
+
+
+def _line_fit(job: _Job, on_line: list, factor: str, t, at: float, factor_range) -> dict | None:
+    """The straight line through the reference runs (every seed) of response ``t`` over the rounds
+    ``on_line`` along ``factor`` (log10 for a log factor): its slope, residual sd, lack-of-fit p,
+    value at ``at``, and where it meets the target (with 2 standard errors; None unless the slope
+    is resolved, beyond 2 standard errors of 0), inside ``factor_range`` or not.  None with fewer
+    than 2 distinct points or 3 runs."""
+    spec = job.spec(factor)
 
     def coordinate(value):
         return math.log10(value) if spec.log_scale else value
 
     def real(x):
         return 10.0 ** x if spec.log_scale else x
-    best = best or min(rounds, key=lambda r: _miss(job, r))
-    out = {}
+    held = [(coordinate(r["point"][factor]), [v for v in r["reference"]["responses"][t.name].get("values") or []
+                                               if v is not None]) for r in on_line]
+    held = [(x, ys) for x, ys in held if ys]
+    if len({x for x, _ in held}) < 2:
+        return None
+    x = np.concatenate([[x] * len(ys) for x, ys in held])
+    y = np.concatenate([ys for _, ys in held])
+    fit = straight_line_estimate(x, y, coordinate(at))
+    if fit is None:
+        return None
+    low, high = (float(v) for v in factor_range)
+    summary = {"factor": factor, "log10": spec.log_scale, "runs": len(y), "rounds": len(held),
+               "slope": fit["slope"], "slope_se": fit["slope_se"], "residual_sd": fit["residual_sd"],
+               "lack_of_fit_p": fit["lack_of_fit_p"], "at_best_round": {"mean": fit["mean"], "se": fit["se"]},
+               "crossing": None, "crossing_low": None, "crossing_high": None,
+               "factor_range": [low, high], "crossing_in_range": None}
+    if abs(fit["slope"]) > 2.0 * fit["slope_se"]:
+        crossing = float(np.mean(x)) + (t.target - float(np.mean(y))) / fit["slope"]
+        spread = 2.0 * straight_line_estimate(x, y, crossing)["se"] / abs(fit["slope"])
+        summary.update(crossing=real(crossing), crossing_low=real(crossing - spread),
+                       crossing_high=real(crossing + spread), crossing_in_range=bool(low <= real(crossing) <= high))
+    return summary
+
+
+def _line_key(rnd: dict) -> tuple[str, int] | None:
+    """The line a round's step went along: (factor key, the round number of the round it goes
+    through); None for the first round."""
+    return (rnd["factor"], int(rnd.get("through", 0))) if rnd.get("factor") else None
+
+
+def _line_rounds(rounds: list, key: tuple[str, int]) -> list:
+    """The rounds on the line ``key``: the round it goes through and the steps along it."""
+    return [r for r in rounds if r["round"] == key[1] or _line_key(r) == key]
+
+
+def _line_of(rounds: list, rnd: dict) -> tuple[str, int] | None:
+    """The line of round ``rnd``: of the lines it lies on (its own step's, or those through it),
+    the one with the most rounds (the later one of equals); None when there are no lines."""
+    keys = list(dict.fromkeys(k for k in map(_line_key, rounds) if k))
+    mine = [k for k in keys if k == _line_key(rnd) or k[1] == rnd["round"]]
+    return max(reversed(mine), key=lambda k: len(_line_rounds(rounds, k)), default=None)
+
+
+def _leaving(job: _Job, on_line: list, factor: str, box_spec: dict) -> dict | None:
+    """Why the line along ``factor`` is left: the first response whose straight line through the
+    line's reference runs (:func:`_line_fit`, from two rounds) has a resolved slope and meets its
+    target outside the search box's range of the factor, where no step on this line can go;
+    None when no response says so."""
     for t in job.targets:
-        held = [(coordinate(r["point"][factor]), [v for v in r["reference"]["responses"][t.name]["values"] if v is not None])
-                for r in rounds]
-        held = [(x, ys) for x, ys in held if ys]
-        if len({x for x, _ in held}) < 3:
-            continue
-        x = np.concatenate([[x] * len(ys) for x, ys in held])
-        y = np.concatenate([ys for _, ys in held])
-        at = straight_line_estimate(x, y, coordinate(best["point"][factor]))
-        summary = {"factor": factor, "log10": spec.log_scale, "runs": len(y), "rounds": len(held),
-                   "slope": at["slope"], "slope_se": at["slope_se"], "residual_sd": at["residual_sd"],
-                   "lack_of_fit_p": at["lack_of_fit_p"], "at_best_round": {"mean": at["mean"], "se": at["se"]},
-                   "crossing": None, "crossing_low": None, "crossing_high": None,
-                   "factor_range": [spec.low, spec.high], "crossing_in_range": None}
-        if abs(at["slope"]) > 2.0 * at["slope_se"]:
-            crossing = float(np.mean(x)) + (t.target - float(np.mean(y))) / at["slope"]
-            spread = 2.0 * straight_line_estimate(x, y, crossing)["se"] / abs(at["slope"])
-            summary.update(crossing=real(crossing), crossing_low=real(crossing - spread),
-                           crossing_high=real(crossing + spread),
-                           crossing_in_range=bool(spec.low <= real(crossing) <= spec.high))
-        out[t.name] = summary
-    return out
+        fit = _line_fit(job, on_line, factor, t, on_line[-1]["point"][factor], box_spec[factor])
+        if fit is not None and fit["crossing_in_range"] is False:
+            return dict(fit, response=t.name, rounds_on_line=[r["round"] + 1 for r in on_line])
+    return None
 
 
 def straight_line_estimate(x, y, at: float) -> dict | None:
@@ -512,8 +565,8 @@ def default_reference_seeds(workers: int) -> int:
     return max(REFERENCE_SEEDS, min(-(-REFERENCE_SEEDS // workers) * workers, MOST_REFERENCE_SEEDS))
 
 
-def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] | None:
-    """The next reference point, on a one-factor line through the first round's point.
+def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, int] | None:
+    """The next reference point, on a one-factor line through a round's point.
 
     The quick-to-reference offset is trusted near where it was measured only, so every step
     after the first round moves one factor (the search box's unit cube, log axes for log
@@ -524,7 +577,7 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
       through the round's point; of the lines that meet every target within tolerance, the
       one that does so nearest the point wins;
     * later steps stay on that line, the surrogates shifted by an offset that is a straight
-      line along it, fitted to every round so far (exact through two rounds, least squares
+      line along it, fitted to the line's rounds so far (exact through two rounds, least squares
       beyond): a regula falsi whose curve is the quick surrogate's (on the synthetic funnel
       it calibrated 9 of 10 seeds where a straight line through the reference means alone
       calibrated 6 to 8: the response curves).  Once two rounds bracket the first target the
@@ -537,25 +590,49 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
       lies beyond the closest round; on the saline soil a fourth step went back between the
       second and third rounds), a straight line through the rounds' reference means along the
       line takes over (a plain regula falsi or secant), stepping onwards past the closest
-      round (at least one grid step).
+      round (at least one grid step);
+    * a line is left once the straight line through its rounds' reference runs (every seed,
+      :func:`_leaving`) has a slope resolved beyond 2 standard errors and meets a target outside
+      the search box's range of its factor: no step on it reaches the target (on the saline
+      soil the restitution line's rounds read 41.6 and 40.3 deg at 0.168 and 0.234, a line
+      meeting 36.6 deg at 0.42, beyond the box's 0.40; two more rounds went to 0.30 and 0.40
+      and read 39.9 and 38.2).  The next line goes through the round closest to the targets,
+      chosen as after the first round (the offset measured at that round alone), among the
+      factors that have had no line yet.
 
     On a line the step goes to the best-predicted point of the stretch within tolerance nearest
     the round closest to the targets (where the prediction crosses the target, for one
     response); where no point is predicted within tolerance, to the point of least squared miss
     in tolerances (of equal misses, the smaller move).  Points where the feasibility classifier
     of the quick runs gives a response a probability below 0.5 are left out.  None when a
-    surrogate or a reference mean is missing, or when both predictions pick a round's own point.
-    Returns the point, how it was chosen and the key of the line's factor."""
+    surrogate or a reference mean is missing, when both predictions pick a round's own point,
+    or when a line is left and every factor has had one.
+    Returns the point, how it was chosen, the key of the line's factor and the number of the
+    round the line goes through (0 for the first round)."""
     from soil_dem.stats.gp import Feasibility
     box, unit, rows, surrogates = _quick_fit(job, box_spec)
     done = [r for r in rounds if math.isfinite(_miss(job, r))]
-    factor = next((r["factor"] for r in rounds if r.get("factor")), None)
     if not done or not math.isfinite(_miss(job, rounds[0])) or None in surrogates.values():
         return None
     keys = [s.key for s in job.specs]
+    key = next((_line_key(r) for r in reversed(rounds) if _line_key(r)), None)  # the line the rounds are on
+    left = None
+    if key is None:
+        through, factor, lines = rounds[0], None, range(len(keys))
+    else:
+        on_line = [r for r in _line_rounds(rounds, key) if math.isfinite(_miss(job, r))]
+        left = _leaving(job, on_line, key[0], box_spec)
+        if left is None:
+            through, factor, lines = rounds[key[1]], key[0], [keys.index(key[0])]
+        else:  # a new line through the closest round, on a factor that has had none
+            had = {k[0] for k in map(_line_key, rounds) if k}
+            through, factor = min(done, key=lambda r: _miss(job, r)), None
+            lines = [i for i, k in enumerate(keys) if k not in had]
+            if not lines:
+                return None
+    done = [through] if factor is None else on_line  # the rounds the fits along the line use
     at = {r["round"]: np.clip(box.to_unit(np.array([[r["point"][k] for k in keys]]))[0], 0.0, 1.0) for r in done}
-    u0 = at[rounds[0]["round"]]
-    lines = range(len(keys)) if factor is None else [keys.index(factor)]
+    u0 = at[through["round"]]
     ok = np.array([r["status"] == "ok" for r in rows], bool)
     feasibility = Feasibility(unit, ok, seed=job.seed) if len(ok) and not ok.all() else None
     grid = np.linspace(0.0, 1.0, LINE_POINTS)
@@ -644,18 +721,32 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str] 
     meets, _, _, i, j = best
     spec, unit_point = job.specs[i], u0.copy()
     unit_point[i] = grid[j]
-    point = dict(rounds[0]["point"], **{spec.key: float(box.from_unit(unit_point[None])[0][i])})
+    point = dict(through["point"], **{spec.key: float(box.from_unit(unit_point[None])[0][i])})
     used = ", ".join(str(r["round"] + 1) for r in done)
     verdict = "the target" if meets == 0 else "the least miss"
+    n = through["round"] + 1
     if factor is None:
-        how = (f"{spec.name} {rounds[0]['point'][spec.key]:.4g} -> {point[spec.key]:.4g} (one-factor line), where the "
-               f"quick surrogate shifted by round 1's offset predicts {verdict}")
+        how = (f"{spec.name} {through['point'][spec.key]:.4g} -> {point[spec.key]:.4g} (one-factor line"
+               + (f" through round {n}, the closest to the target" if left else "")
+               + f"), where the quick surrogate shifted by round {n}'s offset predicts {verdict}")
+        if left:
+            how += "; " + _left_text(job, left)
     else:
         curve = (f"a straight line through the reference means of rounds {used}" if plain else
                  f"the quick surrogate shifted by the offsets of rounds {used} (a straight line along it)")
         how = (f"{spec.name} {point[spec.key]:.4g} on the line, where {curve} predicts {verdict}"
                + (" between the rounds that bracket it" if below and above else ""))
-    return point, how, spec.key
+    return point, how, spec.key, through["round"]
+
+
+def _left_text(job: _Job, left: dict) -> str:
+    """Why a line was left (:func:`_leaving`), in words."""
+    name = job.spec(left["factor"]).name
+    rounds = ", ".join(map(str, left["rounds_on_line"]))
+    low, high = left["factor_range"]
+    return (f"the {name} line is left: the straight line through the reference runs of its rounds {rounds} "
+            f"({left['response']} {left['slope']:+.3g} +- {left['slope_se']:.2g} per {'decade' if left['log10'] else 'unit'}) "
+            f"meets the target at {name} {left['crossing']:.3g}, outside the search box's {low:.3g}-{high:.3g}")
 
 
 def _quick_fit(job: _Job, box_spec: dict) -> tuple[object, np.ndarray, list, dict]:
@@ -1034,8 +1125,9 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                          + ", ".join(rnd["reference"].get("engines", [])) + ")." + _confirmation_text(rnd))
         for n, line in (report.get("line") or {}).items():
             per = "decade of " if line["log10"] else "unit of "
+            on = ", ".join(map(str, line.get("round_numbers", [])))
             lines.append(f"\nThe line: the straight line through the {line['runs']} reference runs of the {line['rounds']} "
-                         f"rounds, {n} against {'log10 ' if line['log10'] else ''}{line['factor']}: slope "
+                         f"rounds on it ({on}), {n} against {'log10 ' if line['log10'] else ''}{line['factor']}: slope "
                          f"{line['slope']:.3g} +- {line['slope_se']:.2g} per {per}{line['factor']}, residual sd "
                          f"{line['residual_sd']:.2f}, lack of fit p = {line['lack_of_fit_p']:.2f}; at the best round's "
                          f"point {line['at_best_round']['mean']:.2f} +- {line['at_best_round']['se']:.2f}"

@@ -85,7 +85,8 @@ def main() -> None:
             row = {"seed": seed, "confirm": confirm, "plan": args.plan, "noise": args.noise,
                    "calibrated": r["calibrated"], "truth": truth(r["verification"]["point"]), "mean": v["mean"],
                    "n": v["valid"], "se": v["se"], "rounds": len(r["rounds"]), "ref_runs": r["simulations"]["reference"],
-                   "quick": r["simulations"]["quick_total"], "wall_s": time.perf_counter() - start}
+                   "quick": r["simulations"]["quick_total"], "wall_s": time.perf_counter() - start,
+                   "lines_left": sum("line is left" in rnd.get("how", "") for rnd in r["rounds"])}
             with results.open("a") as f:
                 f.write(json.dumps(row) + "\n")
     summary(results)

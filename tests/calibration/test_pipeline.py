@@ -198,20 +198,20 @@ def test_line_step_moves_the_factor_that_reaches_the_target_nearest(monkeypatch)
     centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
     # the quick surrogate reads 31.5 there, the reference 41.0: shifted by +9.5, the surface-energy line
     # meets 36.6 at u = 0.5 - 4.4 / 20 = 0.28; restitution (2 deg over the whole axis) cannot reach it
-    point, how, factor = line_step(job, [_round(0, centre, 41.0)], box_spec)
+    point, how, factor, through = line_step(job, [_round(0, centre, 41.0)], box_spec)
     g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.28, rel=1e-9)
     assert {k: v for k, v in point.items() if not k.endswith("j_m2")} == \
         {k: v for k, v in centre.items() if not k.endswith("j_m2")}  # the other factors stay where they were
-    assert factor == "soil-soil.surface_energy_j_m2" and how.startswith("surface_energy_j_m2 0.01 -> ")
+    assert factor == "soil-soil.surface_energy_j_m2" and through == 0 and how.startswith("surface_energy_j_m2 0.01 -> ")
     assert how.endswith("shifted by round 1's offset predicts the target")
     # a small miss: of the lines within tolerance, the one nearest the point (restitution here: 0.6 deg
     # needs a restitution move of 0.3 but a surface-energy move of only 0.03, so the surface energy wins)
-    point, _, _ = line_step(job, [_round(0, centre, 37.2)], box_spec)
+    point, _, _, _ = line_step(job, [_round(0, centre, 37.2)], box_spec)
     assert point["soil-soil.surface_energy_j_m2"] < centre["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.restitution"] == centre["soil-soil.restitution"]
     # out of reach on every line (the shifted surrogate reads 50 deg at the lowest surface energy): the least miss
-    point, how, _ = line_step(job, [_round(0, centre, 60.0)], box_spec)
+    point, how, _, _ = line_step(job, [_round(0, centre, 60.0)], box_spec)
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo) and how.endswith("the least miss")
     # no reference mean (every seed clogged): no step
     assert line_step(job, [_round(0, centre, None)], box_spec) is None
@@ -231,7 +231,7 @@ def test_line_step_stays_where_the_quick_runs_gave_a_response(monkeypatch):
     centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
     # the quick surrogate reads 30 deg at the point, the reference 30.6: the target needs u = 0.8 on the
     # surface-energy line, where the runs plugged; the step stops at 0.65
-    point, how, _ = pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec)
+    point, how, _, _ = pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec)
     g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.65, rel=1e-9)
     assert how.endswith("the least miss")
@@ -295,16 +295,16 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
                                           factor="soil-soil.surface_energy_j_m2")
     # the surrogate is linear here, so the step is the regula falsi of the two rounds: the reference
     # means 33.0 and 41.0 at u = 0.3 and 0.5 meet 36.6 at u = 0.3 + 0.2 * 3.6 / 8 = 0.39
-    point, how, factor = line_step(job, [r0, r1], box_spec)
+    point, how, factor, through = line_step(job, [r0, r1], box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.39), rel=1e-9)
-    assert factor == "soil-soil.surface_energy_j_m2"
+    assert factor == "soil-soil.surface_energy_j_m2" and through == 0
     assert how.endswith("offsets of rounds 1, 2 (a straight line along it) predicts the target between the "
                         "rounds that bracket it")
     # with three rounds the offset's line is a least-squares fit; with a linear surrogate the prediction is
     # the least-squares line through the means (33, 38, 41 deg at u = 0.3, 0.39, 0.5 meet 36.6 at
     # u = 0.362), and the step stays between the closest bracketing rounds (0.3 and 0.39)
     r2 = dict(_round(2, _on_line(centre, box_spec, 0.39), 38.0), factor="soil-soil.surface_energy_j_m2")
-    point, how, _ = line_step(job, [r0, r1, r2], box_spec)
+    point, how, _, _ = line_step(job, [r0, r1, r2], box_spec)
     u = np.log(point["soil-soil.surface_energy_j_m2"] / box_spec["soil-soil.surface_energy_j_m2"][0]) / \
         np.log(box_spec["soil-soil.surface_energy_j_m2"][1] / box_spec["soil-soil.surface_energy_j_m2"][0])
     fit = np.polyfit([0.5, 0.3, 0.39], [41.0, 33.0, 38.0], 1)
@@ -313,7 +313,7 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
     # u = -0.02, but the step goes at most one span (0.2) beyond the rounds, to u = 0.1
     r1_low = dict(r1, reference={"responses": {"angle_of_repose_deg": {"mean": 35.0}}})
     r0_low = dict(r0, reference={"responses": {"angle_of_repose_deg": {"mean": 34.0}}})
-    point, how, _ = line_step(job, [r0_low, r1_low], box_spec)
+    point, how, _, _ = line_step(job, [r0_low, r1_low], box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.1), rel=1e-9)
     assert how.endswith("predicts the least miss")
 
@@ -345,7 +345,7 @@ def test_later_line_steps_fall_back_on_the_reference_means_where_the_surrogate_s
     # u = 0.4325, beyond one span (0.02) of the rounds, so the step goes to u = 0.46
     rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4),
                                             factor="soil-soil.surface_energy_j_m2")]
-    point, how, _ = pipeline.line_step(job, rounds, box_spec)
+    point, how, _, _ = pipeline.line_step(job, rounds, box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.46), rel=1e-9)
     assert "a straight line through the reference means of rounds 1, 2 predicts the least miss" in how
 
@@ -369,7 +369,7 @@ def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkey
     # meets it at u = 0.4434, onwards
     rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4), factor=line),
               dict(_round(2, _on_line(centre, box_spec, 0.46), 38.1), factor=line)]
-    point, how, _ = pipeline.line_step(job, rounds, box_spec)
+    point, how, _, _ = pipeline.line_step(job, rounds, box_spec)
     u = np.log(point[line] / box_spec[line][0]) / np.log(box_spec[line][1] / box_spec[line][0])
     fit = np.polyfit([0.5, 0.48, 0.46], [42.0, 40.4, 38.1], 1)
     assert u == pytest.approx(round((36.6 - fit[1]) / fit[0] * 400) / 400, abs=1e-9) and u < 0.46
@@ -377,7 +377,7 @@ def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkey
     # the same rounds reading below the target (34.0, 35.0, 36.0: rising towards it) go on past the third
     low = [dict(r, reference={"responses": {"angle_of_repose_deg": {"mean": m}}})
            for r, m in zip(rounds, (34.0, 35.0, 36.0))]
-    point, _, _ = pipeline.line_step(job, low, box_spec)
+    point, _, _, _ = pipeline.line_step(job, low, box_spec)
     assert point[line] < _on_line(centre, box_spec, 0.46)[line]
 
 
@@ -491,6 +491,65 @@ def test_the_line_says_when_it_meets_the_target_outside_the_factors_range():
     # the surface-energy rounds of the earlier run meet it inside the range: nothing to add
     gamma = line_summary(job, [_seeded_round(i, centre, g, v) for i, (g, v) in enumerate(MAIN_JOB_ROUNDS)])
     assert gamma["angle_of_repose_deg"]["crossing_in_range"] is True and _beyond_text(gamma["angle_of_repose_deg"]) == ""
+
+
+def _restitution_rounds(centre, n):
+    rounds = []
+    for i, (e, values) in enumerate(RESTITUTION_ROUNDS[:n]):
+        rnd = _seeded_round(i, centre, centre["soil-soil.surface_energy_j_m2"], values)
+        rnd["point"]["soil-soil.restitution"] = e
+        rounds.append(rnd if i == 0 else dict(rnd, factor="soil-soil.restitution"))
+    return rounds
+
+
+def test_a_line_whose_rounds_meet_the_target_outside_the_box_is_left_for_another_factor(monkeypatch):
+    from soil_dem.experiments import pipeline
+    from soil_dem.experiments.pipeline import _leaving, line_step, line_summary
+    # the quick surrogate steep in the surface energy (20 deg over the unit axis), shallow in restitution
+    job, box_spec = _line_job(monkeypatch, [-2.0, 0.5, 0.5, 20.0])
+    centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
+    rounds = _restitution_rounds(centre, 2)
+    # the main job's first two restitution rounds (41.60 and 40.28 deg at 0.168 and 0.234): the line through
+    # their 8 runs falls 20.0 +- 9.6 deg per unit (resolved) and meets 36.6 deg at 0.418, beyond the box's 0.40
+    x = np.repeat([e for e, _ in RESTITUTION_ROUNDS[:2]], 4)
+    y = np.concatenate([v for _, v in RESTITUTION_ROUNDS[:2]])
+    slope, intercept = np.polyfit(x, y, 1)
+    left = _leaving(job, rounds, "soil-soil.restitution", box_spec)
+    assert left["slope"] == pytest.approx(slope) and abs(slope) > 2 * left["slope_se"]
+    assert left["crossing"] == pytest.approx((36.6 - intercept) / slope) == pytest.approx(0.418, abs=1e-3)
+    assert left["crossing_in_range"] is False and left["rounds_on_line"] == [1, 2]
+    point, how, factor, through = line_step(job, rounds, box_spec)
+    # the next line goes through round 2 (the closer, 40.28 deg), where the quick surrogate (31.48) shifted by
+    # round 2's offset alone (+8.80) meets 36.6 deg on the surface-energy line at u = 0.5 - 3.68 / 20 = 0.316
+    assert factor == "soil-soil.surface_energy_j_m2" and through == 1
+    assert point["soil-soil.restitution"] == RESTITUTION_ROUNDS[1][0]
+    u2 = (RESTITUTION_ROUNDS[1][0] - 0.12) / 0.28
+    offset = np.mean(RESTITUTION_ROUNDS[1][1]) - (20.0 - 2.0 * u2 + 0.5 + 0.5 + 10.0)
+    u = 0.5 - (20.0 - 2.0 * u2 + 1.0 + 10.0 + offset - 36.6) / 20.0
+    g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
+    assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** (round(u * 400) / 400), rel=1e-9)
+    assert "(one-factor line through round 2, the closest to the target)" in how and "round 2's offset" in how
+    assert how.endswith("the restitution line is left: the straight line through the reference runs of its rounds 1, 2 "
+                        f"(angle_of_repose_deg {slope:+.3g} +- {left['slope_se']:.2g} per unit) meets the target at "
+                        "restitution 0.418, outside the search box's 0.12-0.4")
+    # the next step stays on the new line, its fits through its own rounds (2 and 3) only
+    third = dict(_seeded_round(2, dict(rounds[1]["point"], **{factor: point[factor]}), point[factor],
+                               (38.0, 37.5, 38.5, 38.0)), factor=factor, through=1)
+    point, how, factor, through = line_step(job, rounds + [third], box_spec)
+    assert factor == "soil-soil.surface_energy_j_m2" and through == 1 and "offsets of rounds 2, 3" in how
+    assert point["soil-soil.restitution"] == RESTITUTION_ROUNDS[1][0]
+    # the report's line is the verdict's: the new one through rounds 2 and 3 has too few points for a line
+    # (the old one's two rounds neither); a third round on it makes one, without round 1's runs
+    assert line_summary(job, rounds + [third], third) == {}
+    fourth = dict(_seeded_round(3, dict(third["point"], **{factor: point[factor]}), point[factor],
+                                (36.9, 36.4, 37.1, 36.6)), factor=factor, through=1)
+    line = line_summary(job, rounds + [third, fourth], fourth)["angle_of_repose_deg"]
+    assert line["factor"] == factor and line["runs"] == 12 and line["rounds"] == 3
+    # a line left when every factor has had one: nowhere to go
+    others = [dict(_seeded_round(i, centre, centre[k], (40.0,) * 4), factor=k, through=1) for i, k in
+              enumerate(("soil-soil.static_friction", "soil-soil.rolling_friction", factor), start=2)]
+    monkeypatch.setattr(pipeline, "_leaving", lambda *args: {"why": "a stand-in"})
+    assert line_step(job, rounds + others, box_spec) is None
 
 
 def test_the_verdicts_round_gets_the_seeds_that_resolve_the_tolerance():
