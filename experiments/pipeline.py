@@ -377,12 +377,13 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         step = line_step(job, rounds, box)
         if step is None:
             break
-        point, how, factor, through = step
+        point, how, factor, through, left = step
         index = len(rounds)
         ref = _reference_round(job, log, point, index, reference_seeds)
         quick = _quick_predicted(job, point, box)
         rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
-                       "through": through, "offset": _offsets(job.targets, quick, ref), "how": how})
+                       "through": through, "offset": _offsets(job.targets, quick, ref), "how": how}
+                      | ({"left": left} if left else {}))
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
     if final is None:  # no round verified: the closest is confirmed too if its miss may be noise
         final = min(rounds, key=lambda r: _miss(job, r))
@@ -408,6 +409,8 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         if meets:
             report["message"] += ("; the straight line through the reference runs on the line meets the target of "
                                   + "; ".join(meets) + " (report.md: the line)")
+        report["message"] += "".join(f"; round {r['round'] + 1} left a line: {_left_text(job, r['left'])}"
+                                     for r in rounds if r.get("left"))
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -565,7 +568,7 @@ def default_reference_seeds(workers: int) -> int:
     return max(REFERENCE_SEEDS, min(-(-REFERENCE_SEEDS // workers) * workers, MOST_REFERENCE_SEEDS))
 
 
-def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, int] | None:
+def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, int, dict | None] | None:
     """The next reference point, on a one-factor line through a round's point.
 
     The quick-to-reference offset is trusted near where it was measured only, so every step
@@ -607,8 +610,9 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, 
     of the quick runs gives a response a probability below 0.5 are left out.  None when a
     surrogate or a reference mean is missing, when both predictions pick a round's own point,
     or when a line is left and every factor has had one.
-    Returns the point, how it was chosen, the key of the line's factor and the number of the
-    round the line goes through (0 for the first round)."""
+    Returns the point, how it was chosen, the key of the line's factor, the number of the round
+    the line goes through (0 for the first round) and, where this step left a line, why
+    (:func:`_leaving`; else None)."""
     from soil_dem.stats.gp import Feasibility
     box, unit, rows, surrogates = _quick_fit(job, box_spec)
     done = [r for r in rounds if math.isfinite(_miss(job, r))]
@@ -736,7 +740,7 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, 
                  f"the quick surrogate shifted by the offsets of rounds {used} (a straight line along it)")
         how = (f"{spec.name} {point[spec.key]:.4g} on the line, where {curve} predicts {verdict}"
                + (" between the rounds that bracket it" if below and above else ""))
-    return point, how, spec.key, through["round"]
+    return point, how, spec.key, through["round"], left
 
 
 def _left_text(job: _Job, left: dict) -> str:

@@ -198,20 +198,21 @@ def test_line_step_moves_the_factor_that_reaches_the_target_nearest(monkeypatch)
     centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
     # the quick surrogate reads 31.5 there, the reference 41.0: shifted by +9.5, the surface-energy line
     # meets 36.6 at u = 0.5 - 4.4 / 20 = 0.28; restitution (2 deg over the whole axis) cannot reach it
-    point, how, factor, through = line_step(job, [_round(0, centre, 41.0)], box_spec)
+    point, how, factor, through, left = line_step(job, [_round(0, centre, 41.0)], box_spec)
     g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.28, rel=1e-9)
     assert {k: v for k, v in point.items() if not k.endswith("j_m2")} == \
         {k: v for k, v in centre.items() if not k.endswith("j_m2")}  # the other factors stay where they were
-    assert factor == "soil-soil.surface_energy_j_m2" and through == 0 and how.startswith("surface_energy_j_m2 0.01 -> ")
+    assert factor == "soil-soil.surface_energy_j_m2" and through == 0 and left is None
+    assert how.startswith("surface_energy_j_m2 0.01 -> ")
     assert how.endswith("shifted by round 1's offset predicts the target")
     # a small miss: of the lines within tolerance, the one nearest the point (restitution here: 0.6 deg
     # needs a restitution move of 0.3 but a surface-energy move of only 0.03, so the surface energy wins)
-    point, _, _, _ = line_step(job, [_round(0, centre, 37.2)], box_spec)
+    point, _, _, _, _ = line_step(job, [_round(0, centre, 37.2)], box_spec)
     assert point["soil-soil.surface_energy_j_m2"] < centre["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.restitution"] == centre["soil-soil.restitution"]
     # out of reach on every line (the shifted surrogate reads 50 deg at the lowest surface energy): the least miss
-    point, how, _, _ = line_step(job, [_round(0, centre, 60.0)], box_spec)
+    point, how, _, _, _ = line_step(job, [_round(0, centre, 60.0)], box_spec)
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo) and how.endswith("the least miss")
     # no reference mean (every seed clogged): no step
     assert line_step(job, [_round(0, centre, None)], box_spec) is None
@@ -231,7 +232,7 @@ def test_line_step_stays_where_the_quick_runs_gave_a_response(monkeypatch):
     centre = {k: (lo * hi) ** 0.5 if k.endswith("j_m2") else (lo + hi) / 2 for k, (lo, hi) in box_spec.items()}
     # the quick surrogate reads 30 deg at the point, the reference 30.6: the target needs u = 0.8 on the
     # surface-energy line, where the runs plugged; the step stops at 0.65
-    point, how, _, _ = pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec)
+    point, how, _, _, _ = pipeline.line_step(job, [_round(0, centre, 30.6)], box_spec)
     g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
     assert point["soil-soil.surface_energy_j_m2"] == pytest.approx(g_lo * (g_hi / g_lo) ** 0.65, rel=1e-9)
     assert how.endswith("the least miss")
@@ -282,6 +283,28 @@ def test_the_second_round_moves_one_factor_and_later_rounds_follow_the_reference
     assert report["simulations"]["reference"] == 3 * len(rounds) + added
 
 
+@pytest.mark.slow
+def test_the_pipeline_leaves_a_line_that_cannot_reach_the_target_for_a_line_through_the_closest_round(tmp_path):
+    # at the saline soil's seed scatter (noise sd 1.5) seed 11's static-friction line through rounds 1 and 2
+    # meets the target beyond the box (one of 20 seeds in studies/confirmation/ did this)
+    report = _run(tmp_path, 11, extra=(f"synthetic.quick_offset_spread_deg={SPREAD}", "synthetic.noise=3"))
+    rounds = report["rounds"]
+    left = next(r for r in rounds if r.get("left"))
+    old, new = rounds[left["round"] - 1], left
+    closest = min(rounds[:left["round"]], key=lambda r: abs(r["reference"]["responses"]["synthetic_angle_deg"]["mean"] - 36.6))
+    assert new["through"] == closest["round"] and new["factor"] != old["factor"]
+    assert new["left"]["factor"] == old["factor"] and new["left"]["crossing_in_range"] is False
+    lo, hi = new["left"]["factor_range"]
+    assert not lo <= new["left"]["crossing"] <= hi
+    # the new line moves its own factor from the closest round's point, and later rounds stay on it
+    assert [k for k in new["point"] if new["point"][k] != closest["point"][k]] == [new["factor"]]
+    for rnd in rounds[left["round"] + 1:]:
+        assert (rnd["factor"], rnd["through"]) == (new["factor"], new["through"])
+    assert "line is left" in (tmp_path / "report.md").read_text()
+    if not report["calibrated"]:
+        assert "left a line" in report["message"]
+
+
 def _on_line(centre, box_spec, u):
     g_lo, g_hi = box_spec["soil-soil.surface_energy_j_m2"]
     return dict(centre, **{"soil-soil.surface_energy_j_m2": g_lo * (g_hi / g_lo) ** u})
@@ -295,7 +318,7 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
                                           factor="soil-soil.surface_energy_j_m2")
     # the surrogate is linear here, so the step is the regula falsi of the two rounds: the reference
     # means 33.0 and 41.0 at u = 0.3 and 0.5 meet 36.6 at u = 0.3 + 0.2 * 3.6 / 8 = 0.39
-    point, how, factor, through = line_step(job, [r0, r1], box_spec)
+    point, how, factor, through, left = line_step(job, [r0, r1], box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.39), rel=1e-9)
     assert factor == "soil-soil.surface_energy_j_m2" and through == 0
     assert how.endswith("offsets of rounds 1, 2 (a straight line along it) predicts the target between the "
@@ -304,7 +327,7 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
     # the least-squares line through the means (33, 38, 41 deg at u = 0.3, 0.39, 0.5 meet 36.6 at
     # u = 0.362), and the step stays between the closest bracketing rounds (0.3 and 0.39)
     r2 = dict(_round(2, _on_line(centre, box_spec, 0.39), 38.0), factor="soil-soil.surface_energy_j_m2")
-    point, how, _, _ = line_step(job, [r0, r1, r2], box_spec)
+    point, how, _, _, _ = line_step(job, [r0, r1, r2], box_spec)
     u = np.log(point["soil-soil.surface_energy_j_m2"] / box_spec["soil-soil.surface_energy_j_m2"][0]) / \
         np.log(box_spec["soil-soil.surface_energy_j_m2"][1] / box_spec["soil-soil.surface_energy_j_m2"][0])
     fit = np.polyfit([0.5, 0.3, 0.39], [41.0, 33.0, 38.0], 1)
@@ -313,7 +336,7 @@ def test_later_line_steps_fit_the_offset_along_the_line_and_stay_inside_a_bracke
     # u = -0.02, but the step goes at most one span (0.2) beyond the rounds, to u = 0.1
     r1_low = dict(r1, reference={"responses": {"angle_of_repose_deg": {"mean": 35.0}}})
     r0_low = dict(r0, reference={"responses": {"angle_of_repose_deg": {"mean": 34.0}}})
-    point, how, _, _ = line_step(job, [r0_low, r1_low], box_spec)
+    point, how, _, _, _ = line_step(job, [r0_low, r1_low], box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.1), rel=1e-9)
     assert how.endswith("predicts the least miss")
 
@@ -345,7 +368,7 @@ def test_later_line_steps_fall_back_on_the_reference_means_where_the_surrogate_s
     # u = 0.4325, beyond one span (0.02) of the rounds, so the step goes to u = 0.46
     rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4),
                                             factor="soil-soil.surface_energy_j_m2")]
-    point, how, _, _ = pipeline.line_step(job, rounds, box_spec)
+    point, how, _, _, _ = pipeline.line_step(job, rounds, box_spec)
     assert point == pytest.approx(_on_line(centre, box_spec, 0.46), rel=1e-9)
     assert "a straight line through the reference means of rounds 1, 2 predicts the least miss" in how
 
@@ -369,7 +392,7 @@ def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkey
     # meets it at u = 0.4434, onwards
     rounds = [_round(0, centre, 42.0), dict(_round(1, _on_line(centre, box_spec, 0.48), 40.4), factor=line),
               dict(_round(2, _on_line(centre, box_spec, 0.46), 38.1), factor=line)]
-    point, how, _, _ = pipeline.line_step(job, rounds, box_spec)
+    point, how, _, _, _ = pipeline.line_step(job, rounds, box_spec)
     u = np.log(point[line] / box_spec[line][0]) / np.log(box_spec[line][1] / box_spec[line][0])
     fit = np.polyfit([0.5, 0.48, 0.46], [42.0, 40.4, 38.1], 1)
     assert u == pytest.approx(round((36.6 - fit[1]) / fit[0] * 400) / 400, abs=1e-9) and u < 0.46
@@ -377,7 +400,7 @@ def test_an_unbracketed_line_step_goes_on_past_the_closest_round_not_back(monkey
     # the same rounds reading below the target (34.0, 35.0, 36.0: rising towards it) go on past the third
     low = [dict(r, reference={"responses": {"angle_of_repose_deg": {"mean": m}}})
            for r, m in zip(rounds, (34.0, 35.0, 36.0))]
-    point, _, _, _ = pipeline.line_step(job, low, box_spec)
+    point, _, _, _, _ = pipeline.line_step(job, low, box_spec)
     assert point[line] < _on_line(centre, box_spec, 0.46)[line]
 
 
@@ -518,7 +541,8 @@ def test_a_line_whose_rounds_meet_the_target_outside_the_box_is_left_for_another
     assert left["slope"] == pytest.approx(slope) and abs(slope) > 2 * left["slope_se"]
     assert left["crossing"] == pytest.approx((36.6 - intercept) / slope) == pytest.approx(0.418, abs=1e-3)
     assert left["crossing_in_range"] is False and left["rounds_on_line"] == [1, 2]
-    point, how, factor, through = line_step(job, rounds, box_spec)
+    point, how, factor, through, step_left = line_step(job, rounds, box_spec)
+    assert step_left == left  # the step says why it left the line
     # the next line goes through round 2 (the closer, 40.28 deg), where the quick surrogate (31.48) shifted by
     # round 2's offset alone (+8.80) meets 36.6 deg on the surface-energy line at u = 0.5 - 3.68 / 20 = 0.316
     assert factor == "soil-soil.surface_energy_j_m2" and through == 1
@@ -535,8 +559,9 @@ def test_a_line_whose_rounds_meet_the_target_outside_the_box_is_left_for_another
     # the next step stays on the new line, its fits through its own rounds (2 and 3) only
     third = dict(_seeded_round(2, dict(rounds[1]["point"], **{factor: point[factor]}), point[factor],
                                (38.0, 37.5, 38.5, 38.0)), factor=factor, through=1)
-    point, how, factor, through = line_step(job, rounds + [third], box_spec)
+    point, how, factor, through, left = line_step(job, rounds + [third], box_spec)
     assert factor == "soil-soil.surface_energy_j_m2" and through == 1 and "offsets of rounds 2, 3" in how
+    assert left is None
     assert point["soil-soil.restitution"] == RESTITUTION_ROUNDS[1][0]
     # the report's line is the verdict's: the new one through rounds 2 and 3 has too few points for a line
     # (the old one's two rounds neither); a third round on it makes one, without round 1's runs
