@@ -369,13 +369,14 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         if plan["added"] > 0:
             rnd["reference"] = _reference_round(job, log, rnd["point"], rnd["round"], plan["seeds"], " confirmation")
             rnd["offset"] = _offsets(job.targets, rnd["quick"], rnd["reference"])
+    step = None
     while True:
         if rounds[-1]["reference"]["within_tolerance"] and "confirmation" not in rounds[-1]:
             confirm(rounds[-1])
-        if rounds[-1]["reference"]["within_tolerance"] or len(rounds) >= max_rounds:
+        if rounds[-1]["reference"]["within_tolerance"]:
             break
         step = line_step(job, rounds, box)
-        if step is None:
+        if step is None or len(rounds) >= max_rounds:
             break
         point, how, factor, through, left = step
         index = len(rounds)
@@ -384,6 +385,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
                        "through": through, "offset": _offsets(job.targets, quick, ref), "how": how}
                       | ({"left": left} if left else {}))
+    step_after = not rounds[-1]["reference"]["within_tolerance"] and step is not None  # a next step exists
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
     if final is None:  # no round verified: the closest is confirmed too if its miss may be noise
         final = min(rounds, key=lambda r: _miss(job, r))
@@ -409,8 +411,11 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         if meets:
             report["message"] += ("; the straight line through the reference runs on the line meets the target of "
                                   + "; ".join(meets) + " (report.md: the line)")
-        report["message"] += "".join(f"; round {r['round'] + 1} left a line: {_left_text(job, r['left'])}"
-                                     for r in rounds if r.get("left"))
+        report["message"] += "".join(f"; round {r['round'] + 1} left the {job.spec(r['left']['factor']).name} line: "
+                                     f"{_left_text(job, r['left'])}" for r in rounds if r.get("left"))
+        if len(rounds) >= max_rounds and step_after:  # the rounds ran out, not the steps
+            report["message"] += (f"; the rounds ran out (--reference-rounds {max_rounds}): the same command with "
+                                  f"--reference-rounds {max_rounds + 1} or more goes on from here without redoing a run")
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -734,7 +739,7 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, 
                + (f" through round {n}, the closest to the target" if left else "")
                + f"), where the quick surrogate shifted by round {n}'s offset predicts {verdict}")
         if left:
-            how += "; " + _left_text(job, left)
+            how += f"; the {job.spec(left['factor']).name} line is left: {_left_text(job, left)}"
     else:
         curve = (f"a straight line through the reference means of rounds {used}" if plain else
                  f"the quick surrogate shifted by the offsets of rounds {used} (a straight line along it)")
@@ -744,11 +749,11 @@ def line_step(job: _Job, rounds: list, box_spec: dict) -> tuple[dict, str, str, 
 
 
 def _left_text(job: _Job, left: dict) -> str:
-    """Why a line was left (:func:`_leaving`), in words."""
+    """Why a line was left (:func:`_leaving`), in words (after "the X line is left: ")."""
     name = job.spec(left["factor"]).name
     rounds = ", ".join(map(str, left["rounds_on_line"]))
     low, high = left["factor_range"]
-    return (f"the {name} line is left: the straight line through the reference runs of its rounds {rounds} "
+    return (f"the straight line through the reference runs of its rounds {rounds} "
             f"({left['response']} {left['slope']:+.3g} +- {left['slope_se']:.2g} per {'decade' if left['log10'] else 'unit'}) "
             f"meets the target at {name} {left['crossing']:.3g}, outside the search box's {low:.3g}-{high:.3g}")
 

@@ -302,7 +302,7 @@ def test_the_pipeline_leaves_a_line_that_cannot_reach_the_target_for_a_line_thro
         assert (rnd["factor"], rnd["through"]) == (new["factor"], new["through"])
     assert "line is left" in (tmp_path / "report.md").read_text()
     if not report["calibrated"]:
-        assert "left a line" in report["message"]
+        assert f"; round {left['round'] + 1} left the {old['factor'].replace('.', '_')} line: " in report["message"]
 
 
 def _on_line(centre, box_spec, u):
@@ -412,6 +412,9 @@ def test_a_campaign_resumed_with_more_reference_rounds_adds_rounds_and_redoes_no
                                   overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
     first = run(1)
     assert len(first["rounds"]) == 1 and not first["calibrated"]  # 0.2 deg is finer than round 1 reads
+    # the message says how to go on
+    assert first["message"].endswith("; the rounds ran out (--reference-rounds 1): the same command with "
+                                     "--reference-rounds 2 or more goes on from here without redoing a run")
     lines = (tmp_path / "runs.jsonl").read_text().splitlines()
     second = run(2)
     assert len(second["rounds"]) == 2 and second["rounds"][0] == first["rounds"][0]
