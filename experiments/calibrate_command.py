@@ -55,7 +55,8 @@ def add_command(subparsers) -> None:
                         f"of rounds of the workers, at most {MOST_REFERENCE_SEEDS}: 4 on 2 workers)")
     g.add_argument("--reference-rounds", type=int, default=REFERENCE_ROUNDS,
                    help=f"most reference rounds (default {REFERENCE_ROUNDS}: the quick optimum, a one-factor step "
-                        "from it, then steps on that line steered by the reference means)")
+                        "from it, then steps along that line steered by the reference means; a line that cannot "
+                        "reach the target is left for another)")
     g.add_argument("--confirm-seeds", type=int, default=MOST_CONFIRM_SEEDS,
                    help=f"most seeds of the round that gives the verdict (default {MOST_CONFIRM_SEEDS}): a round "
                         "within tolerance, or the closest when none is, first gets enough fresh seeds for a "

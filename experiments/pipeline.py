@@ -82,7 +82,9 @@ DEFAULT_FACTORS = ("soil-soil.restitution=0.12:0.40,soil-soil.static_friction=0.
 SCREEN_MARGIN_DEG = 5.0  # how far below the reference the quick fidelity is taken to read (README: size convergence
 # measured 1.6 and 3.9 deg without and near-target cohesion, but 12.1 deg at Bo 0.3)
 SEARCH_BUDGET = 12  # quick simulations of the search per virtual test, its quick verification included
-REFERENCE_ROUNDS = 4  # most reference rounds: the quick optimum, then steps on one factor's line
+REFERENCE_ROUNDS = 6  # most reference rounds: the quick optimum, then steps along one-factor lines (6 against
+# 4 on the synthetic funnel at the saline soil's scatter: 15 against 12 of 20 calibrated, 11 of 15 against 9 of 12
+# truly within tolerance, 18.2 against 15.7 reference runs a job; studies/confirmation/)
 REFERENCE_SEEDS = 3  # fewest seeds of a reference round
 MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
 MOST_CONFIRM_SEEDS = 12  # most seeds of the round that gives the verdict once it is confirmed

@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="1-20")
     ap.add_argument("--confirm", default="12,0", help="--confirm-seeds values, comma-separated")
     ap.add_argument("--noise", type=float, default=3.0, help="synthetic.noise (3: seed sd 1.5 deg)")
-    ap.add_argument("--rounds", type=int, default=pipeline.REFERENCE_ROUNDS)
+    ap.add_argument("--rounds", type=int, default=4, help="most reference rounds (the rows of README: 4 but where said)")
     ap.add_argument("--plan", choices=("pooled", "ucl80"), default="pooled")
     args = ap.parse_args()
     out = Path(args.out)

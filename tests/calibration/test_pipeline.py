@@ -71,7 +71,8 @@ def test_pipeline_recovers_the_reference_answer_despite_an_offset_that_changes_o
     # estimated se, from 3 seeds each, is itself too rough to bound it (0.24 against 0.41 for seed 3)
     assert offset["se"] < 1.0 and abs(offset["mean"] - quick_offset(unit, OFFSET, SPREAD)[0]) < 3 * 0.5 * np.sqrt(2 / 3)
     sims = report["simulations"]
-    assert sims["total"] <= 40 and sims["reference"] <= 12  # at most the 4 rounds of 3 seeds
+    assert sims["reference"] <= 12  # at most 4 rounds of 3 seeds (measured: 9 of 10 seeds within 3)
+    assert sims["search"] <= SEARCH_BUDGET and sims["total"] == sims["screen"] + sims["search"] + sims["reference"]
     for name in ("report.md", "optimum.json", "screen.png", "consistent_set.png"):
         assert (tmp_path / name).exists()
     assert report["consistent_set"]["n_hits"] > 0
