@@ -87,12 +87,13 @@ from .walls import (
     triangle_count,
 )
 
-# particles; from here on, and with more than one CPU thread, "auto" takes the parallel driver.
-# Measured on 2 cores: on one thread the parallel driver is never faster (equal on the formed
-# 5,000-grain heap; 75 s against 40 s CPU for a 1,250-grain lifting-cylinder run, whose filling
-# phase makes its per-step launches count); on two threads it gains 1.41x at 5,000 grains and
-# 1.87x at 20,000 on the heap.
-PARALLEL_THRESHOLD = 5000
+# The fewest grains for which "auto" takes the parallel driver (with more than one CPU thread).
+# Measured on 2 cores (`soil-dem bench --states heap,column --particles 5000,10000,20000
+# --threads 1,2`, 2026-12-22): on two threads against the serial driver on one, the formed heap
+# 0.83x at 5,000 grains, 1.17x at 10,000, 1.10x at 20,000 (1.44x at 50,000 earlier); the
+# collapsing column 0.89x, 0.97x, 0.97x; a whole 5,000-grain lifting-cylinder run took 292-350 s
+# on two threads against 212-331 s on one.  On one thread it is never faster.
+PARALLEL_THRESHOLD = 10000
 
 
 def uses_parallel_driver(choice: str, particles: int, threads: int) -> bool:
