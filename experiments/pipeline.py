@@ -449,10 +449,10 @@ def line_summary(job: _Job, rounds: list, best: dict | None = None) -> dict:
     key = _line_of(rounds, best)
     if key is None:
         return {}
-    on_line = _line_rounds(rounds, key)
+    on_line, spec = _line_rounds(rounds, key), job.spec(key[0])
     out = {}
     for t in job.targets:
-        fit = _line_fit(job, on_line, key[0], t, best["point"][key[0]], (job.spec(key[0]).low, job.spec(key[0]).high))
+        fit = _line_fit(job, on_line, key[0], t, best["point"][key[0]], (spec.low, spec.high))
         if fit is not None and fit["rounds"] >= 3:
             out[t.name] = dict(fit, round_numbers=[r["round"] + 1 for r in on_line])
     return out
@@ -875,7 +875,8 @@ def _reference_round(job: _Job, log, point: dict, index: int, seeds: int, note: 
                     {**point, TEST_KEY: name})
             for j in range(seeds) for name in job.reference_plan]
     # runs left over once every worker has one (3 seeds on 2 workers) go last, sharing all the cores, so
-    # the reference fidelity's parallel driver speeds them up instead of one core idling
+    # a parallel driver can use them instead of one core idling (with "auto" from PARALLEL_THRESHOLD grains:
+    # not the 5,000-grain reference, whose leftover run takes the serial driver on one of them)
     whole = len(runs) - len(runs) % job.workers if len(runs) > job.workers else len(runs)
     for part, tail in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
         if part:
