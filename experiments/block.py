@@ -179,12 +179,14 @@ FIDELITIES = {
     "quick": {},
     # the standard 39.1 mm x 80 mm unconfined-compression specimen (~14k grains)
     "paper": {"specimen": {"diameter_m": 0.0391, "height_m": 0.080}},
+    "converged": {"specimen": {"diameter_m": 0.0391, "height_m": 0.080}},  # the lab's own specimen, as "paper"
 }
 
 FIDELITY_NOTE = {
     "quick": "quick: a 20 mm x 40 mm cylinder (10 grain diameters wide); same grains, bonds, "
              "contact physics and time step as the paper fidelity",
     "paper": "paper: the standard 39.1 mm x 80 mm unconfined-compression specimen",
+    "converged": "converged: the paper fidelity (the standard specimen is the lab's own size)",
 }
 
 

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .common import help_formatter, seed_number
-from .pipeline import MOST_CONFIRM_SEEDS, MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
+from .pipeline import CONVERGED_ROUNDS, MOST_CONFIRM_SEEDS, MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
 
 
 def add_command(subparsers) -> None:
@@ -61,6 +61,14 @@ def add_command(subparsers) -> None:
                    help=f"most seeds of the round that gives the verdict (default {MOST_CONFIRM_SEEDS}): a round "
                         "within tolerance, or the closest when none is, first gets enough fresh seeds for a "
                         "standard error of the mean at most the tolerance (0: no confirmation)")
+    g.add_argument("--converged-fidelity", choices=("converged",), default="converged",
+                   help="fidelity of the check after the reference verdict (converged: the charge the size "
+                        "study found converged)")
+    g.add_argument("--converged-rounds", type=int, default=CONVERGED_ROUNDS,
+                   help=f"most rounds on the converged heap after a reference verdict (default {CONVERGED_ROUNDS}: "
+                        "the verified point, then a step along the verdict's line; 0: no converged check)")
+    g.add_argument("--converged-seeds", type=int, default=None,
+                   help="seeds of each converged round (default: the workers, at least 2)")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
                    help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
@@ -91,7 +99,9 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "design": ("ccd", ("ccd",)), "replicates": (3, ("ccd",)), "centre_points": (3, ("ccd",)),
          "reference_fidelity": ("paper", ("pipeline",)), "screen_points": (None, ("pipeline",)),
          "reference_seeds": (None, ("pipeline",)),
-         "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",)), "confirm_seeds": (MOST_CONFIRM_SEEDS, ("pipeline",))}
+         "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",)), "confirm_seeds": (MOST_CONFIRM_SEEDS, ("pipeline",)),
+         "converged_fidelity": ("converged", ("pipeline",)), "converged_rounds": (CONVERGED_ROUNDS, ("pipeline",)),
+         "converged_seeds": (None, ("pipeline",))}
 
 
 def run(args) -> int:
@@ -123,17 +133,19 @@ def _run_pipeline(args) -> int:
     report = calibrate_pipeline(
         preset=args.preset, factors=args.factors or DEFAULT_FACTORS, response=args.response, target=args.target,
         tolerance=args.tolerance, responses=args.responses, fidelity=args.fidelity,
-        reference=args.reference_fidelity, workers=args.workers, out=args.out, seed=args.seed,
+        reference=args.reference_fidelity, converged=args.converged_fidelity, workers=args.workers, out=args.out, seed=args.seed,
         scheduler=args.scheduler, overrides=args.overrides, screen_points=args.screen_points,
         search_budget=args.budget,
         reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds,
-        confirm_seeds=args.confirm_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
+        confirm_seeds=args.confirm_seeds, converged_rounds=args.converged_rounds,
+        converged_seeds=args.converged_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")
     if cs and cs.get("n_hits"):
         print("consistent set: " + ", ".join(f"{n} {lo:.4g}..{hi:.4g}" for n, (lo, hi) in cs["ranges"].items()))
     sims = report["simulations"]
-    print(f"simulations: {sims['total']} ({sims['quick_total']} quick, {sims['reference']} reference); "
+    print(f"simulations: {sims['total']} ({sims['quick_total']} quick, {sims['reference']} reference, "
+          f"{sims['converged']} converged); "
           f"{report['wall_s'] / 60:.1f} min; report: {args.out}/report.md")
     return 0
 

@@ -53,7 +53,7 @@ def add_test_arguments(p, *, fidelity_help: str, set_example: str, record_help: 
     ``--config``, ``--set``, ``--seed``, ``--out``, ``--record``, ``--quiet``,
     ``--print-config``)."""
     p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
-    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick", help=fidelity_help)
+    p.add_argument("--fidelity", choices=("quick", "paper", "converged"), default="quick", help=fidelity_help)
     p.add_argument("--config", dest="config_file", metavar="FILE.toml",
                    help="a TOML file of configuration values, same keys as --print-config "
                         "(applied before --set)")

@@ -115,12 +115,15 @@ FIDELITIES = {
     "quick": {"ring": {"diameter_m": 0.040, "height_m": 0.040}},
     # the standard 100 cm^3 ring cutter (50.46 mm x 50 mm): ~8k particles
     "paper": {"run": {"settle_hold_s": 0.2}},
+    # the lab's own apparatus, as "paper": the ring is the real test's size, not a scaled model
+    "converged": {"run": {"settle_hold_s": 0.2}},
 }
 
 FIDELITY_NOTE = {
     "quick": "quick: a smaller 50 cm^3 ring (40 mm x 40 mm) instead of the standard 100 cm^3 "
              "ring; same particles, contact physics and time step (wall effects are larger)",
     "paper": "paper: the standard 100 cm^3 ring cutter (50.46 mm x 50 mm)",
+    "converged": "converged: the paper fidelity (the standard ring cutter is the lab's own size)",
 }
 
 

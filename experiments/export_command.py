@@ -36,8 +36,8 @@ def add_command(subparsers) -> None:
                            description=__doc__, formatter_class=help_formatter())
     p.add_argument("--test", choices=TESTS, required=True, help="which virtual test")
     p.add_argument("--preset", default="saline-soil", help="material preset (default saline-soil)")
-    p.add_argument("--fidelity", choices=("quick", "paper"), default="quick",
-                   help="cylinder: quick or paper charge (collapse: quick only)")
+    p.add_argument("--fidelity", choices=("quick", "paper", "converged"), default="quick",
+                   help="cylinder: quick, paper or converged charge (collapse: quick only)")
     p.add_argument("--config", dest="config_file", metavar="FILE.toml",
                    help="TOML of configuration values, e.g. calibrated.toml (applied before --set)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

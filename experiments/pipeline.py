@@ -1,6 +1,6 @@
 """The main job: calibrate contact parameters against measured responses in one command.
 
-``soil-dem calibrate --out DIR`` (strategy ``pipeline``, the default) runs four stages, each a
+``soil-dem calibrate --out DIR`` (strategy ``pipeline``, the default) runs five stages, each a
 resumable campaign in ``DIR``:
 
 1. **Screen** (quick fidelity, ``DIR/runs.jsonl``, kind ``screen``): a Latin hypercube of the
@@ -40,7 +40,16 @@ resumable campaign in ``DIR``:
    tolerance, the closest one is confirmed the same way if its mean lies within the tolerance
    plus 2 standard errors (at the pooled sd) of the target (a near miss may be noise; a clear
    one is a verdict).
-4. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
+4. **Converged check** (converged fidelity, kind ``converged``, :func:`_converged_check`): the
+   reference fidelity (5,000 grains on the saline soil) reads below a converged heap (README:
+   size convergence), so the point it verified is run on the converged heap with
+   ``converged_seeds`` fresh seeds (default the workers, at least 2); if they miss, up to
+   ``converged_rounds`` (default :data:`CONVERGED_ROUNDS`) rounds step along the reference
+   verdict's line, at the slope the reference runs measured and the level the converged runs
+   give (:func:`converged_step`), or, with no such line, as the reference rounds step
+   (:func:`line_step`).  The job is calibrated only on a converged round within tolerance
+   (``--converged-rounds 0``: on the reference verdict, as before).
+5. **Report**: ``report.md``, ``optimum.json`` (the verified parameters, quick and reference
    means and sds, the offset, the consistent set as ranges and ``consistent_set.png``, factor
    effects, the screen map ``screen.png``, simulations and wall time) and ``calibrated.toml``
    (``best-unverified.toml`` when the reference fidelity did not verify the point),
@@ -48,7 +57,8 @@ resumable campaign in ``DIR``:
    ``soil_dem.material_set(soil_dem.load_toml(...))`` load.
 
 Seeds: screen point i uses ``seed + i``; the search uses :mod:`soil_dem.experiments.bayes`'s seeds from
-``seed + 100``; reference round r seed j uses ``seed + 2000 + 100 r + j``.
+``seed + 100``; reference round r seed j uses ``seed + 2000 + 100 r + j``; converged round r seed j
+``seed + 3000 + 100 r + j``.
 """
 from __future__ import annotations
 
@@ -56,7 +66,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -88,9 +98,26 @@ REFERENCE_ROUNDS = 6  # most reference rounds: the quick optimum, then steps alo
 REFERENCE_SEEDS = 3  # fewest seeds of a reference round
 MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
 MOST_CONFIRM_SEEDS = 12  # most seeds of the round that gives the verdict once it is confirmed
+CONVERGED_ROUNDS = 2  # most rounds on the converged heap after a reference verdict: its check and one step
 LINE_POINTS = 401  # grid of a one-factor line of the line step (unit resolution 1 / 400)
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
-STAGES = ("screen", "search", "reference", "report")
+STAGES = ("screen", "search", "reference", "converged", "report")
+
+
+@dataclass(frozen=True)
+class _Rung:
+    """A fidelity the verification rounds run at: which plan, run ids, seeds, kinds, progress label."""
+
+    plan: str  # the _Job attribute holding the rung's test plan
+    prefix: str  # run id prefix: {prefix}{round}s{seed index}
+    seed_base: int  # round r seed j uses seed + seed_base + 100 r + j
+    first_kind: str  # the first round's run kind
+    kind: str  # later rounds' run kind
+    stage: int  # the stage number in the progress lines
+
+
+REFERENCE = _Rung("reference_plan", "ref", 2000, "reference", "verification", 3)
+CONVERGED = _Rung("converged_plan", "conv", 3000, "converged", "converged", 4)
 
 
 @dataclass
@@ -106,6 +133,8 @@ class _Job:
     progress: bool
     out: Path
     overrides: list
+    converged_plan: dict = field(default_factory=dict)
+    stages: int = 3  # stages with simulations (4 with the converged check)
 
     def key_of(self, name: str) -> str:
         """The configuration key of the factor named ``name``."""
@@ -118,11 +147,13 @@ class _Job:
 
 def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FACTORS, response: str = "angle_of_repose_deg",
                        target: float = 36.6, tolerance: float = 0.45, responses=None, fidelity: str = "quick",
-                       reference: str = "paper", workers: int | None = None, out: str | Path = "calibration",
+                       reference: str = "paper", converged: str = "converged", workers: int | None = None, out: str | Path = "calibration",
                        seed: int = 1, scheduler: str | None = None, overrides: list | None = None,
                        screen_points: int | None = None, search_budget: int | None = None,
                        reference_seeds: int | None = None, confirm_seeds: int = MOST_CONFIRM_SEEDS,
-                       reference_rounds: int = REFERENCE_ROUNDS, screen_margin: float = SCREEN_MARGIN_DEG, progress: bool = True) -> dict:
+                       reference_rounds: int = REFERENCE_ROUNDS, converged_rounds: int = CONVERGED_ROUNDS,
+                       converged_seeds: int | None = None, screen_margin: float = SCREEN_MARGIN_DEG,
+                       progress: bool = True) -> dict:
     """Screen, search, correct and verify (module docstring); returns the report dict.  The
     search budget counts simulations; by default :data:`SEARCH_BUDGET` for each virtual test
     the responses need (every point runs each of them)."""
@@ -139,14 +170,20 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
     if fidelity == reference:
         raise ValueError(f"--reference-fidelity {reference} is the search fidelity; give another (e.g. paper)")
+    if converged in (fidelity, reference):
+        raise ValueError(f"--converged-fidelity {converged} is the search or the reference fidelity; give another "
+                         "(e.g. converged), or --converged-rounds 0 for no converged check")
     specs = parse_factors(factors)
     names = [t.name for t in targets]
     plan = plan_tests(names, specs, fidelity=fidelity, preset=preset, overrides=overrides, seed=seed)
     reference_plan = plan_tests(names, specs, fidelity=reference, preset=preset, overrides=overrides, seed=seed)
+    converged_plan = plan_tests(names, specs, fidelity=converged, preset=preset, overrides=overrides, seed=seed)
     search_budget = SEARCH_BUDGET * len(plan) if search_budget is None else search_budget
     reference_seeds = default_reference_seeds(workers) if reference_seeds is None else reference_seeds
+    converged_seeds = max(2, workers) if converged_seeds is None else converged_seeds
     for name, value, low in (("--reference-seeds", reference_seeds, 2), ("--budget", search_budget, 4),
-                             ("--reference-rounds", reference_rounds, 1), ("--confirm-seeds", confirm_seeds, 0)):
+                             ("--reference-rounds", reference_rounds, 1), ("--confirm-seeds", confirm_seeds, 0),
+                             ("--converged-rounds", converged_rounds, 0), ("--converged-seeds", converged_seeds, 2)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} {value!r}: must be an integer >= {low}")
     n_screen = screen_points if screen_points is not None else 2 * len(specs) + 2
@@ -154,24 +191,26 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         raise ValueError(f"--screen-points {n_screen}: need at least {len(specs) + 2} for {len(specs)} factors")
     box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
     job = _Job(specs, targets, plan, reference_plan, box, int(seed), workers, scheduler, progress, out,
-               list(overrides or []))
+               list(overrides or []), converged_plan, 4 if converged_rounds else 3)
     identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
                 "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
-                "reference_seeds": reference_seeds,
+                "reference_seeds": reference_seeds, "converged_seeds": converged_seeds,
                 "screen_margin": screen_margin,
                 "configs": {n: b for n, (_, b, _) in plan.items()},
-                "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()}}
-    # the most rounds and confirmation seeds are not part of the identity: they change no run, so a
+                "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()},
+                "converged_configs": {n: b for n, (_, b, _) in converged_plan.items()}}
+    # the most rounds (reference and converged) and confirmation seeds are not part of the identity: they change no run, so a
     # campaign resumed with more reuses its runs and adds the next (the reuse check refuses a changed plan)
     with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
-                                        "reference_rounds": reference_rounds,
+                                        "converged_fidelity": converged, "reference_rounds": reference_rounds,
+                                        "converged_rounds": converged_rounds,
                                         "confirm_seeds": confirm_seeds}) as folder:
         extra = ["test", "test_status", *names]
-        for test, _, _ in list(plan.values()) + list(reference_plan.values()):
+        for test, _, _ in list(plan.values()) + list(reference_plan.values()) + list(converged_plan.values()):
             extra += [c for c in test.extra_columns if c not in extra]
         log = folder.run_log([s.key for s in specs], extra)
         report = {"strategy": "pipeline", "preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
-                  "responses": [t.as_dict() for t in targets], "factors": [s.__dict__ for s in specs]}
+                  "converged_fidelity": converged if converged_rounds else None, "responses": [t.as_dict() for t in targets], "factors": [s.__dict__ for s in specs]}
         screen = _screen(job, log, n_screen, screen_margin)
         report["screen"] = screen
         if screen["stop"]:
@@ -179,6 +218,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         else:
             _search_and_verify(job, log, screen, report, preset, fidelity, search_budget, reference_seeds,
                                reference_rounds, confirm_seeds)
+            if converged_rounds:
+                _converged_check(job, log, report, screen["search_box"], converged_rounds, converged_seeds)
         report["simulations"] = _simulation_counts(log, report)
         report["wall_s"] = time.perf_counter() - start
         _write_outputs(job, log, report, preset)
@@ -210,7 +251,7 @@ def _screen(job: _Job, log, n: int, margin: float) -> dict:
                     {**_point(job, u), TEST_KEY: name})
             for i, u in enumerate(unit) for name in job.plan]
     execute(runs, test_worker, (job.plan,), log, workers=job.workers, scheduler=job.scheduler,
-            progress=job.progress, label="screen runs (stage 1 of 3)")
+            progress=job.progress, label=f"screen runs (stage 1 of {job.stages})")
     first = job.targets[0]
     rows = _screen_rows(job, log, first.name)
     statuses: dict = {}
@@ -426,6 +467,145 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["resolution_note"] = ("the verification cannot resolve the tolerance (" + "; ".join(coarse)
                                      + "): more confirmation seeds (--confirm-seeds) or a larger heap would narrow it")
         report["message"] += ". Note: " + report["resolution_note"]
+
+
+def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: int, seeds: int) -> None:
+    """Stage 4: the reference fidelity's verdict checked on the converged heap
+    (``converged_fidelity``), and corrected along the verdict's line (:func:`converged_step`).
+
+    Only a point the reference verified is checked (else the job has no verdict to check).
+    Round 1 runs ``seeds`` fresh seeds at the verified point; if their mean is within
+    tolerance of every target, that is the verdict.  Otherwise each further round (up to
+    ``max_rounds``) moves the line's factor to where the reference runs' straight line along it,
+    at the level of the converged runs, meets the first target (:func:`converged_step`); where
+    the reference has no such line (it verified the quick optimum, or the line's slope is not
+    resolved), the converged rounds take the reference rounds' steps (:func:`line_step`: the
+    quick surrogate shifted by the offset measured on the converged heap).  The job is
+    calibrated only if a converged round is within tolerance; the reference verdict stays in
+    the report."""
+    report["reference_calibrated"] = report["calibrated"]
+    if not report["calibrated"]:
+        report["converged"] = {"skipped": "the reference fidelity verified no point"}
+        return
+    line = reference_line(job, report["rounds"], report["verification"])
+    rounds, step = [], {"point": report["verification"]["point"], "how": "the reference verdict's point", "on": {}}
+    while True:
+        index = len(rounds)
+        ref = _reference_round(job, log, step["point"], index, seeds, rung=CONVERGED)
+        rounds.append({"round": index, "point": step["point"], "reference": ref, "how": step["how"], **step["on"]})
+        if ref["within_tolerance"]:
+            break
+        step = converged_step(job, rounds, line, box_spec) if line else _as_step(line_step(job, rounds, box_spec))
+        if step is None or len(rounds) >= max_rounds:
+            break
+    final = next((r for r in rounds if r["reference"]["within_tolerance"]), None) or min(
+        rounds, key=lambda r: _miss(job, r))
+    calibrated = bool(final["reference"]["within_tolerance"])
+    report["converged"] = {"rounds": rounds, "line": line, "verification": final, "calibrated": calibrated,
+                           "estimate": converged_step(job, rounds, line, box_spec, clip=False)}
+    report["calibrated"], report["optimum"] = calibrated, final["point"]
+    n = len(final["reference"]["seeds"])
+    parts = "; ".join(f"{name} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; se {_f(v['se'], '.2f')})"
+                      for name, v in final["reference"]["responses"].items() if v["mean"] is not None)
+    where = ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in final["point"].items())
+    size = _charge_text(job)
+    if calibrated:
+        head = (f"calibrated on the converged heap{size}: at ({where}) the mean of {n} fresh seeds is within "
+                f"tolerance: {parts}")
+    else:
+        head = (f"NOT calibrated on the converged heap{size}: the best point ({where}) reads {parts or 'no response'} "
+                f"after {len(rounds)} converged round(s)")
+        estimate = report["converged"]["estimate"]
+        if estimate is not None:
+            head += (f"; the reference runs' line at the converged runs' level meets the target at "
+                     f"{job.spec(estimate['factor']).name} {estimate['crossing']:.4g}"
+                     + ("" if estimate["in_range"] else ", outside the search box"))
+        if step is not None and len(rounds) >= max_rounds:
+            head += (f"; the rounds ran out (--converged-rounds {max_rounds}): the same command with "
+                     f"--converged-rounds {max_rounds + 1} or more goes on from here without redoing a run")
+        elif step is None:
+            head += "; " + ("no step left on the reference line" if line else
+                            "no one-factor step left for the quick surrogate shifted by the converged offset")
+    coarse = [f"{name} se {v['se']:.2g} > tolerance {v['tolerance']:g}"
+              for name, v in final["reference"]["responses"].items() if v.get("se") is not None and v["se"] > v["tolerance"]]
+    if coarse:
+        head += (f" (a {n}-seed mean does not resolve the tolerance: " + "; ".join(coarse)
+                 + "; more --converged-seeds would narrow it)")
+    report["message"] = head + ". At the reference fidelity: " + report["message"]
+
+
+def _as_step(step) -> dict | None:
+    """:func:`line_step`'s answer as a converged step: the point, how, and the line's keys."""
+    if step is None:
+        return None
+    point, how, factor, through, left = step
+    return {"point": point, "how": how, "on": {"factor": factor, "through": through} | ({"left": left} if left else {})}
+
+
+def _charge_text(job: _Job) -> str:
+    """' (N grains)' of the converged plan's angle test, where its configuration has a charge."""
+    counts = [b.get("particles", {}).get("count") for _, b, _ in job.converged_plan.values()]
+    counts = [c for c in counts if isinstance(c, int)]
+    return f" ({counts[0]:,} grains)" if counts else ""
+
+
+def reference_line(job: _Job, rounds: list, final: dict) -> dict | None:
+    """The line the converged check steps along: the straight line through the reference runs
+    of the verdict's line (:func:`_line_of`, from two rounds), for the first target, if its
+    slope is resolved beyond 2 standard errors (:func:`_line_fit`); None otherwise (no line, as
+    when the reference verified the quick optimum, or an unresolved slope)."""
+    key = _line_of(rounds, final)
+    if key is None:
+        return None
+    spec, t = job.spec(key[0]), job.targets[0]
+    fit = _line_fit(job, _line_rounds(rounds, key), key[0], t, final["point"][key[0]], (spec.low, spec.high))
+    if fit is None or not abs(fit["slope"]) > 2.0 * fit["slope_se"]:
+        return None
+    return dict(fit, response=t.name, round_numbers=[r["round"] + 1 for r in _line_rounds(rounds, key)])
+
+
+def converged_step(job: _Job, rounds: list, line: dict | None, box_spec: dict, clip: bool = True) -> dict | None:
+    """The next point of the converged check, on the reference verdict's line.
+
+    The reference runs' straight line along the line's factor (``line``: slope per unit, or per
+    decade of a log factor) gives the slope, resolved by many runs; the converged runs so far give
+    its level (the mean of value - slope x over every converged seed: the offset between the
+    fidelities taken constant along the short stretch the check moves).  The step goes to where
+    that line meets the first target, inside the search box's range of the factor (``clip``);
+    ``crossing_se`` combines the level's standard error (the converged runs' sd about the line)
+    with the slope's.  None without a line, without converged values, or where the point is
+    already a round's (within 1e-6 of the factor's range)."""
+    if line is None:
+        return None
+    factor, slope, t = line["factor"], line["slope"], job.targets[0]
+    spec = job.spec(factor)
+
+    def coordinate(value):
+        return math.log10(value) if spec.log_scale else value
+    x = np.array([coordinate(r["point"][factor]) for r in rounds for v in r["reference"]["responses"][t.name]["values"]
+                  if v is not None])
+    y = np.array([v for r in rounds for v in r["reference"]["responses"][t.name]["values"] if v is not None])
+    if not len(y):
+        return None
+    level = float(np.mean(y - slope * x))
+    crossing = (t.target - level) / slope
+    residual_sd = float(np.std(y - slope * x - level, ddof=1)) if len(y) > 1 else math.nan
+    se = math.hypot(residual_sd / math.sqrt(len(y)), (crossing - float(np.mean(x))) * line["slope_se"]) / abs(slope)
+    low, high = (coordinate(v) for v in box_spec[factor])
+    to = float(np.clip(crossing, low, high)) if clip else crossing
+    value = 10.0 ** to if spec.log_scale else to
+    out = {"factor": factor, "crossing": 10.0 ** crossing if spec.log_scale else crossing, "crossing_se": se,
+           "log10": spec.log_scale, "level": level, "slope": slope, "runs": len(y),
+           "in_range": bool(low <= crossing <= high)}
+    if not clip:
+        return out
+    if any(abs(to - coordinate(r["point"][factor])) <= 1e-6 * (high - low) for r in rounds):
+        return None
+    how = (f"{spec.name} {rounds[-1]['point'][factor]:.4g} -> {value:.4g} on the reference line (rounds "
+           f"{', '.join(map(str, line['round_numbers']))}: {line['slope']:+.3g} per {'decade' if spec.log_scale else 'unit'}), "
+           f"at the level of the {len(y)} converged runs so far"
+           + ("" if out["in_range"] else f", the search box's edge (the line meets the target at {out['crossing']:.4g})"))
+    return dict(out, point=dict(rounds[0]["point"], **{factor: value}), how=how, on={})
 
 
 def line_summary(job: _Job, rounds: list, best: dict | None = None) -> dict:
@@ -869,26 +1049,31 @@ def _may_be_noise(job: _Job, rounds: list, rnd: dict) -> bool:
     return True
 
 
-def _reference_round(job: _Job, log, point: dict, index: int, seeds: int, note: str = "") -> dict:
-    runs = [PlannedRun(f"ref{index}s{j}" + ("" if len(job.reference_plan) == 1 else f"-{name}"),
-                    "reference" if index == 0 else "verification", job.seed + 2000 + 100 * index + j,
-                    {**point, TEST_KEY: name})
-            for j in range(seeds) for name in job.reference_plan]
+def _reference_round(job: _Job, log, point: dict, index: int, seeds: int, note: str = "",
+                     rung: _Rung = REFERENCE) -> dict:
+    """Round ``index`` of the rung's fidelity (reference by default) at ``point``: its ``seeds``
+    fresh seeds, run; the responses' values, means, sds, standard errors and verdicts."""
+    plan = getattr(job, rung.plan)
+    runs = [PlannedRun(f"{rung.prefix}{index}s{j}" + ("" if len(plan) == 1 else f"-{name}"),
+                       rung.first_kind if index == 0 else rung.kind, job.seed + rung.seed_base + 100 * index + j,
+                       {**point, TEST_KEY: name})
+            for j in range(seeds) for name in plan]
     # runs left over once every worker has one (3 seeds on 2 workers) go last, sharing all the cores, so
     # a parallel driver can use them instead of one core idling (with "auto" from PARALLEL_THRESHOLD grains:
     # not the 5,000-grain reference, whose leftover run takes the serial driver on one of them)
     whole = len(runs) - len(runs) % job.workers if len(runs) > job.workers else len(runs)
     for part, tail in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
         if part:
-            execute(part, test_worker, (job.reference_plan,), log, workers=job.workers, scheduler=job.scheduler,
-                    progress=job.progress, label=f"reference runs (stage 3 of 3, round {index + 1}{note}{tail})")
+            execute(part, test_worker, (plan,), log, workers=job.workers, scheduler=job.scheduler,
+                    progress=job.progress, label=f"{rung.first_kind} runs (stage {rung.stage} of {job.stages}, "
+                                                 f"round {index + 1}{note}{tail})")
     by_id = {r["run_id"]: r for r in log.rows}
     rows = [by_id[r.run_id] for r in runs if r.run_id in by_id]  # in seed order, as "seeds" lists them
     out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True,
            "engines": [f"{r.get('driver') or '?'} driver, {r.get('threads') or '?'} thread(s)" for r in rows]}
     for t in job.targets:
         values = [number(r.get(t.name)) if r["status"] == "ok" else math.nan for r in rows
-                  if t.name in job.reference_plan[r["test"]][2]]
+                  if t.name in plan[r["test"]][2]]
         ok = [v for v in values if math.isfinite(v)]
         mean = float(np.mean(ok)) if ok else None
         sd = float(np.std(ok, ddof=1)) if len(ok) > 1 else None
@@ -932,10 +1117,10 @@ def _simulation_counts(log, report: dict) -> dict:
     search = (report.get("search") or {}).get("runs") or 0
     quick = kinds.get("screen", 0) + search
     reference = kinds.get("reference", 0) + kinds.get("verification", 0)
+    converged = kinds.get("converged", 0)
     wall = float(np.nansum([number(r.get("wall_s")) for r in log.rows]))
-    return {"screen": kinds.get("screen", 0), "search": search,
-            "reference": reference, "quick_total": quick, "total": quick + reference,
-            "run_wall_s_this_folder": wall}
+    return {"screen": kinds.get("screen", 0), "search": search, "reference": reference, "converged": converged,
+            "quick_total": quick, "total": quick + reference + converged, "run_wall_s_this_folder": wall}
 
 
 def factor_effects(job: _Job, point: dict | None) -> dict:
@@ -1109,13 +1294,38 @@ def write_material_toml(job: _Job, point: dict, path: Path, preset: str, report:
 
 
 def write_report(job: _Job, report: dict, path: Path) -> None:
-    lines = [f"# Calibration report ({report['preset']}, pipeline: screen, search, reference verification)", "",
+    conv = report.get("converged") or {}
+    lines = [f"# Calibration report ({report['preset']}, pipeline: screen, search, reference verification"
+             + (", converged check)" if report.get("converged_fidelity") else ")"), "",
              "Targets: " + "; ".join(f"{t['name']} = {t['target']:g} +- {t['tolerance']:g}" for t in report["responses"])
-             + f"; quick fidelity `{report['fidelity']}`, reference fidelity `{report['reference_fidelity']}`.", "",
-             f"**{report['message']}**", ""]
+             + f"; quick fidelity `{report['fidelity']}`, reference fidelity `{report['reference_fidelity']}`"
+             + (f", converged fidelity `{report['converged_fidelity']}`." if report.get("converged_fidelity") else "."),
+             "", f"**{report['message']}**", ""]
+    if conv.get("rounds"):
+        lines += ["## Converged check" + ("" if conv["calibrated"] else " (NOT verified)"), "",
+                  "| factor | value |", "|---|---|"]
+        lines += [f"| {k} | {val:.5g} |" for k, val in conv["verification"]["point"].items()]
+        for rnd in conv["rounds"]:
+            vals = "; ".join(f"{n}: " + ", ".join(_f(x, '.2f') for x in r["values"]) + f" (mean {_f(r['mean'], '.3f')}, "
+                             f"sd {_f(r['sd'], '.2f')}, se {_f(r['se'], '.2f')}; within: {'yes' if r['within_tolerance'] else 'no'})"
+                             for n, r in rnd["reference"]["responses"].items())
+            lines.append(f"\nConverged round {rnd['round'] + 1} ({rnd['how']}) at "
+                         + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
+                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}; "
+                         + ", ".join(rnd["reference"].get("engines", [])) + ").")
+        est = conv.get("estimate")
+        if est is not None:
+            lines.append(f"\nThe reference runs' straight line ({est['slope']:+.3g} per {'decade of ' if est['log10'] else ''}"
+                         f"{est['factor']}) at the level of the {est['runs']} converged runs meets the target at "
+                         f"{est['crossing']:.4g} (standard error {est['crossing_se']:.2g}"
+                         f"{' decades' if est['log10'] else ''}).")
+        lines.append("")
+    elif conv.get("skipped"):
+        lines += [f"Converged check: not run ({conv['skipped']}).", ""]
     if report.get("verification"):
         v = report["verification"]
-        lines += ["## Verified parameters" if report.get("calibrated") else
+        verified = report.get("reference_calibrated", report.get("calibrated"))
+        lines += ["## Verified parameters (reference fidelity)" if verified else
                   "## Best parameters (NOT verified: outside the tolerance at the reference fidelity)", "",
                   "| factor | value |", "|---|---|"]
         lines += [f"| {k} | {val:.5g} |" for k, val in v["point"].items()]
@@ -1187,7 +1397,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                           "friction; its surface energies (3-15 J/m^2) lie where this engine's soil stands as a plug.")
     sims = report["simulations"]
     lines += ["", "## Cost", "", f"{sims['total']} simulations: {sims['screen']} screen, {sims['search']} search (quick), "
-              f"{sims['reference']} reference; "
+              f"{sims['reference']} reference, {sims.get('converged', 0)} converged; "
               f"wall time of this command {report['wall_s'] / 60:.1f} min."]
     atomic_write_text(path, "\n".join(lines) + "\n")
 

@@ -58,6 +58,7 @@ PLATE_ANGLE_DEG = 15.0  # the plate holds a cone of the charge this flat
 # the whole test of the same charge, so the fidelities do not use it), charged with
 QUICK_COUNT = 2500  # grains: the search's workhorse (about 50-120 s CPU)
 PAPER_COUNT = 5000  # grains: the reference fidelity (about 220-250 s CPU; not converged: README)
+CONVERGED_COUNT = 10000  # grains: converged within its seeds' spread at all three points (about 700-880 s CPU)
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,7 @@ FIDELITIES = {
     # same physics, time step and apparatus rules; only the charge (and so the size) differs
     "quick": {"particles": {"count": QUICK_COUNT}},
     "paper": {"particles": {"count": PAPER_COUNT}},
+    "converged": {"particles": {"count": CONVERGED_COUNT}},
 }
 
 
@@ -381,8 +383,8 @@ TEST = register(VirtualTest(
     description="Form a heap of soil on a steel plate, by pouring it through a funnel (the "
                 "paper's test) or by lifting a filled cylinder, and measure its angle of repose.",
     responses=("angle_of_repose_deg",), default_config=default_config, parse=parse, run=run_repose,
-    fidelity_help=(f"quick: a {QUICK_COUNT:,}-grain charge; paper (the reference): {PAPER_COUNT:,}; the "
-                   "apparatus is sized from the charge (README: size convergence)"),
+    fidelity_help=(f"quick: a {QUICK_COUNT:,}-grain charge; paper (the reference): {PAPER_COUNT:,}; converged: "
+                   f"{CONVERGED_COUNT:,}; the apparatus is sized from the charge (README: size convergence)"),
     set_example="soil-soil.restitution=0.3 or cylinder.lift_speed_m_s=0.02",
     add_arguments=_add_arguments, overrides_from=_overrides_from, report=_report,
     aliases={"funnel": ("repose.apparatus=funnel",)},

@@ -274,6 +274,7 @@ FIDELITIES = {
               "shear": {"max_displacement_m": 0.004}},
     # the ZJ box, 61.8 mm x 20 mm (~4k particles), 6 mm of shear
     "paper": {},
+    "converged": {},  # the lab's own box, as "paper"
 }
 
 FIDELITY_NOTE = {
@@ -281,6 +282,7 @@ FIDELITY_NOTE = {
              "particles, box/particle ratios lower) and 4 mm of shear instead of 6 mm; same "
              "particles, contact physics and time step",
     "paper": "paper: the ZJ box (61.8 mm x 20 mm), 6 mm of shear",
+    "converged": "converged: the paper fidelity (the ZJ box is the lab's own size)",
 }
 
 

@@ -26,11 +26,13 @@ def synthetic_config(fidelity: str = "quick", preset_name: str = "synthetic", ov
                      config_file=None) -> dict:
     """Configuration of the synthetic tests: the four paper factors, a noise scale, an optional
     plug region (``synthetic.plug = true``) and how much lower the quick fidelity reads than the
-    reference one (``synthetic.quick_offset_deg``, applied to the angle at fidelity ``quick``);
+    reference one (``synthetic.quick_offset_deg``, applied to the angle at fidelity ``quick``),
+    how much lower the reference (``paper``) reads than the converged one
+    (``synthetic.paper_offset_deg``; every other fidelity reads the noise-free angle plus noise);
     ``synthetic.run_time_s`` makes each run take that long (to test interrupts)."""
     base = {"synthetic": {"restitution": 0.26, "static_friction": 0.15, "rolling_friction": 0.2,
                           "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False, "quick_offset_deg": 0.0,
-                          "quick_offset_spread_deg": 0.0, "run_time_s": 0.0},
+                          "quick_offset_spread_deg": 0.0, "paper_offset_deg": 0.0, "run_time_s": 0.0},
             "seed": seed, "fidelity": fidelity, "preset": preset_name}
     return apply_overrides(base, overrides or [])
 
@@ -83,6 +85,8 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
     if config.get("fidelity") == "quick":
         y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)),
                           float(config["synthetic"].get("quick_offset_spread_deg", 0.0)))[0]
+    elif config.get("fidelity") == "paper":
+        y -= float(config["synthetic"].get("paper_offset_deg", 0.0))
     # no engine here; the threads its process was given, as a simulation would report them
     engine = {"threads": int(os.environ.get("SOIL_DEM_THREADS") or 1), "driver": "none (synthetic)"}
     return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0, "engine": engine}

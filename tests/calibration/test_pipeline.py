@@ -31,9 +31,13 @@ OFFSET = 2.5
 SPREAD = 8.0  # the real soil's offset changed by up to 9 deg over the box (+4.8 to -4.4 deg)
 
 
-def _run(out, seed, target=36.6, extra=(), workers=1, **kwargs):
+def _run(out, seed, target=36.6, extra=(), workers=1, converged_rounds=0, **kwargs):
+    """The pipeline on the synthetic funnel; without the converged check unless asked (the
+    synthetic reference reads like the converged fidelity unless synthetic.paper_offset_deg
+    says otherwise)."""
     return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=target,
                               tolerance=0.5, out=out, seed=seed, workers=workers, progress=False,
+                              converged_rounds=converged_rounds,
                               overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}", *extra],
                               **kwargs)
 
@@ -246,7 +250,7 @@ def test_line_step_stays_where_the_quick_runs_gave_a_response(monkeypatch):
 def test_the_second_round_moves_one_factor_and_later_rounds_follow_the_reference_means(tmp_path):
     # a tolerance finer than the synthetic reference's 3-seed resolution: the first two rounds miss
     report = calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
-                                tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False,
+                                tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False, converged_rounds=0,
                                 overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
     rounds = report["rounds"]
     assert [r["reference"]["within_tolerance"] for r in rounds[:2]] == [False, False]
@@ -642,3 +646,77 @@ def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_
         f"ref0s{j}" for j in range(3, need))
     assert "Confirmed before its verdict: " in (tmp_path / "report.md").read_text()
     assert json.loads((tmp_path / "campaign.json").read_text())["confirm_seeds"] == 12
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, path", [(2, "on the reference line"), (3, "(one-factor line)")])
+def test_the_converged_check_finds_the_reference_fidelitys_offset_and_steps_to_the_target(tmp_path, seed, path):
+    # the synthetic reference reads 2 deg below the converged fidelity: a point the reference verifies
+    # reads about 38.6 deg on the converged heap, and the check steps from there (seed 2 along the reference
+    # verdict's line, seed 3 from the quick optimum the reference verified, by the quick surrogate)
+    report = _run(tmp_path, seed, extra=("synthetic.paper_offset_deg=2.0",), converged_rounds=2)
+    conv = report["converged"]
+    assert report["reference_calibrated"] and len(conv["rounds"]) == 2
+    first, second = conv["rounds"]
+    assert first["point"] == report["verification"]["point"] and first["reference"]["seeds"] == [seed + 3000, seed + 3001]
+    offset = (first["reference"]["responses"]["synthetic_angle_deg"]["mean"]
+              - report["verification"]["reference"]["responses"]["synthetic_angle_deg"]["mean"])
+    assert 2.0 - 3 * 0.5 < offset < 2.0 + 3 * 0.5 and not first["reference"]["within_tolerance"]
+    moved = [k for k in first["point"] if second["point"][k] != first["point"][k]]
+    assert len(moved) == 1 and path in second["how"] and second["reference"]["seeds"] == [seed + 3100, seed + 3101]
+    assert abs(_truth(second["point"]) - 36.6) < 0.5 < abs(_truth(first["point"]) - 36.6)
+    # the verdict is the converged round's, the reference's stays beside it
+    assert report["calibrated"] is second["reference"]["within_tolerance"] is True
+    assert report["optimum"] == second["point"] and report["message"].startswith("calibrated on the converged heap")
+    assert "At the reference fidelity: calibrated" in report["message"]
+    sims = report["simulations"]
+    assert sims["converged"] == 4 and sims["total"] == sims["quick_total"] + sims["reference"] + 4
+    text = (tmp_path / "report.md").read_text()
+    assert "## Converged check" in text and "Converged round 2 (" in text
+    assert f"synthetic.static_friction = {second['point']['synthetic.static_friction']:.4g}" in text
+    assert material_file(report) == "calibrated.toml"  # (the synthetic test has no materials to write)
+
+
+@pytest.mark.slow
+def test_a_campaign_resumed_with_more_converged_rounds_adds_only_those(tmp_path):
+    def run(rounds):
+        return _run(tmp_path, 4, extra=("synthetic.paper_offset_deg=2.0",), converged_rounds=rounds)
+    first = run(2)
+    assert not first["calibrated"] and first["reference_calibrated"]
+    assert "the same command with --converged-rounds 3 or more goes on" in first["message"]
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    second = run(3)
+    assert second["converged"]["rounds"][:2] == first["converged"]["rounds"]
+    added = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert added[:len(lines)] == lines
+    assert sorted(json.loads(line)["record"]["run_id"] for line in added[len(lines):]) == ["conv2s0", "conv2s1"]
+
+
+def test_a_converged_step_takes_the_reference_lines_slope_at_the_converged_runs_level():
+    from soil_dem.experiments import pipeline
+    job, box = _line_job_and_box()
+    key = "soil-soil.surface_energy_j_m2"
+    point = {"soil-soil.restitution": 0.234, "soil-soil.static_friction": 0.232, "soil-soil.rolling_friction": 0.265,
+             key: 0.00236}
+    line = {"factor": key, "slope": 11.4, "slope_se": 0.9, "round_numbers": [2, 3, 4, 5, 6]}
+    rounds = [{"round": 0, "point": point,
+               "reference": {"responses": {"angle_of_repose_deg": {"values": [40.73, 38.06]}}}}]
+    step = pipeline.converged_step(job, rounds, line, box)
+    # the level through the two converged runs at the reference line's slope: 39.395 deg at 0.00236
+    expected = 0.00236 * 10 ** ((36.6 - 39.395) / 11.4)
+    assert step["point"][key] == pytest.approx(expected, rel=1e-9) and step["in_range"]
+    assert all(step["point"][k] == point[k] for k in point if k != key)
+    assert step["how"].startswith(f"surface_energy_j_m2 0.00236 -> {expected:.4g} on the reference line (rounds 2, 3, 4, 5, 6: "
+                                "+11.4 per decade), at the level of the 2 converged runs so far")
+    # its standard error: the runs' sd about the line over sqrt(2), in decades, over the slope
+    sd = float(np.std([40.73, 38.06], ddof=1))
+    assert step["crossing_se"] == pytest.approx(math.hypot(sd / math.sqrt(2), (math.log10(expected)
+                                                - math.log10(0.00236)) * 0.9) / 11.4, rel=1e-9)
+    # a line too flat to reach the target inside the box stops at the box's edge, and says so
+    flat = dict(line, slope=0.5)
+    edge = pipeline.converged_step(job, rounds, flat, box)
+    assert edge["point"][key] == pytest.approx(box[key][0]) and not edge["in_range"] and "box's edge" in edge["how"]
+    # from there no further step (the point is a round's), and without a line none at all
+    rounds.append({"round": 1, "point": edge["point"], "reference": rounds[0]["reference"]})
+    assert pipeline.converged_step(job, rounds, flat, box) is None
+    assert pipeline.converged_step(job, rounds, None, box) is None
