@@ -526,8 +526,14 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
         elif step is None:
             head += "; " + ("no step left on the reference line" if line else
                             "no one-factor step left for the quick surrogate shifted by the converged offset")
-    coarse = [f"{name} se {v['se']:.2g} > tolerance {v['tolerance']:g}"
-              for name, v in final["reference"]["responses"].items() if v.get("se") is not None and v["se"] > v["tolerance"]]
+    # the resolution at the seeds' sd pooled over the converged rounds (one round's 2 seeds say little of it)
+    pooled = pooled_sd(job, rounds)
+    resolution = {name: pooled[name] / math.sqrt(v["valid"]) for name, v in final["reference"]["responses"].items()
+                  if pooled.get(name) is not None and v["valid"]}
+    report["converged"]["pooled_sd"], report["converged"]["pooled_se"] = pooled, resolution
+    coarse = [f"{name}: at the converged seeds' pooled sd {pooled[name]:.2f} its standard error is {se:.2f}, larger "
+              f"than the tolerance {v['tolerance']:g}" for name, v in final["reference"]["responses"].items()
+              if (se := resolution.get(name)) is not None and se > v["tolerance"]]
     if coarse:
         head += (f" (a {n}-seed mean does not resolve the tolerance: " + "; ".join(coarse)
                  + "; more --converged-seeds would narrow it)")

@@ -684,6 +684,10 @@ def test_a_campaign_resumed_with_more_converged_rounds_adds_only_those(tmp_path)
     first = run(2)
     assert not first["calibrated"] and first["reference_calibrated"]
     assert "the same command with --converged-rounds 3 or more goes on" in first["message"]
+    # the verdict's resolution: the seeds' sd pooled within the converged rounds, over the seeds of the verdict's
+    values = [np.array(r["reference"]["responses"]["synthetic_angle_deg"]["values"]) for r in first["converged"]["rounds"]]
+    pooled = math.sqrt(sum(float(np.sum((v - v.mean()) ** 2)) for v in values) / sum(len(v) - 1 for v in values))
+    assert first["converged"]["pooled_se"]["synthetic_angle_deg"] == pytest.approx(pooled / math.sqrt(2), rel=1e-12)
     lines = (tmp_path / "runs.jsonl").read_text().splitlines()
     second = run(3)
     assert second["converged"]["rounds"][:2] == first["converged"]["rounds"]

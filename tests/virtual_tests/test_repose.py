@@ -293,3 +293,17 @@ def test_funnel_command_is_the_funnel_apparatus(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["repose"]["apparatus"] == "funnel"
     assert main(["repose", "--apparatus", "cylinder", "--out", str(tmp_path), "--print-config"]) == 0
     assert json.loads(capsys.readouterr().out)["repose"]["apparatus"] == "cylinder"
+
+
+def test_the_fidelities_differ_only_in_the_charge():
+    # quick, paper (the reference) and converged: the same physics, time step and apparatus rules; the
+    # apparatus is sized from the charge, so only particles.count may differ in the resolved configuration
+    configs = {f: default_config(f) for f in ("quick", "paper", "converged")}
+    assert [c["particles"]["count"] for c in configs.values()] == [2500, 5000, 10000]
+    for c in configs.values():
+        parse(c)
+    strip = [{k: v for k, v in c.items() if k != "fidelity"} | {"particles": {**c["particles"], "count": 0}}
+             for c in configs.values()]
+    assert strip[0] == strip[1] == strip[2]
+    with pytest.raises(ValueError, match="fidelity = 'huge': allowed quick, paper, converged"):
+        default_config("huge")
