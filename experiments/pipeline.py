@@ -170,7 +170,7 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
     if fidelity == reference:
         raise ValueError(f"--reference-fidelity {reference} is the search fidelity; give another (e.g. paper)")
-    if converged in (fidelity, reference):
+    if converged_rounds and converged in (fidelity, reference):
         raise ValueError(f"--converged-fidelity {converged} is the search or the reference fidelity; give another "
                          "(e.g. converged), or --converged-rounds 0 for no converged check")
     specs = parse_factors(factors)
