@@ -440,7 +440,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     report["optimum"] = final["point"]
     parts = "; ".join(f"{n} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; target {v['target']:g} +- "
                       f"{v['tolerance']:g})" for n, v in final["reference"]["responses"].items() if v["mean"] is not None)
-    where = ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in final["point"].items())
+    where = _where(final["point"])
     if report["calibrated"]:
         report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {len(final['reference']['seeds'])} "
                              f"fresh seeds is within tolerance: {parts}")
@@ -457,8 +457,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
         report["message"] += "".join(f"; round {r['round'] + 1} left the {job.spec(r['left']['factor']).name} line: "
                                      f"{_left_text(job, r['left'])}" for r in rounds if r.get("left"))
         if len(rounds) >= max_rounds and step_after:  # the rounds ran out, not the steps
-            report["message"] += (f"; the rounds ran out (--reference-rounds {max_rounds}): the same command with "
-                                  f"--reference-rounds {max_rounds + 1} or more goes on from here without redoing a run")
+            report["message"] += _rounds_ran_out("--reference-rounds", max_rounds)
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -504,10 +503,10 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
     report["converged"] = {"rounds": rounds, "line": line, "verification": final, "calibrated": calibrated,
                            "estimate": converged_step(job, rounds, line, box_spec, clip=False)}
     report["calibrated"], report["optimum"] = calibrated, final["point"]
-    n = len(final["reference"]["seeds"])
+    n = len(_seeds(final))
     parts = "; ".join(f"{name} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; se {_f(v['se'], '.2f')})"
                       for name, v in final["reference"]["responses"].items() if v["mean"] is not None)
-    where = ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in final["point"].items())
+    where = _where(final["point"])
     size = _charge_text(job)
     if calibrated:
         head = (f"calibrated on the converged heap{size}: at ({where}) the mean of {n} fresh seeds is within "
@@ -521,8 +520,7 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
                      f"{job.spec(estimate['factor']).name} {estimate['crossing']:.4g}"
                      + ("" if estimate["in_range"] else ", outside the search box"))
         if step is not None and len(rounds) >= max_rounds:
-            head += (f"; the rounds ran out (--converged-rounds {max_rounds}): the same command with "
-                     f"--converged-rounds {max_rounds + 1} or more goes on from here without redoing a run")
+            head += _rounds_ran_out("--converged-rounds", max_rounds)
         elif step is None:
             head += "; " + ("no step left on the reference line" if line else
                             "no one-factor step left for the quick surrogate shifted by the converged offset")
@@ -538,6 +536,22 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
         head += (f" (a {n}-seed mean does not resolve the tolerance: " + "; ".join(coarse)
                  + "; more --converged-seeds would narrow it)")
     report["message"] = head + ". At the reference fidelity: " + report["message"]
+
+
+def _where(point: dict) -> str:
+    """A point in the message: each factor's name (without ``soil-soil.``) and value."""
+    return ", ".join(f"{k.replace('soil-soil.', '')} = {v:.4g}" for k, v in point.items())
+
+
+def _rounds_ran_out(option: str, most: int) -> str:
+    """The message's hint when the rounds ran out while a next step exists."""
+    return (f"; the rounds ran out ({option} {most}): the same command with {option} {most + 1} or more goes on "
+            "from here without redoing a run")
+
+
+def _seeds(rnd: dict) -> list:
+    """A round's seeds, once each (its runs list every seed once per virtual test)."""
+    return list(dict.fromkeys(rnd["reference"]["seeds"]))
 
 
 def _as_step(step) -> dict | None:
@@ -1317,7 +1331,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
                              for n, r in rnd["reference"]["responses"].items())
             lines.append(f"\nConverged round {rnd['round'] + 1} ({rnd['how']}) at "
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
-                         + f": {vals} (seeds {', '.join(map(str, rnd['reference']['seeds']))}; "
+                         + f": {vals} (seeds {', '.join(map(str, _seeds(rnd)))}; "
                          + ", ".join(rnd["reference"].get("engines", [])) + ").")
         est = conv.get("estimate")
         if est is not None:
@@ -1349,7 +1363,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             how = f" ({rnd['how']})" if rnd.get("how") else ""
             lines.append(f"\nReference round {rnd['round'] + 1}{how} at "
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
-                         + f": {vals} (seeds {', '.join(map(str, dict.fromkeys(rnd['reference']['seeds'])))}; "
+                         + f": {vals} (seeds {', '.join(map(str, _seeds(rnd)))}; "
                          + ", ".join(rnd["reference"].get("engines", [])) + ")." + _confirmation_text(rnd))
         for n, line in (report.get("line") or {}).items():
             per = "decade of " if line["log10"] else "unit of "
