@@ -442,7 +442,7 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                       f"{v['tolerance']:g})" for n, v in final["reference"]["responses"].items() if v["mean"] is not None)
     where = _where(final["point"])
     if report["calibrated"]:
-        report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {len(final['reference']['seeds'])} "
+        report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {len(_seeds(final))} "
                              f"fresh seeds is within tolerance: {parts}")
     else:
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
@@ -1047,7 +1047,7 @@ def confirmation_seeds(job: _Job, rounds: list, rnd: dict, most: int) -> dict:
     Why: at the saline soil's seed sd of 1.4 deg (the reference heap's) a 4-seed mean has a
     standard error of 0.7 deg against a tolerance of 0.45, so a round passes or fails largely by
     chance (README: the main job)."""
-    have = len(rnd["reference"]["seeds"])
+    have = len(_seeds(rnd))
     pooled = pooled_sd(job, rounds)
     need = max([have] + [math.ceil((pooled[t.name] / t.tolerance) ** 2 - 1e-9) for t in job.targets
                          if pooled[t.name] is not None])

@@ -610,6 +610,10 @@ def test_the_verdicts_round_gets_the_seeds_that_resolve_the_tolerance():
     assert confirmation_seeds(job, rounds[1:2], rounds[1], MOST_CONFIRM_SEEDS)["seeds"] == 4
     off = confirmation_seeds(job, rounds, rounds[3], 0)
     assert (off["seeds"], off["needed"], off["added"]) == (4, 10, 0)
+    # a two-response job's round lists each seed once per virtual test: still 4 seeds, 6 added
+    paired = [dict(r, reference=dict(r["reference"], seeds=[s for s in r["reference"]["seeds"] for _ in "ab"]))
+              for r in rounds]
+    assert confirmation_seeds(job, paired, paired[3], MOST_CONFIRM_SEEDS) == plan
     # a response no round has two seeds of gives no estimate: the round stays as it is
     lone = [_seeded_round(0, centre, 0.004, [37.0])]
     lone[0]["reference"]["seeds"] = [2001]
