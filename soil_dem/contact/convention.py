@@ -33,7 +33,13 @@ sub-models of 22 Jul 2025), not only its limits, where it differs from soil_dem'
 * Mindlin: k_t = 8 G* a with the normal model's contact radius a (JKR: the JKR a, also in a
   neck; EDEM: sqrt(R* d)), and the tangential dashpot x_gamma eta_n explicit, F_t = -k_t xi -
   x_gamma eta_n v_t (soil_dem's EDEM law integrates it implicitly over the contact point's
-  inertia).
+  inertia);
+* history frames (:func:`soil_dem.contact.tangential.lammps_mindlin`): the Mindlin history is
+  rotated into the tangent plane only when its normal part is worth more than 1e-10 of the
+  Coulomb limit as a force (rolling sds does the same under either convention), and a history
+  of zero length slides with no tangential force.
+The exported deck keeps LAMMPS 2025 from negating the rolling history of a contact that changes
+owner in the neighbour list (``soil_dem.lammps.deck.ROLLING_HISTORY``).
 """
 
 import taichi as ti

@@ -30,7 +30,7 @@ from .damping import damping_coefficient
 from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
 from .rolling import CONSTANT_TORQUE, SDS, epsd, sds
-from .tangential import mindlin_tangential, mindlin_tangential_fast
+from .tangential import lammps_mindlin, mindlin_tangential, mindlin_tangential_fast
 
 # the columns of pair_params[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
 P_E = column_index("youngs_modulus_pa")
@@ -60,6 +60,19 @@ def lammps_dashpots(pair_params: ti.template(), ma, mb, f_elastic, eta_restituti
     f_n = f_elastic - eta_n * v_n
     f_ncrit = lammps_critical_normal_force(f_elastic, f_n, pair_params[ma, mb, P_GAMMA], r_eff)
     return f_n, f_ncrit, 8.0 * pair_params[ma, mb, P_G] * a, eta_n * pair_params[ma, mb, P_T_DAMP]
+
+
+@ti.func
+def _tangential(pair_params: ti.template(), ma, mb, mindlin: ti.template(), spring, n, v_t, stiffness, eta, limit,
+                dt, lammps_law: ti.template()):
+    """(tangential force, updated spring): soil_dem's ``mindlin`` (:func:`mindlin_tangential`
+    or its fast form), overwritten by LAMMPS's (:func:`lammps_mindlin`) for a pair with the
+    LAMMPS convention where ``lammps_law`` compiles it in."""
+    f_t, out = mindlin(spring, n, v_t, stiffness, eta, limit, dt)
+    if ti.static(lammps_law):
+        if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
+            f_t, out = lammps_mindlin(spring, n, v_t, stiffness, eta, limit, dt)
+    return f_t, out
 
 
 @ti.func
@@ -111,7 +124,8 @@ def contact_law(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, m_eff,
         if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
             f_n, coulomb_normal, k_t, eta_t = lammps_dashpots(pair_params, ma, mb, f_el, damping_coefficient(
                 beta, k_n, m_eff), v_n, r_eff, m_eff, a)
-    f_t, spring_t = mindlin_tangential(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
+    f_t, spring_t = _tangential(pair_params, ma, mb, mindlin_tangential, spring_t, n, v_t, k_t, eta_t,
+                                mu_s * coulomb_normal, dt, lammps_law)
     torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,
                                                            inertia_roll, rolling_damping, dt)
@@ -161,7 +175,8 @@ def contact_law_fast(pair_params: ti.template(), ma, mb, d, n, v_rel, r_eff, inv
             f_n, coulomb_normal, k_t, eta_t = lammps_dashpots(
                 pair_params, ma, mb, (4.0 / 3.0) * e_eff * a * a * a * inv_r_eff - attraction, eta_n, v_n, r_eff,
                 m_eff, a)
-    f_t, spring_t = mindlin_tangential_fast(spring_t, n, v_t, k_t, eta_t, mu_s * coulomb_normal, dt)
+    f_t, spring_t = _tangential(pair_params, ma, mb, mindlin_tangential_fast, spring_t, n, v_t, k_t, eta_t,
+                                mu_s * coulomb_normal, dt, lammps_law)
     torque_i, rolling_force, spring_r = rolling_resistance(pair_params, ma, mb, rolling_model, mu_r, coulomb_normal,
                                                            spring_r, n, omega_i - omega_j, r_eff, k_n,
                                                            1.0 / inv_inertia_roll, rolling_damping, dt)

@@ -17,13 +17,15 @@ spring-dashpot-slider on the relative rolling displacement xi (m), accumulated f
 rolling velocity v_roll = R* (w_i - w_j) x n; F_r = -k_roll xi - gamma_roll v_roll, capped
 at mu_roll F_ncrit (the convention's normal force, :mod:`.convention`; on the cap xi is set
 back to the length that gives the capped force, as the tangential spring); torque on i
-R* n x F_r (minus that on j).  So a small rolling displacement gives |torque| =
+R* n x F_r (minus that on j).  As in LAMMPS, xi is rotated into the tangent plane (keeping its
+length) only when its normal part is worth more than 1e-10 of the limit (k_roll |xi . n| >
+1e-10 mu_roll F_ncrit).  So a small rolling displacement gives |torque| =
 k_roll xi R*, and a sliding (rolling) contact mu_roll F_ncrit R*.
 """
 
 import taichi as ti
 
-from .tangential import rotate_into_plane
+from .tangential import FRAME_EPSILON, rotate_into_plane
 
 CONSTANT_TORQUE = 0  # EDEM type A
 EPSD = 1  # EDEM type C
@@ -75,9 +77,11 @@ def sds(spring, n, omega_rel, r_eff, k_roll, gamma_roll, mu_r, normal_force, dt)
     ``normal_force`` the convention's F_ncrit (>= 0); k_roll > 0 (N/m), gamma_roll (N s/m).
     """
     v_roll = r_eff * omega_rel.cross(n)
-    spring = rotate_into_plane(spring, n) + v_roll * dt
-    force = -k_roll * spring - gamma_roll * v_roll
     limit = mu_r * normal_force
+    if ti.abs(spring.dot(n)) * k_roll > FRAME_EPSILON * limit:
+        spring = rotate_into_plane(spring, n)
+    spring = spring + v_roll * dt
+    force = -k_roll * spring - gamma_roll * v_roll
     magnitude = force.norm()
     if magnitude > limit:
         if spring.norm() > 0.0:

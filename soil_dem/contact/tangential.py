@@ -2,6 +2,10 @@
 
 import taichi as ti
 
+# LAMMPS rotates a history into the tangent plane only when its normal part, as a force, is above
+# this fraction of the limit (EPSILON of LAMMPS's gran_sub_mod_tangential.cpp and _rolling.cpp)
+FRAME_EPSILON = 1e-10
+
 
 @ti.func
 def rotate_into_plane(vec, n):
@@ -50,4 +54,25 @@ def mindlin_tangential_fast(spring, n, v_t, stiffness, eta, limit, dt):
         force = force * (limit / ti.sqrt(m2))
         if stiffness > 0.0:
             spring = -(force + eta * v_t) / stiffness
+    return force, spring
+
+
+@ti.func
+def lammps_mindlin(spring, n, v_t, stiffness, eta, limit, dt):
+    """:func:`mindlin_tangential` as LAMMPS 2025's ``tangential mindlin`` computes it (the
+    ``jkr_convention = "lammps"`` law): the history is rotated into the tangent plane only when
+    its normal part is worth more than FRAME_EPSILON of the limit as a force (k |xi . n| >
+    1e-10 mu_s F_ncrit), and a contact whose updated history is zero has no tangential force
+    above the limit (LAMMPS zeroes it)."""
+    if ti.abs(spring.dot(n)) * stiffness > FRAME_EPSILON * limit:
+        spring = rotate_into_plane(spring, n)
+    spring = spring + v_t * dt
+    force = -stiffness * spring - eta * v_t
+    magnitude = force.norm()
+    if magnitude > limit:
+        if spring.norm() > 0.0 and stiffness > 0.0:
+            force = force * (limit / magnitude)
+            spring = -(force + eta * v_t) / stiffness
+        else:
+            force = ti.Vector([0.0, 0.0, 0.0])
     return force, spring

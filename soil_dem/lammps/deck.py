@@ -55,6 +55,16 @@ wall (soil_dem "lammps"; "edem": r - d/2 throughout).
 fix per wall and atom type. soil_dem's walls are two-sided thin shells; a LAMMPS region wall acts on its inside \
 (cylinder) or outside (disk: a puck one largest grain thick) only."""
 
+ROLLING_HISTORY = """\
+Rolling history: LAMMPS 2025 (22 Jul 2025) negates every history value of a pair when the pair changes \
+owner in the neighbour list, right for the tangential displacement, wrong for the rolling displacement of rolling \
+sds (R* (w_i - w_j) x n is the same seen from either grain): the rolling torque of that contact flips sign at the \
+rebuild (measured: the 300-grain column at 0.1 J/m^2 parts from soil_dem by 3e-3 rad/s at the first such rebuild, \
+step 5,088). A pair changes owner when atoms are sorted (atom_modify sort, every 1000 steps by default), with \
+newton on when an atom crosses a bin, and when atoms migrate between ranks or are lost. Hence newton off and no \
+sorting: on one rank the contacts keep their owner (the same column then agrees with soil_dem to 1e-12 m/s for \
+60,000 steps); on several ranks a pair can still change owner when an atom migrates. A LAMMPS whose rolling sds \
+keeps its history on transfer (transfer factor +1) does not need these two lines."""
 
 @dataclass(frozen=True)
 class DeckModel:
@@ -92,8 +102,12 @@ def model_lines(model: DeckModel, title: str) -> list[str]:
     for warning in model_warnings(model):
         lines += comment(f"WARNING: {warning}")
     lines += [""]
-    lines += ["units           si", "atom_style      sphere", "atom_modify     map array",
-              "boundary        f f f", "comm_modify     vel yes", f"read_data       {DATA_FILE}", ""]
+    lines += ["units           si", "atom_style      sphere"]
+    if _rolls(model):
+        lines += comment(ROLLING_HISTORY) + ["newton          off", "atom_modify     map array sort 0 0.0"]
+    else:
+        lines += ["atom_modify     map array"]
+    lines += ["boundary        f f f", "comm_modify     vel yes", f"read_data       {DATA_FILE}", ""]
     lines += [f"group           {group_name(t.type_id)} type {t.type_id}  # {t.label}" for t in model.types.types]
     lines += ["", "pair_style      granular"]
     for i, j, c in pair_coefficients(model):
@@ -101,6 +115,11 @@ def model_lines(model: DeckModel, title: str) -> list[str]:
     lines += ["", f"neighbor        {number(model.skin_m)} bin", "neigh_modify    delay 0 every 1 check yes",
               f"timestep        {number(model.time_step_s)}"]
     return lines
+
+
+def _rolls(model: DeckModel) -> bool:
+    """Whether some pair of the deck has rolling sds (whose history LAMMPS 2025 mistransfers)."""
+    return any("rolling sds" in c.granular_args() for _, _, c in pair_coefficients(model))
 
 
 def model_warnings(model: DeckModel) -> tuple[str, ...]:

@@ -211,6 +211,46 @@ def test_the_parallel_law_equals_the_reference_law_with_the_lammps_convention_an
     assert sliding > 100
 
 
+def _frame_kernel():
+    from soil_dem import runtime
+    runtime.init()
+    import taichi as ti
+
+    from soil_dem.contact.rolling import sds
+    from soil_dem.contact.tangential import lammps_mindlin
+    nd = ti.types.ndarray
+
+    @ti.kernel
+    def run(inp: nd(ndim=2), out: nd(ndim=2)):
+        for k in range(inp.shape[0]):
+            spring = ti.Vector([inp[k, 0], inp[k, 1], inp[k, 2]])
+            n = ti.Vector([0.0, 0.0, 1.0])
+            v = ti.Vector([inp[k, 3], inp[k, 4], 0.0])  # tangential velocity / relative spin
+            f, s = lammps_mindlin(spring, n, v, inp[k, 5], 0.0, inp[k, 6], 1e-5)
+            t, q = sds(spring, n, v, 1e-3, inp[k, 5], 0.0, 1.0, inp[k, 6], 1e-5)
+            for c in ti.static(range(3)):
+                out[k, c], out[k, 3 + c] = s[c], q[c]
+    return run
+
+
+def test_lammps_rotates_a_history_into_the_tangent_plane_only_when_its_normal_part_counts():
+    """LAMMPS 2025 (gran_sub_mod_tangential.cpp, gran_sub_mod_rolling.cpp) rotates the Mindlin
+    and rolling sds histories into the tangent plane, keeping their length, only when k |xi . n|
+    > 1e-10 x the limit: below that the normal part stays in the history (the ``lammps`` law and
+    rolling sds do the same; soil_dem's EDEM law always rotates)."""
+    k, limit, xi = 1e4, 1.0, 1e-6  # N/m, N, m: the limit is far away (k xi = 0.01 N)
+    rows = []
+    for normal in (0.5e-14, 2e-14):  # k |xi . n| = 0.5e-10 and 2e-10 N against 1e-10 N
+        rows.append([xi, 0.0, normal, 0.0, 0.0, k, limit])
+    inp = np.array(rows)
+    out = np.zeros((len(inp), 6))
+    _frame_kernel()(inp, out)
+    for s in (out[:, :3], out[:, 3:]):  # tangential, rolling: no velocity, so only the frame acts
+        np.testing.assert_array_equal(s[0], inp[0, :3])  # below: untouched, normal part kept
+        assert s[1][2] == 0.0  # above: rotated into the plane
+        assert np.linalg.norm(s[1]) == pytest.approx(np.linalg.norm(inp[1, :3]), rel=1e-15)  # length kept
+
+
 # ------------------------------------------------------------------ the collapse in both engines
 
 try:
@@ -227,34 +267,31 @@ needs_lammps = pytest.mark.skipif(_WHY is not None, reason=f"LAMMPS is not insta
 CROSSCHECK_PARTICLES, CROSSCHECK_STEPS = 1500, 40_000
 
 
-_SCATTER = ("the two engines run the same law to rounding (tests/lammps/test_lammps.py::"
-            "test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention), so what is "
-            "left is the scatter between two realisations of a chaotic collapse, as between LAMMPS on 1 and 2 ranks "
-            "(full size, 0.1 J/m^2: 2.8 deg and 4.5 % in height apart); at 0.1 J/m^2 the 1,500-grain column sits "
-            "between a cone and a plug, where that scatter exceeds the tolerance (issue 16)")
-# measured on 2026-12-21, seeds 1-3 (studies/lammps-crosscheck/column-1500): every cohesionless mound flat,
-# 6.45-6.99 mm high in LAMMPS, 6.52-6.99 in soil_dem (means within 0.5 %), but a single seed's heights
-# moved by 9.6 % once (seed 1 before the engine's rounding changed); at 0.1 J/m^2 seed 1 gave a flat
-# mound in LAMMPS and a 23.8-deg cone in soil_dem, seed 2 cones in both, seed 3 flat mounds in both.
-# At full size the means of 3 seeds per engine meet the tolerance at all three surface energies
-# (studies/lammps-crosscheck/seeds.md)
-_FLAT = "the cohesionless 1,500-grain column spreads flat, about two grain layers high: " + _SCATTER
+# The cohesionless flow is chaotic: the engines run the same law to rounding (tests/lammps/test_lammps.py::
+# test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention), but without cohesion
+# the difference grows smoothly from the last bits, as between any two orders of summation.  The cohesive
+# columns agree to rounding: measured on 2026-12-22, seed 1, 0.01 J/m^2 flat mounds 7.52 mm high in both engines
+# (R95 41.10 and 41.06 mm), 0.1 J/m^2 the same 23.81-deg cone, 14.79 mm high, R95 38.68 mm, in both.  Before the
+# deck's rolling-history lines (soil_dem.lammps.deck.ROLLING_HISTORY) LAMMPS flipped rolling torques at rebuilds
+# and the 0.1 J/m^2 column gave a flat mound in one engine and a cone in the other
+# (studies/lammps-crosscheck/column-1500).
+_CHAOTIC = ("without cohesion the 1,500-grain column spreads into a flat mound about two grain layers high, and its "
+            "flow is chaotic (the engines part smoothly from the last bits): the mound's height is set by a few "
+            "grains of one realisation (2026-12-22: 7.65 mm in LAMMPS, 7.00 in soil_dem at seed 1, 7.02 and 6.64 in "
+            "the means of seeds 1-3, where one seed's scatter, ~0.5 mm, is larger than the 5 % asked); at full size "
+            "the means of 3 seeds agree within 0.05 deg and 0.4 % (studies/lammps-crosscheck/rolling-history)")
 
 
 @pytest.mark.slow
 @needs_lammps
-@pytest.mark.parametrize("gamma", [
-    pytest.param(0.0, marks=pytest.mark.xfail(reason=_FLAT, strict=False)),
-    0.01,
-    pytest.param(0.1, marks=pytest.mark.xfail(reason=_SCATTER, strict=False)),
-])
+@pytest.mark.parametrize("gamma", [pytest.param(0.0, marks=pytest.mark.xfail(reason=_CHAOTIC, strict=False)),
+                                   0.01, 0.1])
 def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, tmp_path):
     """Same column, same measurement: heap angle within 2 deg, height and R95 within 5 %."""
     sys.path.insert(0, str(REPO_ROOT / "tools"))
     import lammps_crosscheck as xc
-    rows = xc.crosscheck(gamma, tmp_path, particles=CROSSCHECK_PARTICLES, steps=CROSSCHECK_STEPS, seed=1,
-                         ranks=[1], models=[("lammps", "sds")])
-    lammps_row, soil_dem_row = rows
+    lammps_row, soil_dem_row = xc.crosscheck(gamma, tmp_path, particles=CROSSCHECK_PARTICLES, steps=CROSSCHECK_STEPS,
+                                             seed=1, ranks=[1], models=[("lammps", "sds")])
     diff = xc.compare(lammps_row, soil_dem_row)
     print(f"gamma {gamma}: LAMMPS {lammps_row}\nsoil_dem {soil_dem_row}\n{diff}")  # shown with -rA
     assert abs(diff["angle_diff_deg"]) <= 2.0, (lammps_row, soil_dem_row)

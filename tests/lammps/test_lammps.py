@@ -120,6 +120,17 @@ def test_the_deck_model_names_every_conversion(tmp_path):
                    "force minimum", "Thornton", "d_c = -2.5449"):
         assert phrase in comments, phrase
     assert model.count("pair_coeff      ") == 3  # types 1-1, 1-2, 2-2
+    # rolling sds: the settings that keep LAMMPS 2025 from negating a contact's rolling history
+    assert "newton          off" in model and "atom_modify     map array sort 0 0.0" in model
+    assert "wrong for the rolling displacement" in comments
+    data = sd.preset("saline-soil")
+    for inter in data["interactions"].values():
+        inter["rolling_friction"] = 0.0
+    export_packing(tmp_path / "no-rolling", sd.material_set(data), positions_m=x, radii_m=[1e-3, 1.5e-3, 1e-3],
+                   material="soil", walls=[sd.Plane("steel", name="floor")], settings=NO_GRAVITY, steps=10)
+    plain = (tmp_path / "no-rolling" / deck.MODEL_FILE).read_text()
+    assert not any("rolling" in line for line in plain.splitlines() if line.startswith("pair_coeff"))
+    assert "newton" not in plain and "atom_modify     map array\n" in plain
     assert [t.label for t in folder.model.types.types] == ["soil_r1mm", "soil_r1.5mm"]
     script = (tmp_path / "in.packing").read_text()
     assert "include         model.lmp" in script and "zplane 0.0 NULL" in script
@@ -345,17 +356,20 @@ def test_an_oblique_spinning_jkr_contact_is_the_same_in_both_engines_under_the_l
 
 @needs_lammps
 @pytest.mark.parametrize("driver", ["serial", "parallel"])
-@pytest.mark.parametrize("gamma", [0.0, 0.1])
-def test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention(tmp_path, gamma, driver):
-    """300 grains of the column collapse, 4,500 steps of 1.2e-5 s (the column has slumped onto
-    the floor: over 200 contacts, grain-grain and grain-floor, sliding and rolling): every
-    velocity and spin of soil_dem's ``jkr_convention = "lammps"`` is LAMMPS's through the
-    exported deck to ~1e-13 (measured; asked: 1e-9 m/s, 1e-6 rad/s; EDEM's law misses by far
-    more).  Later the runs part as any two orders of summation do (LAMMPS on 1 and 2 ranks
-    likewise): at 0.1 J/m^2 four grains differ by ~1e-3 m/s after 5,500 steps (a contact let
-    go one step apart), at 0 J/m^2 all grains by ~3e-3 m/s after 12,000 steps."""
+@pytest.mark.parametrize("gamma, steps", [(0.0, 4500), (0.1, 12_000)])
+def test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention(tmp_path, gamma, steps,
+                                                                                        driver):
+    """300 grains of the column collapse, 4,500 steps of 1.2e-5 s without cohesion (the column
+    has slumped onto the floor: over 200 contacts, grain-grain and grain-floor, sliding and
+    rolling), 12,000 at 0.1 J/m^2 (over 300): every velocity and spin of soil_dem's
+    ``jkr_convention = "lammps"`` is LAMMPS's through the exported deck to ~1e-12 (measured;
+    asked: 1e-9 m/s, 1e-6 rad/s; EDEM's law misses by far more).  The cohesive column agrees
+    so through all 60,000 steps (1e-12 m/s, measured); without the deck's rolling-history lines
+    (newton off, no atom sorting; deck.ROLLING_HISTORY) LAMMPS flips a contact's rolling torque
+    at the rebuild of step 5,088 and the runs part by 3e-3 rad/s there.  Without cohesion the
+    flow is chaotic: the difference grows smoothly from 3e-13 m/s at 6,000 steps to 6e-4 at
+    12,000, as between any two orders of summation."""
     from soil_dem.experiments import lammps_decks
-    steps = 4500
     config = lammps_decks.collapse_config(overrides=[
         f"soil-soil.surface_energy_j_m2={gamma}", "particles.count=300", f"collapse.steps={steps}",
         "simulation.jkr_convention=lammps", "simulation.rolling_model=sds", f"simulation.parallel={driver}"])
@@ -366,7 +380,7 @@ def test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_c
     sim = lammps_decks.build_collapse(setup, mats, 1)
     assert sim.driver == driver
     sim.step(steps)
-    assert sim.contact_count() > 200
+    assert sim.contact_count() > (300 if gamma else 200)
     v_lammps, w_lammps = frame.vectors("vx", "vy", "vz"), frame.vectors("omegax", "omegay", "omegaz")
     assert np.abs(w_lammps).max() > 1.0  # grains roll
     np.testing.assert_allclose(sim.velocities(), v_lammps, rtol=0, atol=1e-9)
