@@ -262,34 +262,35 @@ except ImportError:
 needs_lammps = pytest.mark.skipif(_WHY is not None, reason=f"LAMMPS is not installed ({_WHY}; pip install lammps "
                                   "mpich): the column collapse cross-check needs both engines")
 
-# A smaller column than the closing note's 5,000 grains x 60,000 steps (tools/lammps_crosscheck.py
-# runs that), so the test takes minutes, not an hour
-CROSSCHECK_PARTICLES, CROSSCHECK_STEPS = 1500, 40_000
-
-
-# The cohesionless flow is chaotic: the engines run the same law to rounding (tests/lammps/test_lammps.py::
-# test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention), but without cohesion
-# the difference grows smoothly from the last bits, as between any two orders of summation.  The cohesive
-# columns agree to rounding: measured on 2026-12-22, seed 1, 0.01 J/m^2 flat mounds 7.52 mm high in both engines
-# (R95 41.10 and 41.06 mm), 0.1 J/m^2 the same 23.81-deg cone, 14.79 mm high, R95 38.68 mm, in both.  Before the
-# deck's rolling-history lines (soil_dem.lammps.deck.ROLLING_HISTORY) LAMMPS flipped rolling torques at rebuilds
-# and the 0.1 J/m^2 column gave a flat mound in one engine and a cone in the other
+# The cohesive columns at 1,500 grains (tools/lammps_crosscheck.py runs 5,000 x 60,000 steps), so those
+# tests take a minute: they agree to rounding (measured on 2026-12-22, seed 1: 0.01 J/m^2 flat mounds 7.52 mm
+# high in both engines, R95 41.10 and 41.06 mm; 0.1 J/m^2 the same 23.81-deg cone, 14.79 mm high, R95 38.68 mm,
+# in both).  Before the deck's rolling-history lines (soil_dem.lammps.deck.ROLLING_HISTORY) LAMMPS flipped
+# rolling torques at rebuilds and the 0.1 J/m^2 column gave a flat mound in one engine and a cone in the other
 # (studies/lammps-crosscheck/column-1500).
-_CHAOTIC = ("without cohesion the 1,500-grain column spreads into a flat mound about two grain layers high, and its "
-            "flow is chaotic (the engines part smoothly from the last bits): the mound's height is set by a few "
-            "grains of one realisation (2026-12-22: 7.65 mm in LAMMPS, 7.00 in soil_dem at seed 1, 7.02 and 6.64 in "
-            "the means of seeds 1-3, where one seed's scatter, ~0.5 mm, is larger than the 5 % asked); at full size "
-            "the means of 3 seeds agree within 0.05 deg and 0.4 % (studies/lammps-crosscheck/rolling-history)")
+CROSSCHECK_PARTICLES, CROSSCHECK_STEPS = 1500, 40_000
+# Without cohesion the flow is chaotic: the engines run the same law to rounding (tests/lammps/test_lammps.py::
+# test_the_collapse_is_the_same_in_both_engines_to_rounding_under_the_lammps_convention), but the difference
+# grows smoothly from the last bits, as between any two orders of summation, and at 1,500 grains the column
+# spreads into a flat mound two grain layers high whose height a few grains set (seed 1: 7.65 mm in LAMMPS,
+# 7.00 in soil_dem; means of seeds 1-3 7.02 and 6.64, one seed's scatter ~0.5 mm).  So that case runs the full
+# size, as the closing note's table, and compares the means of three seeds (studies/lammps-crosscheck/
+# rolling-history: +0.05 deg, -0.4 % in height, -0.6 % in R95); about 10 minutes.
+FULL_PARTICLES, FULL_STEPS, FULL_SEEDS = 5000, 60_000, (1, 2, 3)
+
+
+def _crosscheck():
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import lammps_crosscheck
+    return lammps_crosscheck
 
 
 @pytest.mark.slow
 @needs_lammps
-@pytest.mark.parametrize("gamma", [pytest.param(0.0, marks=pytest.mark.xfail(reason=_CHAOTIC, strict=False)),
-                                   0.01, 0.1])
+@pytest.mark.parametrize("gamma", [0.01, 0.1])
 def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, tmp_path):
     """Same column, same measurement: heap angle within 2 deg, height and R95 within 5 %."""
-    sys.path.insert(0, str(REPO_ROOT / "tools"))
-    import lammps_crosscheck as xc
+    xc = _crosscheck()
     lammps_row, soil_dem_row = xc.crosscheck(gamma, tmp_path, particles=CROSSCHECK_PARTICLES, steps=CROSSCHECK_STEPS,
                                              seed=1, ranks=[1], models=[("lammps", "sds")])
     diff = xc.compare(lammps_row, soil_dem_row)
@@ -297,6 +298,22 @@ def test_column_collapse_agrees_with_lammps_under_the_lammps_conventions(gamma, 
     assert abs(diff["angle_diff_deg"]) <= 2.0, (lammps_row, soil_dem_row)
     assert abs(diff["height_rel"]) <= 0.05, (lammps_row, soil_dem_row)
     assert abs(diff["r95_rel"]) <= 0.05, (lammps_row, soil_dem_row)
+
+
+@pytest.mark.slow
+@needs_lammps
+def test_the_chaotic_cohesionless_collapse_agrees_with_lammps_in_the_means_of_three_seeds(tmp_path):
+    """The full-size column without cohesion, seeds 1-3 in both engines: the means' angles within
+    2 deg, heights and R95 within 5 %."""
+    xc = _crosscheck()
+    rows = [{**row, "seed": seed} for seed in FULL_SEEDS
+            for row in xc.crosscheck(0.0, tmp_path / f"seed{seed}", particles=FULL_PARTICLES, steps=FULL_STEPS,
+                                     seed=seed, ranks=[1], models=[("lammps", "sds")])]
+    (comparison,) = xc.summarize(rows)["comparisons"]
+    print(comparison)  # shown with -rA
+    for _, key in xc.MEASURES:
+        assert comparison[key]["within"], (key, comparison, rows)
+    assert len({row["heap_height_mm"] for row in rows}) == len(rows)  # six realisations, not one repeated
 
 
 def test_the_seed_summary_of_the_crosscheck_compares_means_with_their_standard_error(tmp_path):
