@@ -34,7 +34,7 @@ sub-models of 22 Jul 2025), not only its limits, where it differs from soil_dem'
   neck; EDEM: sqrt(R* d)), and the tangential dashpot x_gamma eta_n explicit, F_t = -k_t xi -
   x_gamma eta_n v_t (soil_dem's EDEM law integrates it implicitly over the contact point's
   inertia);
-* history frames (:func:`soil_dem.contact.tangential.lammps_mindlin`): the Mindlin history is
+* history frames (:func:`soil_dem.contact.tangential.lammps_slider`): the Mindlin history is
   rotated into the tangent plane only when its normal part is worth more than 1e-10 of the
   Coulomb limit as a force (rolling sds does the same under either convention), and a history
   of zero length slides with no tangential force.

@@ -30,7 +30,7 @@ from .damping import damping_coefficient
 from .normal import elastic_normal, jkr_root
 from .pair_table import column_index
 from .rolling import CONSTANT_TORQUE, SDS, epsd, sds
-from .tangential import lammps_mindlin, mindlin_tangential, mindlin_tangential_fast
+from .tangential import lammps_slider, mindlin_tangential, mindlin_tangential_fast
 
 # the columns of pair_params[mat_a, mat_b, :] this law reads (see pair_table.COLUMNS)
 P_E = column_index("youngs_modulus_pa")
@@ -66,12 +66,12 @@ def lammps_dashpots(pair_params: ti.template(), ma, mb, f_elastic, eta_restituti
 def _tangential(pair_params: ti.template(), ma, mb, mindlin: ti.template(), spring, n, v_t, stiffness, eta, limit,
                 dt, lammps_law: ti.template()):
     """(tangential force, updated spring): soil_dem's ``mindlin`` (:func:`mindlin_tangential`
-    or its fast form), overwritten by LAMMPS's (:func:`lammps_mindlin`) for a pair with the
+    or its fast form), overwritten by LAMMPS's (:func:`lammps_slider`) for a pair with the
     LAMMPS convention where ``lammps_law`` compiles it in."""
     f_t, out = mindlin(spring, n, v_t, stiffness, eta, limit, dt)
     if ti.static(lammps_law):
         if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
-            f_t, out = lammps_mindlin(spring, n, v_t, stiffness, eta, limit, dt)
+            f_t, out = lammps_slider(spring, n, v_t, stiffness, eta, limit, dt)
     return f_t, out
 
 

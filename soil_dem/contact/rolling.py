@@ -25,7 +25,7 @@ k_roll xi R*, and a sliding (rolling) contact mu_roll F_ncrit R*.
 
 import taichi as ti
 
-from .tangential import FRAME_EPSILON, rotate_into_plane
+from .tangential import lammps_slider, rotate_into_plane
 
 CONSTANT_TORQUE = 0  # EDEM type A
 EPSD = 1  # EDEM type C
@@ -77,16 +77,5 @@ def sds(spring, n, omega_rel, r_eff, k_roll, gamma_roll, mu_r, normal_force, dt)
     ``normal_force`` the convention's F_ncrit (>= 0); k_roll > 0 (N/m), gamma_roll (N s/m).
     """
     v_roll = r_eff * omega_rel.cross(n)
-    limit = mu_r * normal_force
-    if ti.abs(spring.dot(n)) * k_roll > FRAME_EPSILON * limit:
-        spring = rotate_into_plane(spring, n)
-    spring = spring + v_roll * dt
-    force = -k_roll * spring - gamma_roll * v_roll
-    magnitude = force.norm()
-    if magnitude > limit:
-        if spring.norm() > 0.0:
-            force = force * (limit / magnitude)
-            spring = -(force + gamma_roll * v_roll) / k_roll
-        else:
-            force = ti.Vector([0.0, 0.0, 0.0])
+    force, spring = lammps_slider(spring, n, v_roll, k_roll, gamma_roll, mu_r * normal_force, dt)
     return r_eff * n.cross(force), spring

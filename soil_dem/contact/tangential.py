@@ -58,12 +58,14 @@ def mindlin_tangential_fast(spring, n, v_t, stiffness, eta, limit, dt):
 
 
 @ti.func
-def lammps_mindlin(spring, n, v_t, stiffness, eta, limit, dt):
-    """:func:`mindlin_tangential` as LAMMPS 2025's ``tangential mindlin`` computes it (the
-    ``jkr_convention = "lammps"`` law): the history is rotated into the tangent plane only when
-    its normal part is worth more than FRAME_EPSILON of the limit as a force (k |xi . n| >
-    1e-10 mu_s F_ncrit), and a contact whose updated history is zero has no tangential force
-    above the limit (LAMMPS zeroes it)."""
+def lammps_slider(spring, n, v_t, stiffness, eta, limit, dt):
+    """(force, updated spring) of LAMMPS 2025's spring-dashpot-slider on a history ``spring``
+    driven by the velocity ``v_t`` in the tangent plane of ``n``: its ``tangential mindlin``
+    (the ``jkr_convention = "lammps"`` law) and its ``rolling sds`` (:func:`.rolling.sds`).  As
+    :func:`mindlin_tangential`, except that the history is rotated into the tangent plane only
+    when its normal part is worth more than FRAME_EPSILON of the limit as a force (k |xi . n| >
+    1e-10 x the limit), and a contact whose updated history is zero has no force above the
+    limit (LAMMPS zeroes it)."""
     if ti.abs(spring.dot(n)) * stiffness > FRAME_EPSILON * limit:
         spring = rotate_into_plane(spring, n)
     spring = spring + v_t * dt

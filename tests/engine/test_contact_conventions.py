@@ -217,7 +217,7 @@ def _frame_kernel():
     import taichi as ti
 
     from soil_dem.contact.rolling import sds
-    from soil_dem.contact.tangential import lammps_mindlin
+    from soil_dem.contact.tangential import lammps_slider
     nd = ti.types.ndarray
 
     @ti.kernel
@@ -226,7 +226,7 @@ def _frame_kernel():
             spring = ti.Vector([inp[k, 0], inp[k, 1], inp[k, 2]])
             n = ti.Vector([0.0, 0.0, 1.0])
             v = ti.Vector([inp[k, 3], inp[k, 4], 0.0])  # tangential velocity / relative spin
-            f, s = lammps_mindlin(spring, n, v, inp[k, 5], 0.0, inp[k, 6], 1e-5)
+            f, s = lammps_slider(spring, n, v, inp[k, 5], 0.0, inp[k, 6], 1e-5)
             t, q = sds(spring, n, v, 1e-3, inp[k, 5], 0.0, 1.0, inp[k, 6], 1e-5)
             for c in ti.static(range(3)):
                 out[k, c], out[k, 3 + c] = s[c], q[c]
