@@ -66,6 +66,7 @@ sorting: on one rank the contacts keep their owner (the same column then agrees 
 60,000 steps); on several ranks a pair can still change owner when an atom migrates. A LAMMPS whose rolling sds \
 keeps its history on transfer (transfer factor +1) does not need these two lines."""
 
+
 @dataclass(frozen=True)
 class DeckModel:
     """What model.lmp needs: the particles' types and materials, and the engine settings."""
