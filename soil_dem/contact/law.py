@@ -66,12 +66,17 @@ def lammps_dashpots(pair_params: ti.template(), ma, mb, f_elastic, eta_restituti
 def _tangential(pair_params: ti.template(), ma, mb, mindlin: ti.template(), spring, n, v_t, stiffness, eta, limit,
                 dt, lammps_law: ti.template()):
     """(tangential force, updated spring): soil_dem's ``mindlin`` (:func:`mindlin_tangential`
-    or its fast form), overwritten by LAMMPS's (:func:`lammps_slider`) for a pair with the
-    LAMMPS convention where ``lammps_law`` compiles it in."""
-    f_t, out = mindlin(spring, n, v_t, stiffness, eta, limit, dt)
+    or its fast form), or LAMMPS's (:func:`lammps_slider`) for a pair with the LAMMPS
+    convention where ``lammps_law`` compiles it in."""
+    f_t = ti.Vector([0.0, 0.0, 0.0])
+    out = ti.Vector([0.0, 0.0, 0.0])
     if ti.static(lammps_law):
         if pair_params[ma, mb, P_CONVENTION] == LAMMPS:
             f_t, out = lammps_slider(spring, n, v_t, stiffness, eta, limit, dt)
+        else:
+            f_t, out = mindlin(spring, n, v_t, stiffness, eta, limit, dt)
+    else:
+        f_t, out = mindlin(spring, n, v_t, stiffness, eta, limit, dt)
     return f_t, out
 
 

@@ -103,24 +103,20 @@ def model_lines(model: DeckModel, title: str) -> list[str]:
     for warning in model_warnings(model):
         lines += comment(f"WARNING: {warning}")
     lines += [""]
+    pairs = pair_coefficients(model)
     lines += ["units           si", "atom_style      sphere"]
-    if _rolls(model):
+    if any("rolling sds" in c.granular_args() for _, _, c in pairs):  # LAMMPS 2025 mistransfers its history
         lines += comment(ROLLING_HISTORY) + ["newton          off", "atom_modify     map array sort 0 0.0"]
     else:
         lines += ["atom_modify     map array"]
     lines += ["boundary        f f f", "comm_modify     vel yes", f"read_data       {DATA_FILE}", ""]
     lines += [f"group           {group_name(t.type_id)} type {t.type_id}  # {t.label}" for t in model.types.types]
     lines += ["", "pair_style      granular"]
-    for i, j, c in pair_coefficients(model):
+    for i, j, c in pairs:
         lines += [c.comment(), f"pair_coeff      {i} {j} {c.granular_args()}"]
     lines += ["", f"neighbor        {number(model.skin_m)} bin", "neigh_modify    delay 0 every 1 check yes",
               f"timestep        {number(model.time_step_s)}"]
     return lines
-
-
-def _rolls(model: DeckModel) -> bool:
-    """Whether some pair of the deck has rolling sds (whose history LAMMPS 2025 mistransfers)."""
-    return any("rolling sds" in c.granular_args() for _, _, c in pair_coefficients(model))
 
 
 def model_warnings(model: DeckModel) -> tuple[str, ...]:
