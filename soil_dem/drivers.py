@@ -4,10 +4,14 @@
   :data:`SERIAL_CHUNK` whole steps inside one kernel launch, every loop on one thread, every
   sum in particle order.  Bit-reproducible, and the reference the fingerprints
   (``tools/trajectory_fingerprint.py``) are taken with.
-* :class:`ParallelDriver` (``"parallel"``): each phase is a parallel loop over the particles
-  and a step costs two launches (the forces with the second half kick and the next step's
-  first half kick and drift in one; the walls in the other, skipped while no wall moves),
-  plus a neighbour-list build when anything moved more than half the skin.  No loop scatters
+* :class:`ParallelDriver` (``"parallel"``): the phases of a step are parallel over the
+  particles.  On the CPU one launch (``kernels.run_lanes``) runs every step until the next
+  health check or neighbour-list build, one thread per lane of particles, the lanes meeting
+  at barriers between the phases; elsewhere (or with ``SOIL_DEM_LANES=0``) a step costs two
+  launches (the forces with the second half kick and the next step's first half kick and
+  drift in one, ``gather_step``; the walls in the other, skipped while no wall moves).  Both
+  take the same operations in the same order for every particle (the same trajectories to
+  the bit), plus a neighbour-list build when anything moved more than half the skin.  No loop scatters
   into another particle's rows (see the note in :mod:`soil_dem.kernels`), so its results do
   not depend on the number of threads and are reproducible from run to run; they differ from
   the serial driver's by rounding (sums in another order), which a chaotic granular flow
@@ -16,14 +20,19 @@ Both keep the same state (:mod:`soil_dem.state`) with the same meaning, so a che
 one restarts under either.  The parallel driver's own arrays are derived from the state
 (and not saved): ``reverse_neighbours`` (for each particle, the list entries that name it),
 ``reverse_place`` (each list entry's place there), ``inbox`` (the shares its lower-id
-partners leave for a particle), ``block_wall_loads`` (the wall rows of each block of
-particles), ``reverse_bonds`` (the bonds that name a particle) and ``inverse_props``
-(reciprocals of radius, mass and inertia: slots ``kernels.INV_*``).
+partners leave for a particle; ``inbox_set`` marks the places filled this step),
+``block_wall_loads`` (the wall rows of each block of
+particles), ``reverse_bonds`` (the bonds that name a particle), ``inverse_props``
+(reciprocals of radius, mass and inertia: slots ``kernels.INV_*``) and, with lanes,
+``lane_blocks`` (each lane's first block) and ``lane_sync`` (the barriers' counter).
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from . import runtime
 from .launch import BoundKernel
 from .state import (
     GI_BLOCK,
@@ -38,13 +47,35 @@ from .state import (
     HALT_NONE,
     SPECS,
     host_dtype,
+    numpy_view,
 )
 from .walls import MESH, MODE_SERVO, W_OMEGA, W_VEL, WT_KIND, WT_MODE
 
 SERIAL_CHUNK = 2000  # steps per launch of the serial driver
 INBOX_MIN = 8  # places per particle inbox, grown in steps of this as the reverse lists need
 INBOX_WIDTH = 7  # force (3), torque (3), rolling resistance (1) left by one partner
-LAW_KERNELS = ("run_serial", "scatter_forces", "gather_step")  # their last parameter: lammps_law
+LAW_KERNELS = ("run_serial", "scatter_forces", "gather_step", "run_lanes")  # their last parameter: lammps_law
+
+
+def lane_count() -> int:
+    """Lanes of the parallel driver: one per CPU thread on the CPU, none (a launch per step)
+    on other backends or with ``SOIL_DEM_LANES=0`` (for comparisons)."""
+    if not runtime.on_cpu() or os.environ.get("SOIL_DEM_LANES", "") == "0":
+        return 0
+    return runtime.threads()
+
+
+def lane_bounds(work: np.ndarray, lanes: int) -> np.ndarray:
+    """The first block of each lane and the end (``lanes + 1`` values): contiguous ranges of
+    blocks whose sums of ``work`` (one value per block) come as near the equal share as the
+    block edges allow."""
+    prefix = np.concatenate([[0.0], np.cumsum(work, dtype=np.float64)])
+    goals = prefix[-1] * np.arange(1, lanes) / lanes
+    after = np.clip(np.searchsorted(prefix, goals, side="left"), 1, len(prefix) - 1)
+    nearer_before = goals - prefix[after - 1] < prefix[after] - goals
+    cuts = np.where(nearer_before, after - 1, after)
+    bounds = np.concatenate([[0], cuts, [len(work)]]).astype(np.int64)
+    return np.maximum.accumulate(bounds).astype(np.int32)
 
 
 def _arguments(kernel, arrays: dict) -> list:
@@ -120,6 +151,8 @@ class ParallelDriver(_Driver):
     def __init__(self, state, settings, raise_if_halted, capacity: dict):
         super().__init__(state, settings, raise_if_halted, capacity)
         self.scratch: dict = {}
+        self.lanes = lane_count()
+        self.patience = self.k.LANE_SPIN_LIMIT  # reads of a barrier before it gives up
 
     # ------------------------------------------------------------------ derived arrays
 
@@ -147,20 +180,41 @@ class ParallelDriver(_Driver):
                         "reverse_place": ti.ndarray(ti.i32, (n, kn)),
                         "inverse_props": ti.ndarray(fp, inverse_props.shape),
                         "inbox": ti.ndarray(fp, (n, INBOX_MIN, INBOX_WIDTH)),
+                        "inbox_set": ti.ndarray(ti.i32, (n, INBOX_MIN)),
                         "block_wall_loads": ti.ndarray(fp, (blocks * rows, 6)),
                         "reverse_bonds": ti.ndarray(ti.i32, reverse_bonds.shape)}
+        if self.lanes:
+            self.scratch["lane_blocks"] = ti.ndarray(ti.i32, (self.lanes + 1,))
+            self.scratch["lane_sync"] = ti.ndarray(ti.i32, (2,))
+            self._lane_blocks = numpy_view(self.scratch["lane_blocks"], np.int32, (self.lanes + 1,))
+            self._lane_sync = numpy_view(self.scratch["lane_sync"], np.int32, (2,))
         self.scratch["reverse_bonds"].from_numpy(reverse_bonds)
         self.scratch["inverse_props"].from_numpy(inverse_props.astype(host_dtype(SPECS["x"])))
         self._bind()
         self._version = st.version
         self._bound["reverse"]()
         self._fit_inbox()
+        self._balance()
 
     def _bind(self) -> None:
         arrays = {**{name: self.state[name] for name in SPECS}, **self.scratch}
+        names = ("walls_step", "drift", "relist", "reverse", "gather_step", "health") + (
+            ("run_lanes",) if self.lanes else ())
         self._bound = {name: BoundKernel(getattr(self.k, name), _arguments(getattr(self.k, name), arrays),
                                          self._templates(name))
-                       for name in ("walls_step", "drift", "relist", "reverse", "gather_step", "health")}
+                       for name in names}
+
+    def _balance(self) -> None:
+        """Lanes of about equal work: a block's work is its particles' list entries, plus one
+        per particle (its walls, inbox and integration)."""
+        if not self.lanes:
+            return
+        n = self.state["x"].shape[0]
+        block = int(self.state.host_view("globals_i")[GI_BLOCK])
+        per = self.state.host_view("neighbours")[:, 0].astype(np.int64) + 1
+        blocks = (n + block - 1) // block
+        work = np.add.reduceat(per, np.arange(0, blocks * block, block)) if n else np.zeros(0, np.int64)
+        self._lane_blocks[:] = lane_bounds(work, self.lanes)
 
     def _fit_inbox(self) -> None:
         """Room in every inbox for the longest reverse list of the last build (grown, never
@@ -171,6 +225,7 @@ class ParallelDriver(_Driver):
             import taichi as ti
             width = INBOX_MIN * -(-need // INBOX_MIN)
             self.scratch["inbox"] = ti.ndarray(self._fp, (inbox.shape[0], width, INBOX_WIDTH))
+            self.scratch["inbox_set"] = ti.ndarray(ti.i32, (inbox.shape[0], width))
             self._bind()
 
     def _relist(self) -> None:
@@ -186,6 +241,7 @@ class ParallelDriver(_Driver):
             self._resize(neighbours=2 * (self.state["neighbours"].shape[1] - 1) + 8)
         self._fit_lists()
         self._fit_inbox()
+        self._balance()
 
     def _fit_lists(self) -> None:
         """Capacities to fit the lists just built, with room to spare: the neighbour lists
@@ -250,14 +306,18 @@ class ParallelDriver(_Driver):
             if moving:
                 b["walls_step"]()
             b["drift"]()
-            for s in range(run):
-                if globals_i[GI_NEED_REBUILD]:
-                    self._relist()
-                    b = self._bound
-                last = s == run - 1
-                b["gather_step"](1 if last else 2)
-                if moving and not last:
-                    b["walls_step"]()
+            if self.lanes:
+                self._run_lanes(run, moving)
+            else:
+                for s in range(run):
+                    if globals_i[GI_NEED_REBUILD]:
+                        self._relist()
+                        b = self._bound
+                    last = s == run - 1
+                    b["gather_step"](1 if last else 2)
+                    if moving and not last:
+                        b["walls_step"]()
+            b = self._bound
             step += run
             done += run
             if step % every == 0:
@@ -266,6 +326,24 @@ class ParallelDriver(_Driver):
                 if globals_i[GI_HALT] != HALT_NONE:
                     self.raise_if_halted()
         self.raise_if_halted()
+
+    def _run_lanes(self, run: int, moving: bool) -> None:
+        """``run`` steps (the first already drifted) in launches of ``run_lanes``, each until
+        the lists must be rebuilt."""
+        globals_i = self.state.host_view("globals_i")
+        left = run
+        while left > 0:
+            if globals_i[GI_NEED_REBUILD]:
+                self._relist()
+            before = int(globals_i[GI_STEP])
+            self._lane_sync[:] = 0
+            self._bound["run_lanes"](left, self.lanes, int(moving), 0, self.patience)
+            if self._lane_sync[1]:
+                raise RuntimeError(
+                    f"the parallel driver's {self.lanes} lanes lost each other (a barrier waited for seconds: "
+                    f"fewer CPU threads ran this process's kernels than it has lanes); run with "
+                    f"simulation.parallel = \"serial\" or SOIL_DEM_LANES=0")
+            left -= int(globals_i[GI_STEP]) - before
 
 
 def _reverse_bonds(bond_partners: np.ndarray, bond_slots: int) -> np.ndarray:
@@ -278,7 +356,7 @@ def _reverse_bonds(bond_partners: np.ndarray, bond_slots: int) -> np.ndarray:
     partners = bond_partners[rows, 1 + slots] if len(rows) else np.zeros(0, int)
     codes = rows * bond_slots + slots
     per = np.bincount(partners, minlength=n) if len(partners) else np.zeros(n, int)
-    out = np.zeros((n, max(1, int(per.max()) if n else 1) + 1), np.int32)
+    out = np.zeros((n, int(per.max()) + 1 if len(partners) else 1), np.int32)  # one column: no bonds
     order = np.lexsort((codes, partners))
     partners, codes = partners[order], codes[order]
     starts = np.concatenate([[0], np.cumsum(per)[:-1]])

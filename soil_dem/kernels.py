@@ -193,7 +193,7 @@ def move_walls(wall_params: ti.template(), wall_tags: ti.template(), wall_loads:
             wall_params[w, W_CENTRE + k] = centre[k]
         if wall_tags[w, WT_KIND] == MESH:
             # upper bound of how far any vertex moved (W_RHO0 holds the mesh extent)
-            wall_params[w, W_DISP] += (vel.norm() + omega.norm() * wall_params[w, W_RHO0]) * dt
+            wall_params[w, W_DISP] = wall_params[w, W_DISP] + (vel.norm() + omega.norm() * wall_params[w, W_RHO0]) * dt
     for t in range(globals_i[GI_TRIANGLES]):
         w = triangle_ids[t, 0]
         vel = ti.Vector([wall_params[w, W_VEL], wall_params[w, W_VEL + 1], wall_params[w, W_VEL + 2]])
@@ -227,11 +227,11 @@ def drift_one(i, x: ti.template(), v: ti.template(), pos_at_build: ti.template()
     dt = globals_f[GF_DT]
     half_skin_sq = (0.5 * globals_f[GF_SKIN]) ** 2
     if particle_tags[i, STATE] == FIXED:  # a clamp or grip: prescribed velocity, forces ignored
-        x[i] += dt * v[i]
+        x[i] = x[i] + dt * v[i]
         if (x[i] - pos_at_build[i]).norm_sqr() > half_skin_sq:
             globals_i[GI_NEED_REBUILD] = 1
     elif particle_tags[i, STATE] == ACTIVE:
-        x[i] += dt * v[i]
+        x[i] = x[i] + dt * v[i]
         outside = False
         for k in ti.static(range(3)):
             if x[i][k] < globals_f[GF_DOMAIN_LO + k] or x[i][k] > globals_f[GF_DOMAIN_HI + k]:
@@ -282,7 +282,7 @@ def kick_fast(i, v: ti.template(), w: ti.template(), f: ti.template(), torque: t
     """:func:`kick_one` with the parallel driver's reciprocals (equal to rounding)."""
     half = 0.5 * globals_f[GF_DT]
     if particle_tags[i, STATE] == ACTIVE:
-        v[i] += (half * inverse_props[i, INV_M]) * f[i]
+        v[i] = v[i] + (half * inverse_props[i, INV_M]) * f[i]
         inv_i = half * inverse_props[i, INV_I]
         w[i] = spin_after_drop(w[i] + inv_i * torque[i], roll_resistance[i] * inv_i)
 
@@ -504,7 +504,7 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
     elif d >= 0.0:
         if contact_partners[i, 0] < own.kc:
             slot = contact_partners[i, 0]
-            contact_partners[i, 0] += 1
+            contact_partners[i, 0] = slot + 1
             contact_partners[i, 1 + slot] = code
             fresh = True
         else:
@@ -541,8 +541,8 @@ def gather_contact(i, own, j, wall, code, d, n, point, v_partner, omega_j, r_j, 
                                 wall_params[wall, W_CENTRE + 2]])
             moment = (point - centre).cross(-force) - torque_i
             for k in ti.static(range(3)):
-                wall_loads[wrow + wall, k] -= force[k]
-                wall_loads[wrow + wall, 3 + k] += moment[k]
+                wall_loads[wrow + wall, k] = wall_loads[wrow + wall, k] - force[k]
+                wall_loads[wrow + wall, 3 + k] = wall_loads[wrow + wall, 3 + k] + moment[k]
     return f_i, tq_i, roll_i, tq_j, roll_j, slot
 
 
@@ -598,7 +598,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                     bond_partners: ti.template(), bond_state: ti.template(), bond_loads: ti.template(),
                     bond_radius: ti.template(), particle_props: ti.template(), particle_tags: ti.template(),
                     neighbours: ti.template(), contact_partners: ti.template(), contact_touched: ti.template(),
-                    contact_history: ti.template(), inbox: ti.template(), reverse_place: ti.template(),
+                    contact_history: ti.template(), inbox: ti.template(), inbox_set: ti.template(), reverse_place: ti.template(),
                     inverse_props: ti.template(), pair_params: ti.template(), wall_params: ti.template(),
                     wall_tags: ti.template(), wall_loads: ti.template(), wrow, triangle_corners: ti.template(),
                     triangle_ids: ti.template(), globals_f: ti.template(), globals_i: ti.template(),
@@ -622,6 +622,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                 share_f = ti.Vector([0.0, 0.0, 0.0])  # j's share of the contact (gather)
                 share_t = ti.Vector([0.0, 0.0, 0.0])
                 share_r = 0.0
+                touching = False  # a contact this step: j's share goes to its inbox (gather)
                 if present(particle_tags[j, STATE]):
                     diff = own.x - x[j]
                     dist2 = diff.norm_sqr()
@@ -648,6 +649,7 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                 lammps_law)
                             if slot >= 0:
                                 guess = slot + 1
+                                touching = reverse_place[i, k] >= 0
                             f_i += df
                             tq_i += dtq
                             roll_i += dr
@@ -660,12 +662,13 @@ def particle_forces(gather: ti.template(), i, x: ti.template(), v: ti.template()
                                           contact_history, pair_params, wall_params, wall_loads, globals_f,
                                           globals_i, lammps_law)
                 if ti.static(gather):
-                    m = reverse_place[i, k]  # i's place in j's reverse list: a slot no one else writes
-                    if m >= 0:
+                    if touching:
+                        m = reverse_place[i, k]  # i's place in j's reverse list: a slot no one else writes
                         for c in ti.static(range(3)):
                             inbox[j, m, c] = share_f[c]
                             inbox[j, m, 3 + c] = share_t[c]
                         inbox[j, m, 6] = share_r
+                        inbox_set[j, m] = 1
         # mesh triangles (listed after the particles, so the contacts are taken in list order)
         if globals_i[GI_TRIANGLES] > 0:
             # mesh triangles touched on their face: an edge or vertex contact that belongs
@@ -808,7 +811,7 @@ def forces(x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(
     for i in range(globals_i[GI_PARTICLES]):
         particle_forces(False, i, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads,
                         bond_radius, particle_props, particle_tags, neighbours, contact_partners, contact_touched,
-                        contact_history, contact_history, neighbours, particle_props, pair_params, wall_params,
+                        contact_history, contact_history, neighbours, neighbours, particle_props, pair_params, wall_params,
                         wall_tags, wall_loads, 0, triangle_corners, triangle_ids, globals_f, globals_i, lammps_law)
 
 
@@ -1009,26 +1012,30 @@ def build_reverse(neighbours: ti.template(), reverse_neighbours: ti.template(), 
 @ti.func
 def gather_partners(j, x: ti.template(), f: ti.template(), torque: ti.template(), roll_resistance: ti.template(),
                     bond_state: ti.template(), bond_loads: ti.template(), reverse_bonds: ti.template(),
-                    particle_tags: ti.template(), reverse_neighbours: ti.template(), inbox: ti.template()):
+                    particle_tags: ti.template(), reverse_neighbours: ti.template(), inbox: ti.template(),
+                    inbox_set: ti.template()):
     """Add to particle j the shares its lower-id partners left for it: the contacts' in its
     inbox (one place per partner, in ascending order), the bonds' from the bond rows."""
     f_j, tq_j, roll_j = f[j], torque[j], roll_resistance[j]
-    for m in range(reverse_neighbours[j, 0]):
-        f_j += ti.Vector([inbox[j, m, 0], inbox[j, m, 1], inbox[j, m, 2]])
-        tq_j += ti.Vector([inbox[j, m, 3], inbox[j, m, 4], inbox[j, m, 5]])
-        roll_j += inbox[j, m, 6]
+    for m in range(inbox_set.shape[1]):  # the whole row, not the reverse list's count: one array less to read
+        if inbox_set[j, m] != 0:
+            f_j += ti.Vector([inbox[j, m, 0], inbox[j, m, 1], inbox[j, m, 2]])
+            tq_j += ti.Vector([inbox[j, m, 3], inbox[j, m, 4], inbox[j, m, 5]])
+            roll_j += inbox[j, m, 6]
+            inbox_set[j, m] = 0
     bcap = bond_state.shape[1]
-    for m in range(reverse_bonds[j, 0]):
-        code = reverse_bonds[j, 1 + m]
-        i = code // bcap
-        k = code % bcap
-        if bond_state[i, k] == INTACT and present(particle_tags[i, STATE]):
-            diff = x[i] - x[j]
-            dist = diff.norm()
-            arm_j = 0.5 * dist * (diff / dist)
-            force = bond_loads[i, k, 0] + bond_loads[i, k, 1]
-            f_j -= force
-            tq_j += arm_j.cross(-force) - bond_loads[i, k, 2] - bond_loads[i, k, 3]
+    if reverse_bonds.shape[1] > 1:  # one column: no bonds (and nothing of it to read)
+        for m in range(reverse_bonds[j, 0]):
+            code = reverse_bonds[j, 1 + m]
+            i = code // bcap
+            k = code % bcap
+            if bond_state[i, k] == INTACT and present(particle_tags[i, STATE]):
+                diff = x[i] - x[j]
+                dist = diff.norm()
+                arm_j = 0.5 * dist * (diff / dist)
+                force = bond_loads[i, k, 0] + bond_loads[i, k, 1]
+                f_j -= force
+                tq_j += arm_j.cross(-force) - bond_loads[i, k, 2] - bond_loads[i, k, 3]
     f[j] = f_j
     torque[j] = tq_j
     roll_resistance[j] = roll_j
@@ -1039,10 +1046,7 @@ def walls_step(wall_params: ND(ndim=2), wall_tags: ND(ndim=2), wall_loads: ND(nd
                triangle_corners: ND(ndim=2), triangle_ids: ND(ndim=2), globals_f: ND(ndim=1),
                globals_i: ND(ndim=1)):
     """Parallel driver: move the walls, flag a rebuild when a mesh moved far enough."""
-    move_walls(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f, globals_i)
-    for wall in range(globals_i[GI_WALLS]):
-        if wall_params[wall, W_DISP] > 0.5 * globals_f[GF_SKIN]:
-            globals_i[GI_NEED_REBUILD] = 1
+    move_walls_flagged(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f, globals_i)
 
 
 @ti.kernel
@@ -1081,13 +1085,82 @@ def reverse(neighbours: ND(ndim=2), reverse_neighbours: ND(ndim=2), reverse_plac
     build_reverse(neighbours, reverse_neighbours, reverse_place, globals_i)
 
 
+@ti.func
+def move_walls_flagged(wall_params: ti.template(), wall_tags: ti.template(), wall_loads: ti.template(),
+                       triangle_corners: ti.template(), triangle_ids: ti.template(), globals_f: ti.template(),
+                       globals_i: ti.template()):
+    """Parallel driver: move the walls, flag a rebuild when a mesh moved far enough."""
+    move_walls(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids, globals_f, globals_i)
+    for wall in range(globals_i[GI_WALLS]):
+        if wall_params[wall, W_DISP] > 0.5 * globals_f[GF_SKIN]:
+            globals_i[GI_NEED_REBUILD] = 1
+
+
+@ti.func
+def block_forces(b, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
+                 torque: ti.template(), roll_resistance: ti.template(), bond_partners: ti.template(),
+                 bond_state: ti.template(), bond_loads: ti.template(), bond_radius: ti.template(),
+                 particle_props: ti.template(), particle_tags: ti.template(), neighbours: ti.template(),
+                 reverse_place: ti.template(), contact_partners: ti.template(), contact_touched: ti.template(),
+                 contact_history: ti.template(), inbox: ti.template(), inbox_set: ti.template(),
+                 inverse_props: ti.template(),
+                 pair_params: ti.template(), wall_params: ti.template(), wall_tags: ti.template(),
+                 block_wall_loads: ti.template(), triangle_corners: ti.template(), triangle_ids: ti.template(),
+                 globals_f: ti.template(), globals_i: ti.template(), lammps_law: ti.template()):
+    """Parallel driver: the forces of block b of particles (each particle's own share, its
+    partners' shares in their inboxes, the walls' in the block's wall rows)."""
+    gravity = ti.Vector([globals_f[GF_GRAVITY], globals_f[GF_GRAVITY + 1], globals_f[GF_GRAVITY + 2]])
+    n = globals_i[GI_PARTICLES]
+    rows = globals_i[GI_WALL_ROWS]
+    block = globals_i[GI_BLOCK]
+    for r in range(globals_i[GI_WALLS]):
+        for k in ti.static(range(6)):
+            block_wall_loads[b * rows + r, k] = 0.0
+    for i in range(b * block, ti.min(n, (b + 1) * block)):
+        f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, torque, roll_resistance, bond_partners,
+                                            bond_state, bond_loads, bond_radius, particle_props, particle_tags,
+                                            neighbours, contact_partners, contact_touched, contact_history,
+                                            inbox, inbox_set, reverse_place, inverse_props, pair_params, wall_params,
+                                            wall_tags, block_wall_loads, b * rows, triangle_corners,
+                                            triangle_ids, globals_f, globals_i, lammps_law)
+        f[i] = particle_props[i, MASS] * gravity + f_i
+        torque[i] = tq_i
+        roll_resistance[i] = roll_i
+
+
+@ti.func
+def kick_particle(j, mode, x: ti.template(), v: ti.template(), w: ti.template(), f: ti.template(),
+                  torque: ti.template(), roll_resistance: ti.template(), pos_at_build: ti.template(),
+                  particle_tags: ti.template(), inverse_props: ti.template(), globals_f: ti.template(),
+                  globals_i: ti.template()):
+    """Parallel driver, after particle j has its forces: by ``mode`` (see :func:`gather_step`)
+    nothing, the second half kick, or that and the next step's half kick and drift."""
+    if mode >= 1:
+        kick_fast(j, v, w, f, torque, roll_resistance, inverse_props, particle_tags, globals_f)
+    if mode == 2:
+        kick_drift_fast(j, x, v, w, f, torque, roll_resistance, pos_at_build, inverse_props, particle_tags,
+                        globals_f, globals_i)
+
+
+@ti.func
+def sum_wall_load(q, wall_loads: ti.template(), block_wall_loads: ti.template(), globals_i: ti.template()):
+    """Parallel driver: component q % 6 of wall q // 6's load, added up block by block."""
+    n = globals_i[GI_PARTICLES]
+    rows = globals_i[GI_WALL_ROWS]
+    block = globals_i[GI_BLOCK]
+    total = 0.0
+    for b in range((n + block - 1) // block):
+        total += block_wall_loads[b * rows + q // 6, q % 6]
+    wall_loads[q // 6, q % 6] = total
+
+
 @ti.kernel
 def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
                 roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), bond_partners: ND(ndim=2),
                 bond_state: ND(ndim=2), bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), reverse_bonds: ND(ndim=2),
                 particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
                 reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
-                contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3),
+                contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3), inbox_set: ND(ndim=2),
                 inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
                 wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
                 triangle_ids: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1), mode: ti.i32,
@@ -1095,41 +1168,137 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
     """Parallel driver: forces, then by ``mode``: 0 nothing more (the forces of the initial
     state), 1 the second half kick and the clock, 2 also the next step's half kick and drift
     (the same operations in the same order as mode 1 followed by :func:`drift`)."""
-    gravity = ti.Vector([globals_f[GF_GRAVITY], globals_f[GF_GRAVITY + 1], globals_f[GF_GRAVITY + 2]])
     n = globals_i[GI_PARTICLES]
-    rows = globals_i[GI_WALL_ROWS]
     block = globals_i[GI_BLOCK]
     for b in range((n + block - 1) // block):
-        for r in range(globals_i[GI_WALLS]):
-            for k in ti.static(range(6)):
-                block_wall_loads[b * rows + r, k] = 0.0
-        for i in range(b * block, ti.min(n, (b + 1) * block)):
-            f_i, tq_i, roll_i = particle_forces(True, i, x, v, w, f, torque, roll_resistance, bond_partners,
-                                                bond_state, bond_loads, bond_radius, particle_props, particle_tags,
-                                                neighbours, contact_partners, contact_touched, contact_history,
-                                                inbox, reverse_place, inverse_props, pair_params, wall_params,
-                                                wall_tags, block_wall_loads, b * rows, triangle_corners,
-                                                triangle_ids, globals_f, globals_i, lammps_law)
-            f[i] = particle_props[i, MASS] * gravity + f_i
-            torque[i] = tq_i
-            roll_resistance[i] = roll_i
+        block_forces(b, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
+                     particle_props, particle_tags, neighbours, reverse_place, contact_partners, contact_touched,
+                     contact_history, inbox, inbox_set, inverse_props, pair_params, wall_params, wall_tags,
+                     block_wall_loads,
+                     triangle_corners, triangle_ids, globals_f, globals_i, lammps_law)
     for j in range(n):
         gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds, particle_tags,
-                        reverse_neighbours, inbox)
-        if mode >= 1:
-            kick_fast(j, v, w, f, torque, roll_resistance, inverse_props, particle_tags, globals_f)
-        if mode == 2:
-            kick_drift_fast(j, x, v, w, f, torque, roll_resistance, pos_at_build, inverse_props, particle_tags,
-                            globals_f, globals_i)
+                        reverse_neighbours, inbox, inbox_set)
+    for j in range(n):  # after every gather: a bond's gather reads its partner's position of this step
+        kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags, inverse_props,
+                      globals_f, globals_i)
     ti.loop_config(block_dim=1)  # a few iterations, each over every block: spread over the threads
     for q in range(globals_i[GI_WALLS] * 6):
-        total = 0.0
-        for b in range((n + block - 1) // block):
-            total += block_wall_loads[b * rows + q // 6, q % 6]
-        wall_loads[q // 6, q % 6] = total
+        sum_wall_load(q, wall_loads, block_wall_loads, globals_i)
     if mode >= 1:
         globals_f[GF_TIME] += globals_f[GF_DT]
         globals_i[GI_STEP] += 1
+
+
+# ------------------------------------------------------------------ the parallel driver's lanes
+#
+# On the CPU a launch and each parallel loop in it cost tens of microseconds (the thread pool
+# wakes its threads, every ndarray is passed again), a few times the work of a step of a
+# small specimen spread over the cores.  ``run_lanes`` keeps one thread per lane for a whole
+# run of steps: lane l owns a contiguous range of blocks (``lane_blocks[l]`` to
+# ``lane_blocks[l + 1]``, chosen by the driver so that the lanes have about the same number of
+# list entries) and runs :func:`gather_step`'s three phases on it step after step; the lanes
+# meet at a barrier between the phases (where one lane's writes are the others' reads).  Each
+# particle sees the same operations in the same order as under ``gather_step``, so the
+# trajectories are the same to the bit on any number of lanes.
+#
+# Taichi 1.7.4 runs the two iterations of a two-iteration parallel loop one after the other on
+# one thread (whatever ``loop_config`` says); a loop of LANE_STRIDE iterations per lane, of
+# which only every LANE_STRIDE-th does a lane's work, is split over all the threads (its
+# blocks hold at most 16 iterations when there are as many lanes as threads), so each lane
+# gets its own thread.  A barrier spins (an atomic read of ``lane_sync[0]``) and gives up
+# after ``patience`` reads (LANE_SPIN_LIMIT: seconds; a lane without a thread):
+# ``lane_sync[1]`` = 1, every lane stops, and the driver raises.  Spinning lanes want a core
+# each: on cores busy with other work every barrier waits for the scheduler.
+
+LANE_STRIDE = 512
+LANE_SPIN_LIMIT = 1 << 30
+LS_COUNT, LS_LOST = 0, 1  # lane_sync slots: arrivals at barriers, a barrier gave up
+
+
+@ti.func
+def lane_barrier(lane_sync: ti.template(), target, zero, patience):
+    """Wait until ``target`` arrivals (the lanes x the barriers passed), at most ``patience``
+    reads; ``zero`` is 0 (a kernel argument, so the atomic read cannot be folded away)."""
+    ti.atomic_add(lane_sync[LS_COUNT], 1)
+    spins = 0
+    while ti.atomic_add(lane_sync[LS_COUNT], zero) < target:
+        spins += 1
+        if spins > patience:
+            lane_sync[LS_LOST] = 1
+            break
+
+
+@ti.kernel
+def run_lanes(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque: ND(ndim=1),
+              roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), bond_partners: ND(ndim=2),
+              bond_state: ND(ndim=2), bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), reverse_bonds: ND(ndim=2),
+              particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
+              reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
+              contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3), inbox_set: ND(ndim=2),
+              inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
+              wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
+              triangle_ids: ND(ndim=2), globals_f: ND(ndim=1), globals_i: ND(ndim=1), lane_blocks: ND(ndim=1),
+              lane_sync: ND(ndim=1), nsteps: ti.i32, lanes: ti.i32, moving: ti.i32, zero: ti.i32, patience: ti.i32,
+              lammps_law: ti.template()):
+    """Parallel driver on the CPU: up to ``nsteps`` steps (the first already drifted), each as
+    ``gather_step`` in mode 2 (mode 1 for the last), followed by ``walls_step`` when the walls
+    ``moving``; stops before a step when the lists must be rebuilt (the driver rebuilds them
+    and launches again for the rest).  ``lane_sync`` is zero on entry."""
+    for it in range(lanes * LANE_STRIDE):
+        if it % LANE_STRIDE == 0:
+            lane = it // LANE_STRIDE
+            n = globals_i[GI_PARTICLES]
+            block = globals_i[GI_BLOCK]
+            b0 = lane_blocks[lane]
+            b1 = lane_blocks[lane + 1]
+            j0 = ti.min(n, b0 * block)
+            j1 = ti.min(n, b1 * block)
+            passed = 0
+            s = 0
+            while s < nsteps:
+                if ti.atomic_add(globals_i[GI_NEED_REBUILD], zero) != 0 or ti.atomic_add(lane_sync[LS_LOST], zero) != 0:
+                    break
+                for b in range(b0, b1):
+                    block_forces(b, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads,
+                                 bond_radius, particle_props, particle_tags, neighbours, reverse_place,
+                                 contact_partners, contact_touched, contact_history, inbox, inbox_set, inverse_props,
+                                 pair_params, wall_params, wall_tags, block_wall_loads, triangle_corners,
+                                 triangle_ids, globals_f, globals_i, lammps_law)
+                passed += 1
+                lane_barrier(lane_sync, passed * lanes, zero, patience)
+                mode = 2
+                if s == nsteps - 1:
+                    mode = 1
+                if reverse_bonds.shape[1] > 1:  # bonds: every gather before any drift (as gather_step)
+                    for j in range(j0, j1):
+                        gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds,
+                                        particle_tags, reverse_neighbours, inbox, inbox_set)
+                    passed += 1
+                    lane_barrier(lane_sync, passed * lanes, zero, patience)
+                    for j in range(j0, j1):
+                        kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags,
+                                      inverse_props, globals_f, globals_i)
+                else:  # no partner's position is read: each particle's gather and kick in one pass
+                    for j in range(j0, j1):
+                        gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds,
+                                        particle_tags, reverse_neighbours, inbox, inbox_set)
+                        kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags,
+                                      inverse_props, globals_f, globals_i)
+                if lane == 0:
+                    for q in range(globals_i[GI_WALLS] * 6):
+                        sum_wall_load(q, wall_loads, block_wall_loads, globals_i)
+                    globals_f[GF_TIME] += globals_f[GF_DT]
+                    globals_i[GI_STEP] += 1
+                passed += 1
+                lane_barrier(lane_sync, passed * lanes, zero, patience)
+                if moving != 0 and mode == 2:
+                    if lane == 0:
+                        move_walls_flagged(wall_params, wall_tags, wall_loads, triangle_corners, triangle_ids,
+                                           globals_f, globals_i)
+                    passed += 1
+                    lane_barrier(lane_sync, passed * lanes, zero, patience)
+                s += 1
 
 
 @ti.kernel

@@ -284,6 +284,19 @@ def kernel_arrays(kernel) -> tuple[str, ...]:
     return tuple(names)
 
 
+def numpy_view(nd, dtype, shape: tuple) -> np.ndarray:
+    """A numpy view of the memory of taichi ndarray ``nd`` (CPU backend only), which keeps
+    ``nd`` alive (see :meth:`EngineState.host_view`)."""
+    import ctypes
+
+    from taichi.lang import impl
+    address = impl.get_runtime().prog.get_ndarray_data_ptr_as_int(nd.arr)
+    dtype = np.dtype(dtype)
+    buffer = (ctypes.c_byte * (dtype.itemsize * int(np.prod(shape)))).from_address(address)
+    buffer.ndarray = nd  # the memory stays while the view does
+    return np.frombuffer(buffer, dtype).reshape(shape)
+
+
 class EngineState:
     """The arrays of :data:`ARRAYS` on the device (Taichi ndarrays), by kernel-side name."""
 
@@ -314,15 +327,7 @@ class EngineState:
         nd = self._arrays[name]
         if not runtime.on_cpu():
             return nd
-        import ctypes
-
-        from taichi.lang import impl
-        address = impl.get_runtime().prog.get_ndarray_data_ptr_as_int(nd.arr)
-        dtype = np.dtype(host_dtype(SPECS[name]))
-        shape = tuple(nd.shape) + ((3,) if SPECS[name].vec3 else ())
-        buffer = (ctypes.c_byte * (dtype.itemsize * int(np.prod(shape)))).from_address(address)
-        buffer.ndarray = nd  # the memory stays while the view does
-        return np.frombuffer(buffer, dtype).reshape(shape)
+        return numpy_view(nd, host_dtype(SPECS[name]), tuple(nd.shape) + ((3,) if SPECS[name].vec3 else ()))
 
     def write(self, name: str, values) -> None:
         """Overwrite an array (same shape) from host values."""

@@ -622,32 +622,42 @@ def test_the_verdicts_round_gets_the_seeds_that_resolve_the_tolerance():
 
 
 def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_adds_only_those(tmp_path):
-    def run(confirm):
+    def run(confirm, rounds):
         return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
-                                  tolerance=0.5, out=tmp_path, seed=1, workers=1, progress=False, reference_rounds=1,
-                                  confirm_seeds=confirm, overrides=["synthetic.plug=true", "synthetic.noise=3",
-                                                                    f"synthetic.quick_offset_deg={OFFSET}"])
-    first = run(0)  # no confirmation: the round's own 3 seeds give the verdict
-    assert len(first["rounds"]) == 1 and first["rounds"][0]["confirmation"]["added"] == 0
-    values = first["rounds"][0]["reference"]["responses"]["synthetic_angle_deg"]["values"]
+                                  tolerance=0.5, out=tmp_path, seed=1, workers=1, progress=False,
+                                  reference_rounds=rounds, converged_rounds=0, confirm_seeds=confirm,
+                                  overrides=["synthetic.plug=true", "synthetic.noise=3",
+                                             f"synthetic.quick_offset_deg={OFFSET}"])
+    # no confirmation: the verdict's round (the first within tolerance, or the closest) keeps its own 3 seeds;
+    # which round that is depends on the search's path, which floating-point details of the machine can change
+    first = run(0, 4)
+    verdict = first["verification"]
+    r = verdict["round"]
+    assert verdict["confirmation"]["added"] == 0
+    assert verdict is first["rounds"][-1] or not verdict["reference"]["within_tolerance"]  # a verdict ends the rounds
+    values = verdict["reference"]["responses"]["synthetic_angle_deg"]["values"]
     lines = (tmp_path / "runs.jsonl").read_text().splitlines()
-    second = run(12)
-    # the synthetic noise at the saline soil's seed scatter (sd 1.5) against a tolerance of 0.5: (sd of the
-    # 3 seeds / 0.5)^2 seeds, fresh ones
-    need = min(12, math.ceil((np.std(values, ddof=1) / 0.5) ** 2))
+    second = run(12, r + 1)  # the same rounds, and the verdict's round confirmed
+    # the synthetic noise at the saline soil's seed scatter (sd 1.5) against a tolerance of 0.5: (the seeds' sd
+    # pooled over the rounds / 0.5)^2 seeds, fresh ones
+    pooled = verdict["confirmation"]["pooled_sd"]["synthetic_angle_deg"]
+    need = min(12, math.ceil((pooled / 0.5) ** 2))
     assert need > 3
     final = second["verification"]
+    assert final["round"] == r
     assert final["confirmation"] == {"seeds": need, "needed": need, "added": need - 3,
-                                     "pooled_sd": {"synthetic_angle_deg": pytest.approx(np.std(values, ddof=1))}}
+                                     "pooled_sd": {"synthetic_angle_deg": pytest.approx(pooled)}}
+    if r == 0:  # one round: the pooled sd is that round's own
+        assert pooled == pytest.approx(np.std(values, ddof=1))
     confirmed = final["reference"]["responses"]["synthetic_angle_deg"]
     assert confirmed["values"][:3] == values and confirmed["valid"] == need
-    assert final["reference"]["seeds"] == [1 + 2000 + j for j in range(need)]
+    assert final["reference"]["seeds"] == [1 + 2000 + 100 * r + j for j in range(need)]
     assert confirmed["mean"] == pytest.approx(np.mean(confirmed["values"]))
     assert confirmed["within_tolerance"] == (abs(confirmed["mean"] - 36.6) <= 0.5) == second["calibrated"]
     added = (tmp_path / "runs.jsonl").read_text().splitlines()
     assert added[:len(lines)] == lines  # nothing redone
     assert sorted(json.loads(line)["record"]["run_id"] for line in added[len(lines):]) == sorted(
-        f"ref0s{j}" for j in range(3, need))
+        f"ref{r}s{j}" for j in range(3, need))
     assert "Confirmed before its verdict: " in (tmp_path / "report.md").read_text()
     assert json.loads((tmp_path / "campaign.json").read_text())["confirm_seeds"] == 12
 

@@ -101,6 +101,81 @@ def test_parallel_driver_does_not_depend_on_the_thread_count():
     assert done.stdout.strip().splitlines()[-1] == _digest(here)
 
 
+def _bonded(parallel):
+    n, r, gap = 10, 1e-3, 2.04e-3
+    x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
+    sim = sd.Simulation(materials(), positions_m=x, radii_m=np.full(n, r), material="p",
+                        settings=sd.SimulationSpec(time_step_s=2e-6, parallel=parallel),
+                        domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
+    assert sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7,
+                          shear_stiffness_n_m3=2.4e7, critical_normal_stress_pa=3.1e4,
+                          critical_shear_stress_pa=2.1e4, contact_radius_m=1.05 * r) == 9
+    sim.set_fixed([0, 1])
+    return sim
+
+
+def _meshed(parallel):
+    plate = sd.TriangleMesh("w", vertices_m=[[-0.02, -0.02, 0], [0.02, -0.02, 0.004],
+                                             [0, 0.03, 0.002]], triangles=[[0, 1, 2]],
+                            velocity_m_s=(0.005, 0, 0))
+    pk = sd.fill_region(sd.BoxRegion((-0.006, -0.006, 0.004), (0.006, 0.006, 0.016)),
+                        sd.SizeDistribution(radii_m=(1e-3,), mass_fractions=(1.0,)), 2, count=40)
+    walls = [plate, sd.Plane("w", point_m=(0, 0, 0.02), normal=(0, 0, -1),
+                             servo=sd.Servo(target_force_n=0.05, gain_m_s_per_n=0.2))]
+    return sd.Simulation(materials(friction=0.4, surface_energy=0.2), positions_m=pk.positions_m,
+                         radii_m=pk.radii_m, material="p", walls=walls,
+                         settings=sd.SimulationSpec(time_step_s=1e-5, parallel=parallel),
+                         domain_min_m=(-0.05,) * 3, domain_max_m=(0.05,) * 3)
+
+
+def _lifted(parallel):
+    sim = _heap(parallel)
+    sim.set_wall_motion(0, velocity_m_s=(0.0, 0.0, 0.05))  # the cylinder lifts: a wall moves every step
+    return sim
+
+
+@pytest.mark.parametrize("build, steps", [(_heap, 900), (_lifted, 900), (_bonded, 3000), (_meshed, 1500)],
+                         ids=["heap", "lifted", "bonded", "mesh-servo"])
+def test_lanes_take_the_same_steps_as_a_launch_per_step(build, steps, monkeypatch):
+    """On the CPU the parallel driver runs its steps in lanes, one thread each, meeting at
+    barriers (kernels.run_lanes); with SOIL_DEM_LANES=0 it launches every step (as on a GPU).
+    Every particle sees the same operations in the same order: the same trajectory to the bit,
+    with moving walls, bonds (gathered before any drift), a mesh and a servo."""
+    from soil_dem import runtime
+    lanes = build("parallel")
+    assert lanes.driver == "parallel" and lanes._driver.lanes == runtime.threads()  # noqa: SLF001
+    monkeypatch.setenv("SOIL_DEM_LANES", "0")
+    launches = build("parallel")
+    assert launches._driver.lanes == 0  # noqa: SLF001
+    for sim in (lanes, launches):
+        sim.run(steps=steps)
+    assert lanes.stats()["rebuilds"] == launches.stats()["rebuilds"] > 1
+    assert _digest(lanes) == _digest(launches)
+    if build is _bonded:
+        assert lanes.bond_counts() == launches.bond_counts()
+        for key, value in lanes.bonds().items():
+            np.testing.assert_array_equal(value, launches.bonds()[key])
+
+
+def test_lanes_share_the_work_and_a_lane_without_a_thread_is_diagnosed():
+    """Lane ranges of blocks with about equal work; more lanes than the process has threads
+    cannot meet: the barrier gives up and the run stops with the reason."""
+    from soil_dem import runtime
+    from soil_dem.drivers import lane_bounds
+    assert lane_bounds(np.ones(10), 2).tolist() == [0, 5, 10]
+    assert lane_bounds(np.array([5, 1, 1, 1, 1, 1]), 2).tolist() == [0, 1, 6]
+    assert lane_bounds(np.array([1, 1, 1, 1, 1, 1, 1, 9]), 2).tolist() == [0, 7, 8]
+    assert lane_bounds(np.ones(1), 3).tolist() == [0, 0, 1, 1]  # lanes without a block wait at the barriers
+    assert lane_bounds(np.zeros(0), 2).tolist() == [0, 0, 0]
+    sim = _heap("parallel")
+    sim.run(steps=20)
+    sim._driver.lanes = runtime.threads() + 1  # noqa: SLF001 - one lane more than there are threads
+    sim._driver._version = None  # noqa: SLF001 - rebuild the driver's arrays for that many lanes
+    sim._driver.patience = 100_000  # noqa: SLF001 - give up in milliseconds
+    with pytest.raises(RuntimeError, match="lanes lost each other.*serial"):
+        sim.run(steps=200)
+
+
 def test_parallel_driver_conserves_momentum_to_round_off():
     mats = materials(restitution=0.3, friction=0.5, rolling=0.2, surface_energy=1.0)
     dist = sd.SizeDistribution(radii_m=(1e-3, 1.5e-3), mass_fractions=(0.5, 0.5))
@@ -116,36 +191,10 @@ def test_parallel_driver_conserves_momentum_to_round_off():
 def test_parallel_driver_with_bonds_mesh_and_servo():
     """Bonds (their j side gathered through the reverse bond index), a moving STL-like mesh and
     a servo platen: the same as the serial driver over a short run."""
-    def bonded(parallel):
-        n, r, gap = 10, 1e-3, 2.04e-3
-        x = np.column_stack([np.arange(n) * gap, np.zeros(n), np.zeros(n)])
-        sim = sd.Simulation(materials(), positions_m=x, radii_m=np.full(n, r), material="p",
-                            settings=sd.SimulationSpec(time_step_s=2e-6, parallel=parallel),
-                            domain_min_m=(-0.01, -0.01, -0.02), domain_max_m=(0.03, 0.01, 0.01))
-        assert sim.form_bonds(bond_radius_m=1e-3, normal_stiffness_n_m3=3.5e7,
-                              shear_stiffness_n_m3=2.4e7, critical_normal_stress_pa=3.1e4,
-                              critical_shear_stress_pa=2.1e4, contact_radius_m=1.05 * r) == 9
-        sim.set_fixed([0, 1])
-        sim.run(steps=5000)
-        return sim
-
-    def meshed(parallel):
-        plate = sd.TriangleMesh("w", vertices_m=[[-0.02, -0.02, 0], [0.02, -0.02, 0.004],
-                                                 [0, 0.03, 0.002]], triangles=[[0, 1, 2]],
-                                velocity_m_s=(0.005, 0, 0))
-        pk = sd.fill_region(sd.BoxRegion((-0.006, -0.006, 0.004), (0.006, 0.006, 0.016)),
-                            sd.SizeDistribution(radii_m=(1e-3,), mass_fractions=(1.0,)), 2, count=40)
-        walls = [plate, sd.Plane("w", point_m=(0, 0, 0.02), normal=(0, 0, -1),
-                                 servo=sd.Servo(target_force_n=0.05, gain_m_s_per_n=0.2))]
-        sim = sd.Simulation(materials(friction=0.4, surface_energy=0.2), positions_m=pk.positions_m,
-                            radii_m=pk.radii_m, material="p", walls=walls,
-                            settings=sd.SimulationSpec(time_step_s=1e-5, parallel=parallel),
-                            domain_min_m=(-0.05,) * 3, domain_max_m=(0.05,) * 3)
-        sim.run(steps=2000)
-        return sim
-
-    for build in (bonded, meshed):
+    for build, steps in ((_bonded, 5000), (_meshed, 2000)):
         serial, parallel = build("serial"), build("parallel")
+        for sim in (serial, parallel):
+            sim.run(steps=steps)
         assert parallel.driver == "parallel"
         np.testing.assert_allclose(parallel.positions(), serial.positions(), rtol=0, atol=1e-9)
         if serial.walls:
