@@ -88,11 +88,11 @@ from .walls import (
 )
 
 # The fewest grains for which "auto" takes the parallel driver (with more than one CPU thread).
-# Measured on 2 cores (`soil-dem bench --states heap,column --particles 5000,10000,20000
-# --threads 1,2`, 2026-12-22): on two threads against the serial driver on one, the formed heap
-# 0.83x at 5,000 grains, 1.17x at 10,000, 1.10x at 20,000 (1.44x at 50,000 earlier); the
-# collapsing column 0.89x, 0.97x, 0.97x; a whole 5,000-grain lifting-cylinder run took 292-350 s
-# on two threads against 212-331 s on one.  On one thread it is never faster.
+# Measured on 2 cores with the parallel driver's lanes (README "Engine", 2026-12-24): on two
+# threads against the serial driver on one, the formed heap 1.50x at 5,000 grains and 1.55x at
+# 50,000, the collapsing column 1.15x and 1.38x; whole lifting-cylinder runs 120 s against 126 s
+# at 5,000 grains (no gain worth other last bits) and 247 s against 331 s at 10,000.  On one
+# thread it is never faster.
 PARALLEL_THRESHOLD = 10000
 
 

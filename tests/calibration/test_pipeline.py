@@ -637,7 +637,7 @@ def test_the_closest_round_is_confirmed_with_fresh_seeds_and_a_resumed_campaign_
     assert verdict is first["rounds"][-1] or not verdict["reference"]["within_tolerance"]  # a verdict ends the rounds
     values = verdict["reference"]["responses"]["synthetic_angle_deg"]["values"]
     lines = (tmp_path / "runs.jsonl").read_text().splitlines()
-    second = run(12, r + 1)  # the same rounds, and the verdict's round confirmed
+    second = run(12, len(first["rounds"]))  # the same rounds, and the verdict's round confirmed
     # the synthetic noise at the saline soil's seed scatter (sd 1.5) against a tolerance of 0.5: (the seeds' sd
     # pooled over the rounds / 0.5)^2 seeds, fresh ones
     pooled = verdict["confirmation"]["pooled_sd"]["synthetic_angle_deg"]

@@ -43,8 +43,9 @@ def series(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def high_seed_2():
-    """mu = 0.5 again with another packing: one ~450-grain box reads phi within about +-3 deg
-    (measured: 24.0, 29.3, 29.8 deg for seeds 1-3), so the rise with friction is judged on a mean."""
+    """mu = 0.5 again with another packing: one ~450-grain box reads phi within several deg
+    (Mohr-Coulomb fits 24.0, 29.3, 29.8 deg for seeds 1-3 on one machine, 19.1 and 31.2 for
+    seeds 1-2 on another), so the rise with friction is judged on a mean."""
     return run_shear(default_config("quick", overrides=SMALL + ["soil-soil.static_friction=0.5"], seed=2),
                      progress=False, workers=2)
 
@@ -63,11 +64,21 @@ def test_servo_holds_the_target_stress(series):
 
 
 @pytest.mark.slow
+def _secant_angle_deg(result) -> float:
+    """atan(peak shear / normal stress), averaged over the stresses: for a cohesionless soil the
+    friction angle, without the noise of a two-point line's intercept (one ~450-grain box's
+    Mohr-Coulomb fit reads mu = 0.5 as 19-31 deg with c 3.7-6.6 kPa, seeds 1-2, while its
+    secant angles read 27-38 deg, against 20-24 deg at mu = 0.1)."""
+    return sum(math.degrees(math.atan(r["peak_shear_kpa"] / r["normal_stress_kpa"]))
+               for r in result["stresses"]) / len(result["stresses"])
+
+
 def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series, high_seed_2):
     _, low, high = series
-    high_mean = 0.5 * (high["friction_angle_deg"] + high_seed_2["friction_angle_deg"])
-    assert high_mean > low["friction_angle_deg"] + 3
-    assert 5 < low["friction_angle_deg"] < high_mean < 50
+    high_mean = 0.5 * (_secant_angle_deg(high) + _secant_angle_deg(high_seed_2))
+    assert high_mean > _secant_angle_deg(low) + 5  # about 11 deg apart, a few deg of seed scatter
+    assert 5 < _secant_angle_deg(low) < high_mean < 50
+    assert 5 < low["friction_angle_deg"] < 50 and 5 < high["friction_angle_deg"] < 50
     for result in (low, high, high_seed_2):
         assert abs(result["cohesion_kpa"]) < 0.2 * 40  # small next to the stresses
         for run in result["stresses"]:

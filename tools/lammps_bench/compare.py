@@ -4,7 +4,7 @@
 ``python tools/lammps_bench/compare.py [--steps 20000] [--ranks 1,2] [--threads 1,2]`` writes
 the LAMMPS data file of ``soil_dem/data/bench_heap_5000.csv`` (same domain as ``soil-dem
 bench``), runs ``lmp -in in.jkr_heap`` on each number of MPI ranks (``mpirun -np N``), then
-``soil-dem bench --states heap`` on each thread count, alternating (LAMMPS 1, soil_dem 1,
+``soil-dem bench --states heap`` on each thread count (``--driver``), alternating (LAMMPS 1, soil_dem 1,
 LAMMPS 2, soil_dem 2, ...) ``--repeats`` times, and prints the best of each with the load
 average.  Needs ``pip install lammps mpich`` (LAMMPS 2025 with GRANULAR, and mpirun) in the
 environment's ``bin`` folder or on the PATH.
@@ -74,9 +74,17 @@ def main(argv=None) -> int:
     parser.add_argument("--ranks", default="1,2")
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--driver", default="auto",
+                        help="soil_dem's driver (auto, serial, parallel), one for all thread counts or one per "
+                             "--threads value (serial,parallel: the serial driver on 1 thread, the parallel on 2)")
     args = parser.parse_args(argv)
     ranks = [int(v) for v in args.ranks.split(",")]
     threads = [int(v) for v in args.threads.split(",")]
+    drivers = args.driver.split(",")
+    if len(drivers) == 1:
+        drivers *= len(threads)
+    if len(drivers) != len(threads) or not set(drivers) <= {"auto", "serial", "parallel"}:
+        parser.error(f"--driver {args.driver}: auto, serial or parallel, one or one per --threads value")
     best_lmp: dict = {}
     best_ours: dict = {}
     with tempfile.TemporaryDirectory(prefix="soil_dem_lammps_") as tmp:
@@ -93,7 +101,7 @@ def main(argv=None) -> int:
                         best_lmp[ranks[k]] = res
                 if k < len(threads):
                     res = bench.run_isolated({"state": "heap", "particles": bench.BASE_PARTICLES,
-                                              "threads": threads[k], "steps": args.steps})
+                                              "threads": threads[k], "steps": args.steps, "driver": drivers[k]})
                     print(f"soil_dem {threads[k]} thread(s): {res['particle_steps_per_s']:.3g} "
                           f"particle-steps/s, {res['driver']} driver (load {res['load_average'][0]:.1f})",
                           file=sys.stderr, flush=True)
