@@ -11,7 +11,8 @@ Every phase is one ``ti.func``; the drivers (:mod:`soil_dem.drivers`) launch the
 contact to both particles in particle order (scatter): the deterministic reference.  The
 parallel driver's kernels (``walls_step``, ``drift``, ``relist``, ``gather_step``,
 ``health``, below) run every phase as parallel loops in which no iteration writes another
-particle's rows (gather, see the note there).  The per-particle contact code is shared:
+particle's rows (gather, see the note there); on the CPU ``run_lanes`` runs the phases of
+many steps in one launch, one thread per lane of particles (see the note there).  The per-particle contact code is shared:
 :func:`particle_forces` takes the mode as a compile-time switch; both evaluate the contact law
 as :func:`soil_dem.contact.law.contact_law_fast` (the law of ``contact_law`` rearranged: fewer
 square roots and divisions, tests compare the two).
