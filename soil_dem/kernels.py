@@ -1013,8 +1013,7 @@ def build_reverse(neighbours: ti.template(), reverse_neighbours: ti.template(), 
 @ti.func
 def gather_partners(j, x: ti.template(), f: ti.template(), torque: ti.template(), roll_resistance: ti.template(),
                     bond_state: ti.template(), bond_loads: ti.template(), reverse_bonds: ti.template(),
-                    particle_tags: ti.template(), reverse_neighbours: ti.template(), inbox: ti.template(),
-                    inbox_set: ti.template()):
+                    particle_tags: ti.template(), inbox: ti.template(), inbox_set: ti.template()):
     """Add to particle j the shares its lower-id partners left for it: the contacts' in its
     inbox (one place per partner, in ascending order), the bonds' from the bond rows."""
     f_j, tq_j, roll_j = f[j], torque[j], roll_resistance[j]
@@ -1160,7 +1159,7 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
                 roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), bond_partners: ND(ndim=2),
                 bond_state: ND(ndim=2), bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), reverse_bonds: ND(ndim=2),
                 particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
-                reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
+                reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
                 contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3), inbox_set: ND(ndim=2),
                 inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
                 wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
@@ -1175,11 +1174,10 @@ def gather_step(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torq
         block_forces(b, x, v, w, f, torque, roll_resistance, bond_partners, bond_state, bond_loads, bond_radius,
                      particle_props, particle_tags, neighbours, reverse_place, contact_partners, contact_touched,
                      contact_history, inbox, inbox_set, inverse_props, pair_params, wall_params, wall_tags,
-                     block_wall_loads,
-                     triangle_corners, triangle_ids, globals_f, globals_i, lammps_law)
+                     block_wall_loads, triangle_corners, triangle_ids, globals_f, globals_i, lammps_law)
     for j in range(n):
         gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds, particle_tags,
-                        reverse_neighbours, inbox, inbox_set)
+                        inbox, inbox_set)
     for j in range(n):  # after every gather: a bond's gather reads its partner's position of this step
         kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags, inverse_props,
                       globals_f, globals_i)
@@ -1235,7 +1233,7 @@ def run_lanes(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque
               roll_resistance: ND(ndim=1), pos_at_build: ND(ndim=1), bond_partners: ND(ndim=2),
               bond_state: ND(ndim=2), bond_loads: ND(ndim=3), bond_radius: ND(ndim=2), reverse_bonds: ND(ndim=2),
               particle_props: ND(ndim=2), particle_tags: ND(ndim=2), neighbours: ND(ndim=2),
-              reverse_neighbours: ND(ndim=2), reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
+              reverse_place: ND(ndim=2), contact_partners: ND(ndim=2),
               contact_touched: ND(ndim=2), contact_history: ND(ndim=3), inbox: ND(ndim=3), inbox_set: ND(ndim=2),
               inverse_props: ND(ndim=2), pair_params: ND(ndim=3), wall_params: ND(ndim=2), wall_tags: ND(ndim=2),
               wall_loads: ND(ndim=2), block_wall_loads: ND(ndim=2), triangle_corners: ND(ndim=2),
@@ -1271,19 +1269,19 @@ def run_lanes(x: ND(ndim=1), v: ND(ndim=1), w: ND(ndim=1), f: ND(ndim=1), torque
                 mode = 2
                 if s == nsteps - 1:
                     mode = 1
-                if reverse_bonds.shape[1] > 1:  # bonds: every gather before any drift (as gather_step)
-                    for j in range(j0, j1):
-                        gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds,
-                                        particle_tags, reverse_neighbours, inbox, inbox_set)
+                # with bonds every gather comes before any drift (a bond's gather reads its partner's
+                # position, as in gather_step); without, each particle's gather and kick in one pass
+                bonded = reverse_bonds.shape[1] > 1
+                for j in range(j0, j1):
+                    gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds,
+                                    particle_tags, inbox, inbox_set)
+                    if not bonded:
+                        kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags,
+                                      inverse_props, globals_f, globals_i)
+                if bonded:
                     passed += 1
                     lane_barrier(lane_sync, passed * lanes, zero, patience)
                     for j in range(j0, j1):
-                        kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags,
-                                      inverse_props, globals_f, globals_i)
-                else:  # no partner's position is read: each particle's gather and kick in one pass
-                    for j in range(j0, j1):
-                        gather_partners(j, x, f, torque, roll_resistance, bond_state, bond_loads, reverse_bonds,
-                                        particle_tags, reverse_neighbours, inbox, inbox_set)
                         kick_particle(j, mode, x, v, w, f, torque, roll_resistance, pos_at_build, particle_tags,
                                       inverse_props, globals_f, globals_i)
                 if lane == 0:
