@@ -2,7 +2,14 @@
 from __future__ import annotations
 
 from .common import help_formatter, seed_number
-from .pipeline import CONVERGED_ROUNDS, MOST_CONFIRM_SEEDS, MOST_REFERENCE_SEEDS, REFERENCE_ROUNDS, REFERENCE_SEEDS
+from .pipeline import (
+    CONVERGED_ROUNDS,
+    MOST_CONFIRM_SEEDS,
+    MOST_REFERENCE_SEEDS,
+    REFERENCE_ROUNDS,
+    REFERENCE_SEEDS,
+    TIME_BUDGET_MIN,
+)
 
 
 def add_command(subparsers) -> None:
@@ -69,6 +76,11 @@ def add_command(subparsers) -> None:
                         "the verified point, then a step along the verdict's line; 0: no converged check)")
     g.add_argument("--converged-seeds", type=int, default=None,
                    help="seeds of each converged round (default: the workers, at least 2)")
+    g.add_argument("--time-budget-min", type=float, default=TIME_BUDGET_MIN,
+                   help=f"wall time of the job in minutes (default {TIME_BUDGET_MIN:g}; 0: none): a reference or "
+                        "converged round (the first reference round excepted) or a confirmation that would end "
+                        "beyond it is not started, at the runs' median wall time so far; the job stops and says "
+                        "so, and the same command with a larger budget goes on without redoing a run")
     g = p.add_argument_group("ccd strategy")
     g.add_argument("--design", choices=DESIGNS, default="ccd",
                    help="ccd (rotatable), ccf (face-centred), bbd, factorial, pb")
@@ -101,7 +113,7 @@ _ONLY = {"responses": (None, ("pipeline", "bayes")), "budget": (None, ("pipeline
          "reference_seeds": (None, ("pipeline",)),
          "reference_rounds": (REFERENCE_ROUNDS, ("pipeline",)), "confirm_seeds": (MOST_CONFIRM_SEEDS, ("pipeline",)),
          "converged_fidelity": ("converged", ("pipeline",)), "converged_rounds": (CONVERGED_ROUNDS, ("pipeline",)),
-         "converged_seeds": (None, ("pipeline",))}
+         "converged_seeds": (None, ("pipeline",)), "time_budget_min": (TIME_BUDGET_MIN, ("pipeline",))}
 
 
 def run(args) -> int:
@@ -138,7 +150,8 @@ def _run_pipeline(args) -> int:
         search_budget=args.budget,
         reference_seeds=args.reference_seeds, reference_rounds=args.reference_rounds,
         confirm_seeds=args.confirm_seeds, converged_rounds=args.converged_rounds,
-        converged_seeds=args.converged_seeds, screen_margin=args.screen_margin, progress=not args.quiet)
+        converged_seeds=args.converged_seeds, screen_margin=args.screen_margin,
+        time_budget_min=args.time_budget_min, progress=not args.quiet)
     print(report["message"])
     cs = report.get("consistent_set")
     if cs and cs.get("n_hits"):

@@ -56,6 +56,16 @@ resumable campaign in ``DIR``:
    the preset with the calibrated values, which ``soil-dem repose --config`` and
    ``soil_dem.material_set(soil_dem.load_toml(...))`` load.
 
+Time budget (``time_budget_min``, default :data:`TIME_BUDGET_MIN` min; 0: none): the screen
+and the search have fixed sizes; before each later reference round, confirmation and converged
+round the job predicts when it would end (:func:`_fits`: the time used so far, from the runs'
+own wall times, plus its runs at the median wall time of the runs of that fidelity, in whole
+rounds of the workers) and does not start one that would end beyond the budget; the first
+reference round always runs (without it the job has no reading at the reference fidelity).  The
+job then stops, NOT calibrated, and says what did not fit; only where the job stops depends on
+timing, never which rounds it takes, so the same command with a larger budget goes on along the
+same path without redoing a run.
+
 Seeds: screen point i uses ``seed + i``; the search uses :mod:`soil_dem.experiments.bayes`'s seeds from
 ``seed + 100``; reference round r seed j uses ``seed + 2000 + 100 r + j``; converged round r seed j
 ``seed + 3000 + 100 r + j``.
@@ -99,6 +109,9 @@ REFERENCE_SEEDS = 3  # fewest seeds of a reference round
 MOST_REFERENCE_SEEDS = 6  # a round's seeds are filled up to the workers, but not beyond this
 MOST_CONFIRM_SEEDS = 12  # most seeds of the round that gives the verdict once it is confirmed
 CONVERGED_ROUNDS = 2  # most rounds on the converged heap after a reference verdict: its check and one step
+TIME_BUDGET_MIN = 30.0  # the default job's wall time (min): a round that would end beyond it is not started
+UNSEEN_COST_FACTOR = 4.0  # a fidelity's first round: a run taken to cost this many runs of the fidelity before it
+# (a whole run at twice the charge costs 2.6-3.9 times as much: studies/convergence.md, studies/parallel-lanes/)
 LINE_POINTS = 401  # grid of a one-factor line of the line step (unit resolution 1 / 400)
 LOG_MARGIN_DECADES = 0.5  # a log factor's search bound: this far beyond the last response seen
 STAGES = ("screen", "search", "reference", "converged", "report")
@@ -135,6 +148,9 @@ class _Job:
     overrides: list
     converged_plan: dict = field(default_factory=dict)
     stages: int = 3  # stages with simulations (4 with the converged check)
+    budget_s: float | None = None  # the time budget (None: none); :func:`time_used_s` counts against it
+    started: float = field(default_factory=time.perf_counter)  # when this invocation started
+    out_of_time: str | None = None  # why a round was not started (:func:`_fits`), once one was not
 
     def key_of(self, name: str) -> str:
         """The configuration key of the factor named ``name``."""
@@ -153,10 +169,11 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                        reference_seeds: int | None = None, confirm_seeds: int = MOST_CONFIRM_SEEDS,
                        reference_rounds: int = REFERENCE_ROUNDS, converged_rounds: int = CONVERGED_ROUNDS,
                        converged_seeds: int | None = None, screen_margin: float = SCREEN_MARGIN_DEG,
-                       progress: bool = True) -> dict:
+                       time_budget_min: float = TIME_BUDGET_MIN, progress: bool = True) -> dict:
     """Screen, search, correct and verify (module docstring); returns the report dict.  The
     search budget counts simulations; by default :data:`SEARCH_BUDGET` for each virtual test
-    the responses need (every point runs each of them)."""
+    the responses need (every point runs each of them).  ``time_budget_min`` (0: none) bounds
+    the verification rounds (:func:`_fits`)."""
     from soil_dem.stats import Box
     start = time.perf_counter()
     if isinstance(responses, str):
@@ -168,6 +185,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
     out = check_output_folder(out)
     if not (isinstance(screen_margin, (int, float)) and math.isfinite(screen_margin) and screen_margin >= 0):
         raise ValueError(f"--screen-margin {screen_margin!r}: must be a number >= 0")
+    if not (isinstance(time_budget_min, (int, float)) and math.isfinite(time_budget_min) and time_budget_min >= 0):
+        raise ValueError(f"--time-budget-min {time_budget_min!r}: must be a number of minutes >= 0 (0: no budget)")
     if fidelity == reference:
         raise ValueError(f"--reference-fidelity {reference} is the search fidelity; give another (e.g. paper)")
     if converged_rounds and converged in (fidelity, reference):
@@ -191,7 +210,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
         raise ValueError(f"--screen-points {n_screen}: need at least {len(specs) + 2} for {len(specs)} factors")
     box = Box.from_bounds([(s.low, s.high) for s in specs], [s.name for s in specs], [s.log_scale for s in specs])
     job = _Job(specs, targets, plan, reference_plan, box, int(seed), workers, scheduler, progress, out,
-               list(overrides or []), converged_plan, 4 if converged_rounds else 3)
+               list(overrides or []), converged_plan, 4 if converged_rounds else 3,
+               60.0 * time_budget_min if time_budget_min else None, start)
     identity = {"strategy": "pipeline", "factors": [s.__dict__ for s in specs], "responses": [t.as_dict() for t in targets],
                 "seed": seed, "screen_points": n_screen, "search_budget": search_budget,
                 "reference_seeds": reference_seeds, "converged_seeds": converged_seeds,
@@ -199,12 +219,12 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                 "configs": {n: b for n, (_, b, _) in plan.items()},
                 "reference_configs": {n: b for n, (_, b, _) in reference_plan.items()},
                 "converged_configs": {n: b for n, (_, b, _) in converged_plan.items()}}
-    # the most rounds (reference and converged) and confirmation seeds are not part of the identity: they change no run, so a
-    # campaign resumed with more reuses its runs and adds the next (the reuse check refuses a changed plan)
+    # the most rounds (reference and converged), confirmation seeds and the time budget are not part of the identity: they
+    # change no run, so a campaign resumed with more reuses its runs and adds the next (the reuse check refuses a changed plan)
     with CampaignFolder(out, identity, {"preset": preset, "fidelity": fidelity, "reference_fidelity": reference,
                                         "converged_fidelity": converged, "reference_rounds": reference_rounds,
                                         "converged_rounds": converged_rounds,
-                                        "confirm_seeds": confirm_seeds}) as folder:
+                                        "confirm_seeds": confirm_seeds, "time_budget_min": time_budget_min}) as folder:
         extra = ["test", "test_status", *names]
         for test, _, _ in list(plan.values()) + list(reference_plan.values()) + list(converged_plan.values()):
             extra += [c for c in test.extra_columns if c not in extra]
@@ -222,6 +242,8 @@ def calibrate_pipeline(*, preset: str = "saline-soil", factors: str = DEFAULT_FA
                 _converged_check(job, log, report, screen["search_box"], converged_rounds, converged_seeds)
         report["simulations"] = _simulation_counts(log, report)
         report["wall_s"] = time.perf_counter() - start
+        report["time_budget"] = {"budget_min": time_budget_min or None, "used_min": time_used_s(job, log) / 60,
+                                 "ran_out": job.out_of_time}
         _write_outputs(job, log, report, preset)
     return report
 
@@ -407,15 +429,21 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                    "how": "the quick search's optimum"})
     report["rounds"] = rounds
 
-    def confirm(rnd: dict) -> None:  # the verdict's round gets the seeds that resolve the tolerance
-        rnd["confirmation"] = plan = confirmation_seeds(job, rounds, rnd, confirm_seeds)
+    def confirm(rnd: dict) -> bool:  # the verdict's round gets the seeds that resolve the tolerance, if they fit
+        plan = confirmation_seeds(job, rounds, rnd, confirm_seeds)
+        if plan["added"] > 0 and not _fits(job, log, rnd["point"], rnd["round"], plan["seeds"], REFERENCE,
+                                           f"round {rnd['round'] + 1}'s confirmation"):
+            return False
+        rnd["confirmation"] = plan
         if plan["added"] > 0:
             rnd["reference"] = _reference_round(job, log, rnd["point"], rnd["round"], plan["seeds"], " confirmation")
             rnd["offset"] = _offsets(job.targets, rnd["quick"], rnd["reference"])
+        return True
     step = None
     while True:
         if rounds[-1]["reference"]["within_tolerance"] and "confirmation" not in rounds[-1]:
-            confirm(rounds[-1])
+            if not confirm(rounds[-1]):
+                break
         if rounds[-1]["reference"]["within_tolerance"]:
             break
         step = line_step(job, rounds, box)
@@ -423,20 +451,23 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
             break
         point, how, factor, through, left = step
         index = len(rounds)
+        if not _fits(job, log, point, index, reference_seeds, REFERENCE, f"round {index + 1}"):
+            break
         ref = _reference_round(job, log, point, index, reference_seeds)
         quick = _quick_predicted(job, point, box)
         rounds.append({"round": index, "point": point, "quick": quick, "reference": ref, "factor": factor,
                        "through": through, "offset": _offsets(job.targets, quick, ref), "how": how}
                       | ({"left": left} if left else {}))
     step_after = not rounds[-1]["reference"]["within_tolerance"] and step is not None  # a next step exists
-    final = next((r for r in rounds if r["reference"]["within_tolerance"]), None)
+    final = next((r for r in rounds if r["reference"]["within_tolerance"] and "confirmation" in r), None)
     if final is None:  # no round verified: the closest is confirmed too if its miss may be noise
         final = min(rounds, key=lambda r: _miss(job, r))
         if "confirmation" not in final and _may_be_noise(job, rounds, final):
             confirm(final)
     report["verification"] = final
     report["line"] = line_summary(job, rounds, final)
-    report["calibrated"] = bool(final["reference"]["within_tolerance"])
+    # a round within tolerance is the verdict once confirmed (the time budget may end the job before)
+    report["calibrated"] = bool(final["reference"]["within_tolerance"] and "confirmation" in final)
     report["optimum"] = final["point"]
     parts = "; ".join(f"{n} {v['mean']:.3f} (sd {_f(v['sd'], '.2f')}, {v['valid']} seeds; target {v['target']:g} +- "
                       f"{v['tolerance']:g})" for n, v in final["reference"]["responses"].items() if v["mean"] is not None)
@@ -444,6 +475,9 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
     if report["calibrated"]:
         report["message"] = (f"calibrated: at ({where}) the reference-fidelity mean of {len(_seeds(final))} "
                              f"fresh seeds is within tolerance: {parts}")
+    elif final["reference"]["within_tolerance"]:
+        report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts} at the reference fidelity, within "
+                             f"the tolerance on its {len(_seeds(final))} seeds but not confirmed")
     else:
         report["message"] = (f"NOT calibrated: the best point ({where}) reads {parts or 'no response'} at the reference "
                              f"fidelity, outside the tolerance after {len(rounds)} verification round(s)"
@@ -458,6 +492,8 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                                      f"{_left_text(job, r['left'])}" for r in rounds if r.get("left"))
         if len(rounds) >= max_rounds and step_after:  # the rounds ran out, not the steps
             report["message"] += _rounds_ran_out("--reference-rounds", max_rounds)
+    if job.out_of_time and not report["calibrated"]:
+        report["message"] += "; " + job.out_of_time
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "
               f"{v['tolerance']:g}" + ("; the mean is consistent with the target within 2 standard errors"
                                        if v["consistent_within_2se"] else "")
@@ -490,6 +526,8 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
     rounds, step = [], {"point": report["verification"]["point"], "how": "the reference verdict's point", "on": {}}
     while True:
         index = len(rounds)
+        if not _fits(job, log, step["point"], index, seeds, CONVERGED, f"converged round {index + 1}"):
+            break
         ref = _reference_round(job, log, step["point"], index, seeds, rung=CONVERGED)
         rounds.append({"round": index, "point": step["point"], "reference": ref, "how": step["how"], **step["on"]})
         if ref["within_tolerance"]:
@@ -497,6 +535,12 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
         step = converged_step(job, rounds, line, box_spec) if line else _as_step(line_step(job, rounds, box_spec))
         if step is None or len(rounds) >= max_rounds:
             break
+    if not rounds:  # the check did not fit in the time budget: the reference verdict is not the job's
+        report["converged"] = {"skipped": job.out_of_time}
+        report["calibrated"] = False
+        report["message"] = (f"NOT calibrated on the converged heap{_charge_text(job)}: its check did not start: "
+                             f"{job.out_of_time}. At the reference fidelity: {report['message']}")
+        return
     final = next((r for r in rounds if r["reference"]["within_tolerance"]), None) or min(
         rounds, key=lambda r: _miss(job, r))
     calibrated = bool(final["reference"]["within_tolerance"])
@@ -519,7 +563,9 @@ def _converged_check(job: _Job, log, report: dict, box_spec: dict, max_rounds: i
             head += (f"; the reference runs' line at the converged runs' level meets the target at "
                      f"{job.spec(estimate['factor']).name} {estimate['crossing']:.4g}"
                      + ("" if estimate["in_range"] else ", outside the search box"))
-        if step is not None and len(rounds) >= max_rounds:
+        if job.out_of_time:
+            head += "; " + job.out_of_time
+        elif step is not None and len(rounds) >= max_rounds:
             head += _rounds_ran_out("--converged-rounds", max_rounds)
         elif step is None:
             head += "; " + ("no step left on the reference line" if line else
@@ -1069,24 +1115,83 @@ def _may_be_noise(job: _Job, rounds: list, rnd: dict) -> bool:
     return True
 
 
+def _round_runs(job: _Job, point: dict, index: int, seeds: int, rung: _Rung = REFERENCE) -> list:
+    """The runs of round ``index`` of the rung's fidelity at ``point`` with ``seeds`` seeds."""
+    plan = getattr(job, rung.plan)
+    return [PlannedRun(f"{rung.prefix}{index}s{j}" + ("" if len(plan) == 1 else f"-{name}"),
+                       rung.first_kind if index == 0 else rung.kind, job.seed + rung.seed_base + 100 * index + j,
+                       {**point, TEST_KEY: name})
+            for j in range(seeds) for name in plan]
+
+
+def _walls(records) -> list:
+    return [w for r in records if math.isfinite(w := number(r.get("wall_s"))) and w > 0]
+
+
+def time_used_s(job: _Job, log) -> float:
+    """The job's time so far: the wall time of every attempt its campaign folders hold (the
+    search's too) shared over the workers, which a resumed job counts the same; or the wall
+    time of this invocation where that is longer (start-up, fits, idle workers)."""
+    records = list(log.records)
+    if (job.out / "search" / "runs.jsonl").exists():
+        from .campaign import RunLog
+        records += RunLog.open(job.out / "search", [s.key for s in job.specs], []).records
+    return max(sum(_walls(records)) / job.workers, time.perf_counter() - job.started)
+
+
+def run_cost_s(job: _Job, log, rung: _Rung) -> float | None:
+    """The wall time one run of the rung's fidelity is expected to take: the median of its runs
+    so far; before its first, :data:`UNSEEN_COST_FACTOR` times the median run of the fidelity
+    before it (the quick runs before the reference, the reference before the converged);
+    None when there is nothing to go by."""
+    own = _walls(r for r in log.records if r["run_id"].startswith(rung.prefix))
+    if own:
+        return float(np.median(own))
+    before = REFERENCE.prefix if rung is CONVERGED else None
+    earlier = _walls(r for r in log.records if (r["run_id"].startswith(before) if before else r["kind"] == "screen"))
+    return UNSEEN_COST_FACTOR * float(np.median(earlier)) if earlier else None
+
+
+def _fits(job: _Job, log, point: dict, index: int, seeds: int, rung: _Rung, what: str) -> bool:
+    """Whether round ``index`` (``seeds`` seeds at ``point``) ends within the time budget: the
+    time used (:func:`time_used_s`) plus its runs not yet done, in whole rounds of the workers
+    at :func:`run_cost_s` each.  A round that does not fit is not started, and
+    ``job.out_of_time`` says why; only a budget's end, never a verdict, depends on timing,
+    so a job resumed with a larger budget takes the same rounds and goes on."""
+    if job.budget_s is None or job.out_of_time:
+        return job.out_of_time is None
+    done = log.done()
+    pending = [r for r in _round_runs(job, point, index, seeds, rung) if r.run_id not in done]
+    cost = run_cost_s(job, log, rung)
+    if not pending or cost is None:
+        return True
+    used, need = time_used_s(job, log), math.ceil(len(pending) / job.workers) * cost
+    if used + need <= job.budget_s:
+        return True
+    job.out_of_time = (f"the time budget ran out before {what} (--time-budget-min {job.budget_s / 60:g}: "
+                       f"{used / 60:.1f} min used, and its {len(pending)} run(s) need about {need / 60:.1f} more): "
+                       f"the same command with --time-budget-min {math.ceil((used + need) / 60)} or more goes on "
+                       "from here without redoing a run")
+    return False
+
+
 def _reference_round(job: _Job, log, point: dict, index: int, seeds: int, note: str = "",
                      rung: _Rung = REFERENCE) -> dict:
     """Round ``index`` of the rung's fidelity (reference by default) at ``point``: its ``seeds``
     fresh seeds, run; the responses' values, means, sds, standard errors and verdicts."""
     plan = getattr(job, rung.plan)
-    runs = [PlannedRun(f"{rung.prefix}{index}s{j}" + ("" if len(plan) == 1 else f"-{name}"),
-                       rung.first_kind if index == 0 else rung.kind, job.seed + rung.seed_base + 100 * index + j,
-                       {**point, TEST_KEY: name})
-            for j in range(seeds) for name in plan]
+    runs = _round_runs(job, point, index, seeds, rung)
     # runs left over once every worker has one (3 seeds on 2 workers) go last, sharing all the cores, so
     # a parallel driver can use them instead of one core idling (with "auto" from PARALLEL_THRESHOLD grains:
     # not the 5,000-grain reference, whose leftover run takes the serial driver on one of them)
     whole = len(runs) - len(runs) % job.workers if len(runs) > job.workers else len(runs)
     for part, tail in ((runs[:whole], ""), (runs[whole:], ", the last on all cores")):
         if part:
+            used = (f", {time_used_s(job, log) / 60:.0f} of {job.budget_s / 60:g} min used" if job.budget_s and job.progress
+                    else "")
             execute(part, test_worker, (plan,), log, workers=job.workers, scheduler=job.scheduler,
                     progress=job.progress, label=f"{rung.first_kind} runs (stage {rung.stage} of {job.stages}, "
-                                                 f"round {index + 1}{note}{tail})")
+                                                 f"round {index + 1}{note}{tail}{used})")
     by_id = {r["run_id"]: r for r in log.rows}
     rows = [by_id[r.run_id] for r in runs if r.run_id in by_id]  # in seed order, as "seeds" lists them
     out = {"runs": len(rows), "seeds": [r.seed for r in runs], "responses": {}, "within_tolerance": True,
@@ -1332,7 +1437,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             lines.append(f"\nConverged round {rnd['round'] + 1} ({rnd['how']}) at "
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
                          + f": {vals} (seeds {', '.join(map(str, _seeds(rnd)))}; "
-                         + ", ".join(rnd["reference"].get("engines", [])) + ").")
+                         + _engines_text(rnd) + ").")
         est = conv.get("estimate")
         if est is not None:
             lines.append(f"\nThe reference runs' straight line ({est['slope']:+.3g} per {'decade of ' if est['log10'] else ''}"
@@ -1364,7 +1469,7 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
             lines.append(f"\nReference round {rnd['round'] + 1}{how} at "
                          + ", ".join(f"{k} = {x:.4g}" for k, x in rnd["point"].items())
                          + f": {vals} (seeds {', '.join(map(str, _seeds(rnd)))}; "
-                         + ", ".join(rnd["reference"].get("engines", [])) + ")." + _confirmation_text(rnd))
+                         + _engines_text(rnd) + ")." + _confirmation_text(rnd))
         for n, line in (report.get("line") or {}).items():
             per = "decade of " if line["log10"] else "unit of "
             on = ", ".join(map(str, line.get("round_numbers", [])))
@@ -1419,6 +1524,10 @@ def write_report(job: _Job, report: dict, path: Path) -> None:
     lines += ["", "## Cost", "", f"{sims['total']} simulations: {sims['screen']} screen, {sims['search']} search (quick), "
               f"{sims['reference']} reference, {sims.get('converged', 0)} converged; "
               f"wall time of this command {report['wall_s'] / 60:.1f} min."]
+    budget = report.get("time_budget") or {}
+    if budget.get("budget_min"):
+        lines[-1] += (f" Time budget {budget['budget_min']:g} min (--time-budget-min), {budget['used_min']:.1f} used: "
+                      + (budget["ran_out"] + "." if budget.get("ran_out") else "every round the job chose fitted."))
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -1427,6 +1536,15 @@ def _beyond_text(line: dict) -> str:
         return ""
     low, high = line["factor_range"]
     return f", outside the factor's range {low:g}-{high:g}: this line does not reach the target"
+
+
+def _engines_text(rnd: dict) -> str:
+    """The engines a round's runs used, each once, with its count where the runs used several."""
+    engines = rnd["reference"].get("engines", [])
+    counts = {e: engines.count(e) for e in dict.fromkeys(engines)}
+    if not counts:
+        return "no runs"
+    return next(iter(counts)) if len(counts) == 1 else "; ".join(f"{e} ({n} runs)" for e, n in counts.items())
 
 
 def _confirmation_text(rnd: dict) -> str:

@@ -29,10 +29,13 @@ def synthetic_config(fidelity: str = "quick", preset_name: str = "synthetic", ov
     reference one (``synthetic.quick_offset_deg``, applied to the angle at fidelity ``quick``),
     how much lower the reference (``paper``) reads than the converged one
     (``synthetic.paper_offset_deg``; every other fidelity reads the noise-free angle plus noise);
-    ``synthetic.run_time_s`` makes each run take that long (to test interrupts)."""
+    ``synthetic.run_time_s`` makes each run take that long (to test interrupts);
+    ``synthetic.booked_wall_s.<fidelity>`` is the wall time a run at that fidelity reports without
+    taking it (to test time budgets; 0: the 0 s it takes)."""
     base = {"synthetic": {"restitution": 0.26, "static_friction": 0.15, "rolling_friction": 0.2,
                           "surface_energy_j_m2": 0.15, "noise": 1.0, "plug": False, "quick_offset_deg": 0.0,
-                          "quick_offset_spread_deg": 0.0, "paper_offset_deg": 0.0, "run_time_s": 0.0},
+                          "quick_offset_spread_deg": 0.0, "paper_offset_deg": 0.0, "run_time_s": 0.0,
+                          "booked_wall_s": {"quick": 0.0, "paper": 0.0, "converged": 0.0}},
             "seed": seed, "fidelity": fidelity, "preset": preset_name}
     return apply_overrides(base, overrides or [])
 
@@ -80,7 +83,8 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
     u = _synthetic_unit(config)
     scale = float(config["synthetic"]["noise"])
     if config["synthetic"].get("plug") and u[3] > 0.75 and u[1] + u[2] > 1.0:
-        return {"status": "plug", "synthetic_angle_deg": None, "message": "synthetic cohesive plug", "wall_s": 0.0}
+        return {"status": "plug", "synthetic_angle_deg": None, "message": "synthetic cohesive plug",
+                "wall_s": _booked(config)}
     y = synthetic_angle(u)[0] + scale * SYNTHETIC_NOISE_SD["synthetic_angle_deg"] * _synthetic_rng(config, "a").normal()
     if config.get("fidelity") == "quick":
         y -= quick_offset(u, float(config["synthetic"].get("quick_offset_deg", 0.0)),
@@ -89,7 +93,11 @@ def synthetic_funnel(config: dict, progress: bool = False) -> dict:
         y -= float(config["synthetic"].get("paper_offset_deg", 0.0))
     # no engine here; the threads its process was given, as a simulation would report them
     engine = {"threads": int(os.environ.get("SOIL_DEM_THREADS") or 1), "driver": "none (synthetic)"}
-    return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": 0.0, "engine": engine}
+    return {"status": "heap", "synthetic_angle_deg": float(y), "wall_s": _booked(config), "engine": engine}
+
+
+def _booked(config: dict) -> float:
+    return float(config["synthetic"]["booked_wall_s"].get(config.get("fidelity"), 0.0))
 
 
 def quick_offset(u, offset_deg: float, spread_deg: float = 0.0):

@@ -429,6 +429,52 @@ def test_a_campaign_resumed_with_more_reference_rounds_adds_rounds_and_redoes_no
     assert json.loads((tmp_path / "campaign.json").read_text())["reference_rounds"] == 2
 
 
+def test_a_time_budget_ends_the_job_on_the_path_of_an_unlimited_one_which_a_larger_budget_resumes(tmp_path):
+    # the runs report booked wall times (none is taken): quick runs 50 s, reference runs 120 s, one worker
+    booked = {"quick": 50.0, "paper": 120.0}
+
+    def run(out, budget_min):
+        return calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
+                                  tolerance=0.5, out=out, seed=1, workers=1, progress=False, converged_rounds=0,
+                                  time_budget_min=budget_min,
+                                  overrides=["synthetic.plug=true", "synthetic.noise=3", f"synthetic.quick_offset_deg={OFFSET}",
+                                             *(f"synthetic.booked_wall_s.{f}={w}" for f, w in booked.items())])
+
+    def ids(out):
+        return [r["run_id"] for r in RunLog.open(out, [], []).records]
+    unlimited = run(tmp_path / "a", 0)
+    assert unlimited["time_budget"] == {"budget_min": None, "used_min": pytest.approx(
+        unlimited["time_budget"]["used_min"]), "ran_out": None}
+    quick_s = 50.0 * (len(RunLog.open(tmp_path / "a", [], []).of_kind("screen")) + unlimited["search"]["runs"])
+    first_round = [i for i in ids(tmp_path / "a") if i.startswith("ref0s")][:3]  # round 1's own 3 seeds
+    assert len(ids(tmp_path / "a")) > 10 + len(first_round)  # the unlimited job did more after round 1
+    # a budget that round 1 (3 runs of 120 s) fits in, and no further round or confirmation (at least 1 run) does
+    budget_min = (quick_s + 3 * 120.0 + 60.0) / 60.0
+    short = run(tmp_path / "b", budget_min)
+    assert not short["calibrated"]
+    assert ids(tmp_path / "b") == [i for i in ids(tmp_path / "a") if not i.startswith("ref")] + first_round
+    assert short["time_budget"]["used_min"] == pytest.approx((quick_s + 360.0) / 60.0)
+    # the unlimited job's next step: round 1's confirmation (more seeds of ref0) or round 2 (ref1), on one worker
+    later = [i for i in ids(tmp_path / "a") if i.startswith("ref")][3:]
+    step = [i for i in later if i.split("s")[0] == later[0].split("s")[0]]
+    what = "round 1's confirmation" if later[0].startswith("ref0") else "round 2"
+    text = short["time_budget"]["ran_out"]
+    assert text == (f"the time budget ran out before {what} (--time-budget-min {budget_min:g}: "
+                    f"{(quick_s + 360.0) / 60:.1f} min used, and its {len(step)} run(s) need about "
+                    f"{len(step) * 2.0:.1f} more): the same command with --time-budget-min "
+                    f"{math.ceil((quick_s + 360.0) / 60 + len(step) * 2.0)} or more goes on from here without "
+                    "redoing a run")
+    assert "; " + text in short["message"]
+    assert f"Time budget {budget_min:g} min (--time-budget-min)" in (tmp_path / "b" / "report.md").read_text()
+    # resumed without a budget, it takes the unlimited job's path to its end, redoing nothing
+    before = (tmp_path / "b" / "runs.jsonl").read_text().splitlines()
+    resumed = run(tmp_path / "b", 0)
+    after = (tmp_path / "b" / "runs.jsonl").read_text().splitlines()
+    assert after[:len(before)] == before
+    assert sorted(ids(tmp_path / "b")) == sorted(ids(tmp_path / "a"))
+    assert resumed["message"] == unlimited["message"] and resumed["calibrated"] == unlimited["calibrated"]
+
+
 def test_straight_line_estimate_agrees_with_statsmodels_and_tests_the_lack_of_fit():
     import statsmodels.api as sm
     from statsmodels.stats.anova import anova_lm
@@ -689,6 +735,31 @@ def test_the_converged_check_finds_the_reference_fidelitys_offset_and_steps_to_t
     assert "## Converged check" in text and "Converged round 2 (" in text
     assert f"synthetic.static_friction = {second['point']['synthetic.static_friction']:.4g}" in text
     assert material_file(report) == "calibrated.toml"  # (the synthetic test has no materials to write)
+
+
+@pytest.mark.slow
+def test_a_converged_check_that_does_not_fit_the_time_budget_leaves_the_job_uncalibrated(tmp_path):
+    # seed 2's path as above: the reference verifies a point, and the converged check takes two rounds
+    def run(out, budget_min):
+        return _run(out, 2, extra=("synthetic.paper_offset_deg=2.0", "synthetic.booked_wall_s.quick=50",
+                                   "synthetic.booked_wall_s.paper=120", "synthetic.booked_wall_s.converged=300"),
+                    converged_rounds=2, time_budget_min=budget_min)
+    unlimited = run(tmp_path / "a", 0)
+    assert unlimited["reference_calibrated"] and len(unlimited["converged"]["rounds"]) == 2
+    records = RunLog.open(tmp_path / "a", [], []).records + RunLog.open(tmp_path / "a" / "search", [], []).records
+    before_s = sum(r["wall_s"] for r in records if not r["run_id"].startswith("conv"))
+    # no converged run yet: one is taken to cost 4 reference runs (480 s), its 2 seeds on one worker 16 min
+    budget_min = before_s / 60 + 15.0
+    short = run(tmp_path / "b", budget_min)
+    assert short["reference_calibrated"] and not short["calibrated"]
+    assert short["converged"]["skipped"].startswith(
+        f"the time budget ran out before converged round 1 (--time-budget-min {budget_min:g}: "
+        f"{before_s / 60:.1f} min used, and its 2 run(s) need about 16.0 more)")
+    assert short["message"].startswith("NOT calibrated on the converged heap: its check did not start: the time budget")
+    assert "At the reference fidelity: calibrated" in short["message"]
+    assert not [r for r in RunLog.open(tmp_path / "b", [], []).records if r["run_id"].startswith("conv")]
+    resumed = run(tmp_path / "b", 0)  # a larger budget (none) goes on to the unlimited job's verdict
+    assert resumed["calibrated"] and resumed["optimum"] == unlimited["optimum"]
 
 
 @pytest.mark.slow
