@@ -443,9 +443,10 @@ def test_a_time_budget_ends_the_job_on_the_path_of_an_unlimited_one_which_a_larg
     def ids(out):
         return [r["run_id"] for r in RunLog.open(out, [], []).records]
     unlimited = run(tmp_path / "a", 0)
-    assert unlimited["time_budget"] == {"budget_min": None, "used_min": pytest.approx(
-        unlimited["time_budget"]["used_min"]), "ran_out": None}
     quick_s = 50.0 * (len(RunLog.open(tmp_path / "a", [], []).of_kind("screen")) + unlimited["search"]["runs"])
+    reference_runs = len([i for i in ids(tmp_path / "a") if i.startswith("ref")])
+    assert unlimited["time_budget"] == {"budget_min": None, "used_min": pytest.approx(
+        (quick_s + 120.0 * reference_runs) / 60.0), "ran_out": None}  # the booked times (the job took seconds)
     first_round = [i for i in ids(tmp_path / "a") if i.startswith("ref0s")][:3]  # round 1's own 3 seeds
     assert len(ids(tmp_path / "a")) > 10 + len(first_round)  # the unlimited job did more after round 1
     # a budget that round 1 (3 runs of 120 s) fits in, and no further round or confirmation (at least 1 run) does
