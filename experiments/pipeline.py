@@ -492,6 +492,9 @@ def _search_and_verify(job: _Job, log, screen: dict, report: dict, preset: str, 
                                      f"{_left_text(job, r['left'])}" for r in rounds if r.get("left"))
         if len(rounds) >= max_rounds and step_after:  # the rounds ran out, not the steps
             report["message"] += _rounds_ran_out("--reference-rounds", max_rounds)
+        elif step is None and len(rounds) < max_rounds and not job.out_of_time:  # the steps ran out
+            report["message"] += ("; no step left: no one-factor line offers a point the rounds have not run "
+                                  "(the predictions pick a round's own point, or every factor has had a line)")
     if job.out_of_time and not report["calibrated"]:
         report["message"] += "; " + job.out_of_time
     coarse = [f"{n}: the {v['valid']}-seed mean's standard error {v['se']:.2g} is larger than the tolerance "

@@ -476,6 +476,17 @@ def test_a_time_budget_ends_the_job_on_the_path_of_an_unlimited_one_which_a_larg
     assert resumed["message"] == unlimited["message"] and resumed["calibrated"] == unlimited["calibrated"]
 
 
+def test_rounds_that_end_with_no_step_left_say_so(tmp_path, monkeypatch):
+    from soil_dem.experiments import pipeline
+    monkeypatch.setattr(pipeline, "line_step", lambda job, rounds, box: None)  # no line offers a new point
+    report = calibrate_pipeline(preset="synthetic", factors=FACTORS, response="synthetic_angle_deg", target=36.6,
+                                tolerance=0.2, out=tmp_path, seed=1, workers=1, progress=False, converged_rounds=0,
+                                overrides=["synthetic.plug=true", f"synthetic.quick_offset_deg={OFFSET}"])
+    assert len(report["rounds"]) == 1 and not report["calibrated"]  # 0.2 deg is finer than round 1 reads
+    assert "; no step left: no one-factor line offers a point the rounds have not run" in report["message"]
+    assert "rounds ran out" not in report["message"] and "time budget" not in report["message"]
+
+
 def test_straight_line_estimate_agrees_with_statsmodels_and_tests_the_lack_of_fit():
     import statsmodels.api as sm
     from statsmodels.stats.anova import anova_lm
