@@ -798,10 +798,16 @@ def straight_line_estimate(x, y, at: float) -> dict | None:
             "lack_of_fit_p": float(p)}
 
 
-def _search_rows(job: _Job, folder: str = "search") -> list:
+def _search_log(job: _Job, folder: str = "search"):
+    """The search's run log (its own campaign folder), or None before the search has run."""
     from .campaign import RunLog
     path = job.out / folder
-    return RunLog.open(path, [s.key for s in job.specs], []).rows if (path / "runs.jsonl").exists() else []
+    return RunLog.open(path, [s.key for s in job.specs], []) if (path / "runs.jsonl").exists() else None
+
+
+def _search_rows(job: _Job, folder: str = "search") -> list:
+    log = _search_log(job, folder)
+    return log.rows if log else []
 
 
 def _signed_miss(rnd: dict, t) -> float:
@@ -1127,7 +1133,7 @@ def _round_runs(job: _Job, point: dict, index: int, seeds: int, rung: _Rung = RE
             for j in range(seeds) for name in plan]
 
 
-def _walls(records) -> list:
+def _wall_times_s(records) -> list:
     return [w for r in records if math.isfinite(w := number(r.get("wall_s"))) and w > 0]
 
 
@@ -1135,11 +1141,9 @@ def time_used_s(job: _Job, log) -> float:
     """The job's time so far: the wall time of every attempt its campaign folders hold (the
     search's too) shared over the workers, which a resumed job counts the same; or the wall
     time of this invocation where that is longer (start-up, fits, idle workers)."""
-    records = list(log.records)
-    if (job.out / "search" / "runs.jsonl").exists():
-        from .campaign import RunLog
-        records += RunLog.open(job.out / "search", [s.key for s in job.specs], []).records
-    return max(sum(_walls(records)) / job.workers, time.perf_counter() - job.started)
+    search = _search_log(job)
+    records = list(log.records) + (search.records if search else [])
+    return max(sum(_wall_times_s(records)) / job.workers, time.perf_counter() - job.started)
 
 
 def run_cost_s(job: _Job, log, rung: _Rung) -> float | None:
@@ -1147,11 +1151,11 @@ def run_cost_s(job: _Job, log, rung: _Rung) -> float | None:
     so far; before its first, :data:`UNSEEN_COST_FACTOR` times the median run of the fidelity
     before it (the quick runs before the reference, the reference before the converged);
     None when there is nothing to go by."""
-    own = _walls(r for r in log.records if r["run_id"].startswith(rung.prefix))
+    own = _wall_times_s(r for r in log.records if r["run_id"].startswith(rung.prefix))
     if own:
         return float(np.median(own))
     before = REFERENCE.prefix if rung is CONVERGED else None
-    earlier = _walls(r for r in log.records if (r["run_id"].startswith(before) if before else r["kind"] == "screen"))
+    earlier = _wall_times_s(r for r in log.records if (r["run_id"].startswith(before) if before else r["kind"] == "screen"))
     return UNSEEN_COST_FACTOR * float(np.median(earlier)) if earlier else None
 
 
@@ -1161,8 +1165,10 @@ def _fits(job: _Job, log, point: dict, index: int, seeds: int, rung: _Rung, what
     at :func:`run_cost_s` each.  A round that does not fit is not started, and
     ``job.out_of_time`` says why; only a budget's end, never a verdict, depends on timing,
     so a job resumed with a larger budget takes the same rounds and goes on."""
-    if job.budget_s is None or job.out_of_time:
-        return job.out_of_time is None
+    if job.out_of_time:  # an earlier round did not fit: nothing later starts
+        return False
+    if job.budget_s is None:
+        return True
     done = log.done()
     pending = [r for r in _round_runs(job, point, index, seeds, rung) if r.run_id not in done]
     cost = run_cost_s(job, log, rung)

@@ -63,7 +63,6 @@ def test_servo_holds_the_target_stress(series):
             assert abs(run["normal_stress_kpa"] / target - 1) < 0.02
 
 
-@pytest.mark.slow
 def _secant_angle_deg(result) -> float:
     """atan(peak shear / normal stress), averaged over the stresses: for a cohesionless soil the
     friction angle, without the noise of a two-point line's intercept (one ~450-grain box's
@@ -73,6 +72,7 @@ def _secant_angle_deg(result) -> float:
                for r in result["stresses"]) / len(result["stresses"])
 
 
+@pytest.mark.slow
 def test_friction_angle_rises_with_interparticle_friction_and_no_cohesion(series, high_seed_2):
     _, low, high = series
     high_mean = 0.5 * (_secant_angle_deg(high) + _secant_angle_deg(high_seed_2))
